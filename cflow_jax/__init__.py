@@ -1,0 +1,21 @@
+"""cflow_jax: Conditional Flow HMMs in JAX for goal models learned from keyframe demonstrations."""
+
+from cflow_jax import datasets
+from cflow_jax.data import PCA, Demos, load_csv, load_npz, save_csv, save_npz
+from cflow_jax.emissions.base import HMMConfig
+from cflow_jax.emissions.gaussian import GaussianHMMConfig
+from cflow_jax.em import fit
+from cflow_jax.hmm import (
+    HMM,
+    FitInfo,
+    filtered_posteriors,
+    gaussian_hmm,
+    log_likelihood,
+    posteriors,
+    sample,
+    sample_states,
+    terminal_probability,
+    viterbi,
+)
+
+__version__ = "0.1.0"

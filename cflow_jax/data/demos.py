@@ -1,0 +1,98 @@
+"""The ``Demos`` container: a padded batch of variable-length keyframe sequences."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+Array = jax.Array
+
+
+def default_float_dtype():
+    """float32, or float64 when ``jax_enable_x64`` is on."""
+    return jnp.zeros(()).dtype
+
+
+@struct.dataclass
+class Demos:
+    """A batch of R demonstrations padded to T_max keyframes.
+
+    x: (R, T_max, D) float; rows past a sequence's length are zero.
+    lengths: (R,) int32, each in 1..T_max.
+    """
+
+    x: Array
+    lengths: Array
+
+    @classmethod
+    def from_sequences(cls, sequences: Sequence, dtype=None) -> "Demos":
+        """Pads a list of (T_i, D) array-likes. Raises ValueError on bad input."""
+        from cflow_jax._validation import check_sequences
+
+        arrays = check_sequences(sequences)
+        dtype = dtype or default_float_dtype()
+        lengths = np.array([a.shape[0] for a in arrays], dtype=np.int32)
+        num_features = arrays[0].shape[1]
+        x = np.zeros((len(arrays), int(lengths.max()), num_features), dtype=np.float64)
+        for r, a in enumerate(arrays):
+            x[r, : a.shape[0]] = a
+        return cls(x=jnp.asarray(x, dtype=dtype), lengths=jnp.asarray(lengths))
+
+    @classmethod
+    def from_padded(cls, x, lengths) -> "Demos":
+        """From an already padded (R, T_max, D) array and (R,) lengths; values past a length are ignored."""
+        x = np.asarray(x)
+        lengths = np.asarray(lengths)
+        if x.ndim != 3:
+            raise ValueError(f"padded demos must have shape (R, T_max, D); got shape {x.shape}")
+        if lengths.shape != (x.shape[0],):
+            raise ValueError(f"lengths must have shape ({x.shape[0]},); got {lengths.shape}")
+        return cls.from_sequences([x[r, : int(n)] for r, n in enumerate(lengths)])
+
+    @property
+    def num_features(self) -> int:
+        return int(self.x.shape[-1])
+
+    @property
+    def max_length(self) -> int:
+        return int(self.x.shape[1])
+
+    @property
+    def mask(self) -> Array:
+        """(R, T_max) bool: True on real keyframes."""
+        return jnp.arange(self.x.shape[1])[None, :] < self.lengths[:, None]
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+    def __getitem__(self, index) -> "Demos":
+        """Subset by an int, slice, index array or boolean mask (padding is kept)."""
+        if isinstance(index, (int, np.integer)):
+            index = [int(index)]
+        index = np.asarray(np.arange(len(self))[index]).reshape(-1)
+        if index.size == 0:
+            raise ValueError("the index selects no demonstration")
+        return Demos(x=self.x[index], lengths=self.lengths[index])
+
+    def reversed(self) -> "Demos":
+        """Each sequence time-reversed within its own length (the 'reversed negatives')."""
+        t = jnp.arange(self.x.shape[1])[None, :]
+        source = jnp.where(t < self.lengths[:, None], self.lengths[:, None] - 1 - t, t)
+        x = jnp.take_along_axis(self.x, source[:, :, None], axis=1)
+        return Demos(x=jnp.where(self.mask[:, :, None], x, 0.0), lengths=self.lengths)
+
+    def to_sequences(self) -> list[np.ndarray]:
+        """The unpadded sequences as a list of (T_i, D) numpy arrays."""
+        x = np.asarray(self.x)
+        return [x[r, :n] for r, n in enumerate(np.asarray(self.lengths))]
+
+    def concatenate(self, other: "Demos") -> "Demos":
+        """Both batches in one, padded to the longer T_max."""
+        return Demos.from_sequences(self.to_sequences() + other.to_sequences(), dtype=self.x.dtype)
+
+    def __repr__(self) -> str:
+        return f"Demos(R={len(self)}, T_max={self.max_length}, D={self.num_features})"

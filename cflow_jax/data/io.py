@@ -1,0 +1,238 @@
+"""Saving and loading keyframe demonstrations: ``.npz`` (exact, compact) and CSV (long format).
+
+NPZ layout: ``x`` (R, T_max, D) padded keyframes (padding zero), ``lengths`` (R,) int32 and,
+when given, ``labels`` (R,) one label per sequence (numbers or strings; no pickled objects).
+
+CSV layout: one row per keyframe with the columns ``demo_id, keyframe, <D feature columns>``
+and an optional trailing ``label`` column.  The rows of one ``demo_id`` form one sequence,
+ordered by ``keyframe`` (gaps are allowed, repeats are not); sequences come back in the
+order in which their ``demo_id`` first appears in the file.  Floats are written with
+``repr`` so a round trip preserves every bit of float32 and float64 values.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from typing import Sequence
+
+import jax.numpy as jnp
+import numpy as np
+
+from cflow_jax._validation import as_demos
+from cflow_jax.data.demos import Demos, default_float_dtype
+
+__all__ = ["save_npz", "load_npz", "save_csv", "load_csv"]
+
+_ID_COLUMN = "demo_id"
+_KEYFRAME_COLUMN = "keyframe"
+_LABEL_COLUMN = "label"
+_RESERVED = (_ID_COLUMN, _KEYFRAME_COLUMN, _LABEL_COLUMN)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _per_sequence(values, num_sequences: int, what: str) -> np.ndarray | None:
+    """(R,) numpy array of per-sequence values (numbers or str), or None."""
+    if values is None:
+        return None
+    arr = np.asarray(values)
+    if arr.dtype == object:
+        arr = arr.astype(str)
+    if arr.shape != (num_sequences,):
+        raise ValueError(f"{what} must have one entry per sequence, shape ({num_sequences},); got shape {arr.shape}")
+    if arr.dtype.kind not in "biufU":
+        raise ValueError(f"{what} must be numbers or strings; got dtype {arr.dtype}")
+    return arr
+
+
+def _padded_numpy(demos: Demos) -> tuple[np.ndarray, np.ndarray]:
+    """Padded x with padding set to zero, and int32 lengths, as numpy arrays."""
+    demos = as_demos(demos)
+    x = np.array(demos.x)
+    lengths = np.asarray(demos.lengths).astype(np.int32)
+    x[np.arange(x.shape[1])[None, :] >= lengths[:, None]] = 0
+    return x, lengths
+
+
+def _make_demos(x: np.ndarray, lengths: np.ndarray) -> Demos:
+    """Demos from padded numpy arrays in the default float dtype (padding zeroed)."""
+    x = np.array(x, dtype=np.result_type(x.dtype, np.float32))
+    x[np.arange(x.shape[1])[None, :] >= lengths[:, None]] = 0
+    x = x.astype(default_float_dtype(), copy=False)
+    return as_demos(Demos(x=jnp.asarray(x), lengths=jnp.asarray(lengths.astype(np.int32))))
+
+
+def _parse_column(values: list[str], name: str, kinds=(int, float, str)):
+    """Parses string cells to an int, float or str numpy array (the first kind that fits all)."""
+    for kind in kinds:
+        try:
+            if kind is int:
+                return np.array([int(v) for v in values], dtype=np.int64)
+            if kind is float:
+                return np.array([float(v) for v in values], dtype=np.float64)
+            return np.array(values, dtype=str)
+        except ValueError:
+            continue
+    raise ValueError(f"column {name!r} has values that are not {' or '.join(k.__name__ for k in kinds)}")
+
+
+# ----------------------------------------------------------------------------- NPZ
+
+
+def save_npz(demos: Demos, path, labels=None) -> None:
+    """Writes padded ``x`` (R, T_max, D), ``lengths`` (R,) and optional ``labels`` (R,) to ``path``."""
+    x, lengths = _padded_numpy(demos)
+    arrays = {"x": x, "lengths": lengths}
+    labels = _per_sequence(labels, x.shape[0], "labels")
+    if labels is not None:
+        arrays["labels"] = labels
+    with open(path, "wb") as f:  # an open file keeps numpy from appending '.npz'
+        np.savez(f, **arrays)
+
+
+def load_npz(path) -> tuple[Demos, np.ndarray | None]:
+    """Reads a file written by :func:`save_npz`: returns (Demos, labels (R,) or None)."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no such demonstration file: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            contents = {k: data[k] for k in data.files}
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path} is not a readable .npz file: {e}") from None
+    missing = [k for k in ("x", "lengths") if k not in contents]
+    if missing:
+        raise ValueError(f"{path} lacks the arrays {missing}; found {sorted(contents)}")
+    x, lengths = contents["x"], contents["lengths"]
+    if x.ndim != 3 or lengths.shape != (x.shape[0],):
+        raise ValueError(f"{path}: x must be (R, T_max, D) and lengths (R,); got {x.shape} and {lengths.shape}")
+    if x.dtype.kind not in "iuf" or lengths.dtype.kind not in "iu":
+        raise ValueError(f"{path}: x must be numeric and lengths integer; got {x.dtype} and {lengths.dtype}")
+    labels = contents.get("labels")
+    if labels is not None:
+        labels = _per_sequence(labels, x.shape[0], f"{path}: labels")
+    return _make_demos(x, lengths), labels
+
+
+# ----------------------------------------------------------------------------- CSV
+
+
+def save_csv(demos: Demos, path, labels=None, demo_ids=None, feature_names: Sequence[str] | None = None) -> None:
+    """Writes one row per valid keyframe: ``demo_id, keyframe, features... [, label]``.
+
+    demos: R sequences of D features; labels: optional (R,) per-sequence labels;
+    demo_ids: optional (R,) distinct ids (default 0..R-1); feature_names: optional D column
+    names (default ``f0..f{D-1}``).
+    """
+    x, lengths = _padded_numpy(demos)
+    num_sequences, _, num_features = x.shape
+    if feature_names is None:
+        feature_names = [f"f{d}" for d in range(num_features)]
+    feature_names = [str(n) for n in feature_names]
+    if len(feature_names) != num_features:
+        raise ValueError(f"feature_names must give {num_features} names; got {len(feature_names)}")
+    clash = [n for n in feature_names if n in _RESERVED]
+    if clash or len(set(feature_names)) != len(feature_names):
+        raise ValueError(f"feature_names must be distinct and not in {_RESERVED}; got {feature_names}")
+    if demo_ids is None:
+        demo_ids = np.arange(num_sequences)
+    demo_ids = _per_sequence(demo_ids, num_sequences, "demo_ids")
+    if len(set(demo_ids.tolist())) != num_sequences:
+        raise ValueError("demo_ids must be distinct: each sequence needs its own id")
+    labels = _per_sequence(labels, num_sequences, "labels")
+
+    header = [_ID_COLUMN, _KEYFRAME_COLUMN, *feature_names] + ([_LABEL_COLUMN] if labels is not None else [])
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(header)
+        for r in range(num_sequences):
+            for t in range(int(lengths[r])):
+                row = [str(demo_ids[r].item()), str(t)] + [repr(float(v)) for v in x[r, t]]
+                if labels is not None:
+                    row.append(str(labels[r].item()))
+                writer.writerow(row)
+
+
+def load_csv(path) -> tuple[Demos, np.ndarray, np.ndarray | None]:
+    """Reads a long-format CSV: returns (Demos, demo_ids (R,), labels (R,) or None).
+
+    Every column other than ``demo_id``, ``keyframe`` and ``label`` is a feature, in header
+    order. demo_ids and labels are int arrays when all values are integers, else
+    float (labels only) or str.
+    """
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no such demonstration file: {path}")
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    rows = [row for row in rows if any(cell.strip() for cell in row)]
+    if not rows:
+        raise ValueError(f"{path} is empty: expected a header row {_ID_COLUMN},{_KEYFRAME_COLUMN},f0,...")
+    header = [h.strip() for h in rows[0]]
+    if len(set(header)) != len(header):
+        raise ValueError(f"{path}: the header repeats a column name: {header}")
+    missing = [c for c in (_ID_COLUMN, _KEYFRAME_COLUMN) if c not in header]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {missing}; the header is {header}")
+    feature_columns = [i for i, h in enumerate(header) if h not in _RESERVED]
+    if not feature_columns:
+        raise ValueError(f"{path}: no feature columns besides {_RESERVED}; the header is {header}")
+    body = rows[1:]
+    if not body:
+        raise ValueError(f"{path} has a header but no keyframe rows")
+    for line, row in enumerate(body, start=2):
+        if len(row) != len(header):
+            raise ValueError(f"{path}, line {line}: {len(row)} fields, but the header has {len(header)}")
+
+    ids = [row[header.index(_ID_COLUMN)].strip() for row in body]
+    ids_parsed = _parse_column(ids, _ID_COLUMN, kinds=(int, str))
+    keyframe_col = header.index(_KEYFRAME_COLUMN)
+    keyframes = np.empty(len(body), dtype=np.int64)
+    values = np.empty((len(body), len(feature_columns)), dtype=np.float64)
+    for k, (line, row) in enumerate(zip(range(2, len(body) + 2), body)):
+        try:
+            keyframes[k] = int(row[keyframe_col])
+        except ValueError:
+            raise ValueError(f"{path}, line {line}: keyframe {row[keyframe_col]!r} is not an integer") from None
+        for j, c in enumerate(feature_columns):
+            try:
+                values[k, j] = float(row[c])
+            except ValueError:
+                raise ValueError(f"{path}, line {line}: column {header[c]!r} value {row[c]!r} is not numeric") from None
+            if not np.isfinite(values[k, j]):
+                raise ValueError(
+                    f"{path}, line {line}: column {header[c]!r} is {row[c]!r} (NaN or inf): remove or impute it"
+                )
+
+    # group rows by demo id, in order of first appearance
+    unique_ids, first = np.unique(ids_parsed, return_index=True)
+    order = np.argsort(first)
+    unique_ids = unique_ids[order]
+    group = {v: g for g, v in enumerate(unique_ids.tolist())}
+    row_group = np.array([group[v] for v in ids_parsed.tolist()])
+    sequences = []
+    for g, demo_id in enumerate(unique_ids.tolist()):
+        rows_g = np.flatnonzero(row_group == g)
+        kf = keyframes[rows_g]
+        uniq, counts = np.unique(kf, return_counts=True)
+        if np.any(counts > 1):
+            raise ValueError(f"{path}: demo_id {demo_id!r} repeats keyframe index {int(uniq[counts > 1][0])}")
+        sequences.append(values[rows_g[np.argsort(kf)]])
+
+    labels = None
+    if _LABEL_COLUMN in header:
+        label_col = header.index(_LABEL_COLUMN)
+        cells = [row[label_col].strip() for row in body]
+        per_demo = []
+        for g, demo_id in enumerate(unique_ids.tolist()):
+            seen = {cells[i] for i in np.flatnonzero(row_group == g)}
+            if len(seen) != 1:
+                raise ValueError(f"{path}: demo_id {demo_id!r} has different labels {sorted(seen)} on its rows")
+            per_demo.append(seen.pop())
+        labels = _parse_column(per_demo, _LABEL_COLUMN)
+
+    lengths = np.array([len(s) for s in sequences], dtype=np.int32)
+    x = np.zeros((len(sequences), int(lengths.max()), len(feature_columns)), dtype=np.float64)
+    for r, s in enumerate(sequences):
+        x[r, : len(s)] = s
+    return _make_demos(x, lengths), unique_ids, labels

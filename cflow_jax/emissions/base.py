@@ -1,0 +1,75 @@
+"""What every emission family shares: the EM settings of its config and the plug-in interface.
+
+An emission family is a module that defines a frozen config dataclass (a subclass of
+``HMMConfig``) and these pure functions, all on *standardised* data:
+
+``init_params(config, key, x, weights) -> params``
+    x: (N, D) valid keyframes; weights: (N, K) initial state responsibilities.
+``log_prob(config, params, x) -> (..., K)``
+    x: (..., D); log p(x | s = k) for every state at once.
+``init_optimizer(config, params) -> opt_state``
+    state carried across EM iterations (an empty tuple for closed-form M-steps).
+``m_step(config, params, opt_state, x, weights, key) -> (params, opt_state)``
+    x: (N, D), weights: (N, K) posteriors, zero on padding.
+``sample(config, params, key, states) -> (N, D)``
+    one draw from p(x | s) for each entry of states (N,) int.
+
+inference.py and em.py see an emission only through these functions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+
+@dataclasses.dataclass(frozen=True)
+class HMMConfig:
+    """EM settings shared by every model kind.
+
+    num_states: K, the number of hidden states.
+    max_iters: cap on EM iterations.
+    tol: convergence tolerance on the change of the (smoothed) mean per-demo forward
+        log-likelihood between EM iterations (thesis 5.7).
+    window: the change is measured between moving averages over this many iterations
+        (1 = the thesis' plain difference); larger windows tolerate noisy M-steps.
+    patience: stop only after this many consecutive iterations below tol.
+    pseudo_count: Dirichlet pseudo-count added to the initial, transition and end counts,
+        so that a state that no data reaches keeps finite probabilities.
+    init: "segments" (each sequence split left to right into K segments) or "kmeans".
+    """
+
+    num_states: int
+    max_iters: int = 100
+    tol: float = 1e-3
+    window: int = 1
+    patience: int = 1
+    pseudo_count: float = 1e-2
+    init: str = "segments"
+
+    def __post_init__(self):
+        if not isinstance(self.num_states, int) or self.num_states < 1:
+            raise ValueError(f"num_states must be an integer >= 1; got {self.num_states!r}")
+        if self.max_iters < 1:
+            raise ValueError(f"max_iters must be >= 1; got {self.max_iters}")
+        if self.tol < 0:
+            raise ValueError(f"tol must be >= 0; got {self.tol}")
+        if self.window < 1 or self.patience < 1:
+            raise ValueError("window and patience must be >= 1")
+        if self.pseudo_count < 0:
+            raise ValueError(f"pseudo_count must be >= 0; got {self.pseudo_count}")
+        if self.init not in ("segments", "kmeans"):
+            raise ValueError(f"init must be 'segments' or 'kmeans'; got {self.init!r}")
+
+    def replace(self, **changes) -> "HMMConfig":
+        return dataclasses.replace(self, **changes)
+
+
+class EmissionFamily(NamedTuple):
+    """The five functions of an emission family (see the module docstring)."""
+
+    init_params: Callable[..., Any]
+    log_prob: Callable[..., Any]
+    init_optimizer: Callable[..., Any]
+    m_step: Callable[..., Any]
+    sample: Callable[..., Any]

@@ -1,0 +1,116 @@
+"""Full-covariance Gaussian emissions: log p(x | s = k) = N(x; mu_k, L_k L_k^T).
+
+Parameters (a pytree): means (K, D) and scale_trils (K, D, D), the lower Cholesky
+factors of the covariances. The M-step is closed form; covariances get a floor
+``min_covar * I`` and, with ``covariance_prior > 0``, shrink toward the identity (the
+data are standardised, so the identity is the data's own scale) as a MAP estimate with
+that many pseudo-observations. Both keep every state positive-definite on tiny data,
+where hmmlearn stops with "covars must be symmetric, positive-definite".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax.scipy.linalg import solve_triangular
+
+from cflow_jax.emissions.base import EmissionFamily, HMMConfig
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class GaussianHMMConfig(HMMConfig):
+    """Gaussian HMM. See HMMConfig for the EM settings.
+
+    min_covar: floor added to each covariance's diagonal (standardised units).
+    covariance_prior: pseudo-observations of an identity covariance (0 = maximum likelihood).
+    """
+
+    min_covar: float = 1e-3
+    covariance_prior: float = 1.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.min_covar < 0 or self.covariance_prior < 0:
+            raise ValueError("min_covar and covariance_prior must be >= 0")
+
+
+@struct.dataclass
+class GaussianParams:
+    """means: (K, D); scale_trils: (K, D, D) lower Cholesky factors of the covariances."""
+
+    means: Array
+    scale_trils: Array
+
+    @property
+    def covariances(self) -> Array:
+        return self.scale_trils @ jnp.swapaxes(self.scale_trils, -1, -2)
+
+
+def gaussian_log_prob(means: Array, scale_trils: Array, x: Array) -> Array:
+    """log N(x; mu_k, L_k L_k^T) for all k. Shapes: (K, D), (K, D, D), (..., D) -> (..., K)."""
+    batch_shape = x.shape[:-1]
+    dim = x.shape[-1]
+    points = x.reshape(-1, dim)
+
+    def one_state(mean, tril):
+        y = solve_triangular(tril, (points - mean).T, lower=True)  # (D, N)
+        half_log_det = jnp.sum(jnp.log(jnp.diagonal(tril)))
+        return -0.5 * jnp.sum(y * y, axis=0) - half_log_det
+
+    out = jax.vmap(one_state)(means, scale_trils).T - 0.5 * dim * math.log(2 * math.pi)
+    return out.reshape(*batch_shape, means.shape[0])
+
+
+def weighted_moments(x: Array, weights: Array, min_covar: float, prior: float, previous: GaussianParams) -> GaussianParams:
+    """Closed-form weighted mean and covariance per state. Shapes: (N, D), (N, K) -> params (K, ...)."""
+    dim = x.shape[-1]
+    counts = jnp.sum(weights, axis=0)  # (K,)
+    safe = jnp.maximum(counts, 1e-12)
+    means = (weights.T @ x) / safe[:, None]
+    diff = x[:, None, :] - means[None, :, :]  # (N, K, D)
+    scatter = jnp.einsum("nk,nkd,nke->kde", weights, diff, diff)
+    eye = jnp.eye(dim, dtype=x.dtype)
+    cov = (scatter + prior * eye) / (counts + prior)[:, None, None] if prior > 0 else scatter / safe[:, None, None]
+    cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2)) + min_covar * eye
+    trils = jnp.linalg.cholesky(cov)
+    # A state that no keyframe reaches keeps its previous parameters.
+    reached = counts > 1e-8
+    means = jnp.where(reached[:, None], means, previous.means)
+    trils = jnp.where(reached[:, None, None] & jnp.all(jnp.isfinite(trils), axis=(1, 2))[:, None, None], trils, previous.scale_trils)
+    return GaussianParams(means=means, scale_trils=trils)
+
+
+def init_params(config: GaussianHMMConfig, key, x: Array, weights: Array) -> GaussianParams:
+    del key
+    k, d = weights.shape[1], x.shape[1]
+    start = GaussianParams(jnp.zeros((k, d), x.dtype), jnp.broadcast_to(jnp.eye(d, dtype=x.dtype), (k, d, d)))
+    return weighted_moments(x, weights, config.min_covar, config.covariance_prior, start)
+
+
+def log_prob(config: GaussianHMMConfig, params: GaussianParams, x: Array) -> Array:
+    del config
+    return gaussian_log_prob(params.means, params.scale_trils, x)
+
+
+def init_optimizer(config, params):
+    return ()
+
+
+def m_step(config: GaussianHMMConfig, params: GaussianParams, opt_state, x: Array, weights: Array, key):
+    del key
+    return weighted_moments(x, weights, config.min_covar, config.covariance_prior, params), opt_state
+
+
+def sample(config: GaussianHMMConfig, params: GaussianParams, key, states: Array) -> Array:
+    del config
+    eps = jax.random.normal(key, (states.shape[0], params.means.shape[1]), params.means.dtype)
+    return params.means[states] + jnp.einsum("nde,ne->nd", params.scale_trils[states], eps)
+
+
+FAMILY = EmissionFamily(init_params, log_prob, init_optimizer, m_step, sample)

@@ -1,0 +1,251 @@
+"""The model pytree and the public scoring functions, the same for every model kind.
+
+A model holds its parameters in log space, the emission parameters of its family (fitted
+on standardised data) and the standardisation itself, so that every public function
+takes data in the user's own units.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from cflow_jax import inference
+from cflow_jax._validation import as_demos, check_feature_dim
+from cflow_jax.data.demos import Demos, default_float_dtype
+from cflow_jax.emissions import family_of
+from cflow_jax.emissions.base import HMMConfig
+
+Array = jax.Array
+
+
+@struct.dataclass
+class FitInfo:
+    """How a fit went.
+
+    iterations: () int32, EM iterations run.
+    trace: (max_iters,) mean per-demo forward log-likelihood of the training demos at each
+        iteration (in the data's units), NaN after the last iteration.
+    converged: () bool, True if the fit stopped on the convergence criterion, False if on the cap.
+    """
+
+    iterations: Array
+    trace: Array
+    converged: Array
+
+
+@struct.dataclass
+class HMM:
+    """An HMM of any model kind.
+
+    config: the model kind and its settings (static under jit).
+    log_initial: (K,) log p(s_1 = k).
+    log_transition: (K, K) log p(s_{t+1} = k | s_t = j) at [j, k].
+    log_end: (K,) log end probabilities (the mean over training demos of p(s_T = k | x)).
+    emission: the emission family's parameter pytree, on standardised data.
+    shift, scale: (D,) standardisation z = (x - shift) / scale fitted on the training data.
+    state_mask: (K,) bool; inactive states (sweeps) have -inf initial and incoming log-probabilities.
+    info: FitInfo of the fit that produced the model, or None.
+    """
+
+    config: HMMConfig = struct.field(pytree_node=False)
+    log_initial: Array
+    log_transition: Array
+    log_end: Array
+    emission: Any
+    shift: Array
+    scale: Array
+    state_mask: Array
+    info: Any = None
+
+    @property
+    def num_states(self) -> int:
+        return int(self.log_initial.shape[-1])
+
+    @property
+    def num_features(self) -> int:
+        return int(self.shift.shape[-1])
+
+    @property
+    def initial_probs(self) -> Array:
+        return jnp.exp(self.log_initial)
+
+    @property
+    def transition_matrix(self) -> Array:
+        return jnp.exp(self.log_transition)
+
+    @property
+    def end_probs(self) -> Array:
+        return jnp.exp(self.log_end)
+
+
+def standardize(model: HMM, x: Array) -> Array:
+    return (x - model.shift) / model.scale
+
+
+def emission_log_likes(model: HMM, x: Array) -> Array:
+    """log p(x_t | s_t = k) in the data's units. Shapes: (..., D) -> (..., K); -inf on inactive states."""
+    family = family_of(model.config)
+    log_likes = family.log_prob(model.config, model.emission, standardize(model, x))
+    log_likes = log_likes - jnp.sum(jnp.log(model.scale))
+    return jnp.where(model.state_mask, log_likes, -jnp.inf)
+
+
+def _batched(fn, model: HMM, demos: Demos, *args):
+    log_likes = emission_log_likes(model, demos.x)
+    return jax.vmap(fn, in_axes=(None, None, 0, 0) + (0,) * len(args))(
+        model.log_initial, model.log_transition, log_likes, demos.lengths, *args
+    )
+
+
+@jax.jit
+def _log_likelihood(model, demos):
+    return _batched(inference.log_marginal, model, demos)
+
+
+@jax.jit
+def _smoother(model, demos):
+    return _batched(inference.smoother, model, demos)
+
+
+@jax.jit
+def _terminal_probability(model, demos):
+    fwd = _batched(inference.forward, model, demos)
+    last = jnp.take_along_axis(fwd.filtered, (demos.lengths - 1)[:, None, None], axis=1)[:, 0]
+    return last @ model.end_probs
+
+
+@jax.jit
+def _viterbi(model, demos):
+    return _batched(inference.viterbi, model, demos)
+
+
+@jax.jit
+def _sample_posterior(model, demos, keys):
+    def one(log_initial, log_transition, log_likes, length, key):
+        return inference.sample_posterior(key, log_initial, log_transition, log_likes, length)
+
+    return _batched(one, model, demos, keys)
+
+
+def _checked(model: HMM, demos) -> Demos:
+    demos = as_demos(demos)
+    check_feature_dim(model.num_features, demos)
+    return Demos(x=jnp.asarray(demos.x, model.shift.dtype), lengths=demos.lengths)
+
+
+def log_likelihood(model: HMM, demos) -> Array:
+    """Forward log p(x_{1:T}) of each demo. Demos (R, T_max, D) -> (R,)."""
+    return _log_likelihood(model, _checked(model, demos))
+
+
+def posteriors(model: HMM, demos) -> Array:
+    """Smoothed p(s_t = k | x). -> (R, T_max, K), zero rows past each length."""
+    return _smoother(model, _checked(model, demos)).smoothed
+
+
+def filtered_posteriors(model: HMM, demos) -> Array:
+    """Filtered p(s_t = k | x_{1:t}). -> (R, T_max, K); rows past a length repeat the last."""
+    demos = _checked(model, demos)
+    return jax.jit(lambda m, d: _batched(inference.forward, m, d).filtered)(model, demos)
+
+
+def terminal_probability(model: HMM, demos) -> Array:
+    """sum_k p(s_T = k | x) end_k of each demo. -> (R,)."""
+    return _terminal_probability(model, _checked(model, demos))
+
+
+def viterbi(model: HMM, demos) -> Array:
+    """Most likely state paths. -> (R, T_max) int32, -1 past each length."""
+    return _viterbi(model, _checked(model, demos))
+
+
+def sample_states(model: HMM, demos, key) -> Array:
+    """One state path per demo drawn from p(s | x). -> (R, T_max) int32, -1 past each length."""
+    demos = _checked(model, demos)
+    return _sample_posterior(model, demos, jax.random.split(key, len(demos)))
+
+
+def _sample_chain(model: HMM, key, num_sequences: int, length: int) -> Array:
+    def one(key):
+        keys = jax.random.split(key, length)
+        first = jax.random.categorical(keys[0], model.log_initial)
+
+        def step(state, k):
+            nxt = jax.random.categorical(k, model.log_transition[state])
+            return nxt, nxt
+
+        _, rest = jax.lax.scan(step, first, keys[1:])
+        return jnp.concatenate([first[None], rest]).astype(jnp.int32)
+
+    return jax.vmap(one)(jax.random.split(key, num_sequences))
+
+
+def sample(model: HMM, key, num_sequences: int, length: int) -> tuple[Demos, Array]:
+    """Draws sequences from the model. -> (Demos with x (N, length, D), states (N, length) int32)."""
+    if num_sequences < 1 or length < 1:
+        raise ValueError(f"num_sequences and length must be >= 1; got {num_sequences}, {length}")
+    return _sample(model, key, int(num_sequences), int(length))
+
+
+@jax.jit
+def _sample_core(model, key, states):
+    family = family_of(model.config)
+    z = family.sample(model.config, model.emission, key, states.reshape(-1))
+    return z.reshape(*states.shape, -1) * model.scale + model.shift
+
+
+def _sample(model, key, num_sequences, length):
+    k_states, k_x = jax.random.split(key)
+    states = jax.jit(_sample_chain, static_argnums=(2, 3))(model, k_states, num_sequences, length)
+    x = _sample_core(model, k_x, states)
+    demos = Demos(x=x, lengths=jnp.full((num_sequences,), length, jnp.int32))
+    return demos, states
+
+
+def _log_probs(p, name: str, shape) -> Array:
+    p = np.asarray(p, dtype=np.float64)
+    if p.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}; got {p.shape}")
+    if np.any(p < 0) or not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} must be finite and non-negative")
+    if not np.allclose(p.sum(axis=-1), 1.0, atol=1e-6):
+        raise ValueError(f"{name} must sum to 1 along its last axis")
+    with np.errstate(divide="ignore"):
+        return jnp.asarray(np.log(p), default_float_dtype())
+
+
+def gaussian_hmm(initial_probs, transition_matrix, means, covariances, end_probs=None, **config_kwargs) -> HMM:
+    """A Gaussian HMM from given parameters (no standardisation).
+
+    Shapes: (K,), (K, K), (K, D), (K, D, D), optional (K,) (default uniform).
+    """
+    from cflow_jax.emissions.gaussian import GaussianHMMConfig, GaussianParams
+
+    means = np.asarray(means, dtype=np.float64)
+    if means.ndim != 2:
+        raise ValueError(f"means must have shape (K, D); got {means.shape}")
+    k, d = means.shape
+    covariances = np.asarray(covariances, dtype=np.float64)
+    if covariances.shape != (k, d, d):
+        raise ValueError(f"covariances must have shape {(k, d, d)}; got {covariances.shape}")
+    try:
+        trils = np.linalg.cholesky(0.5 * (covariances + np.swapaxes(covariances, -1, -2)))
+    except np.linalg.LinAlgError:
+        raise ValueError("covariances must be symmetric positive-definite") from None
+    end_probs = np.full(k, 1.0 / k) if end_probs is None else end_probs
+    dtype = default_float_dtype()
+    return HMM(
+        config=GaussianHMMConfig(num_states=k, **config_kwargs),
+        log_initial=_log_probs(initial_probs, "initial_probs", (k,)),
+        log_transition=_log_probs(transition_matrix, "transition_matrix", (k, k)),
+        log_end=_log_probs(end_probs, "end_probs", (k,)),
+        emission=GaussianParams(jnp.asarray(means, dtype), jnp.asarray(trils, dtype)),
+        shift=jnp.zeros(d, dtype),
+        scale=jnp.ones(d, dtype),
+        state_mask=jnp.ones(k, bool),
+    )

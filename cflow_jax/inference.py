@@ -1,0 +1,209 @@
+"""Exact HMM inference in log space on a ``(T, K)`` log-likelihood array.
+
+Every function here sees a single sequence: ``log_likes`` of shape ``(T, K)`` with
+``log_likes[t, k] = log p(x_t | s_t = k)``, a scalar ``length`` (steps ``t >= length``
+are padding and change nothing), ``log_initial`` ``(K,)`` and ``log_transition``
+``(K, K)`` with ``log_transition[j, k] = log p(s_{t+1} = k | s_t = j)``. Batch with
+``jax.vmap``. Nothing here knows about emissions.
+
+Masked (inactive) states carry ``-inf`` initial and incoming-transition
+log-probabilities (and may carry ``-inf`` log-likelihoods); no function returns NaN
+for them, and neither do their gradients.
+
+Numerics: the forward pass keeps the filtered distribution ``p(s_t | x_{1:t})`` as
+probabilities that sum to one and multiplies by the transition matrix (a ``(K, K)``
+matrix-vector product, no ``K^2`` exponentials); the emission term enters in log space
+and is normalised with a log-sum-exp, so log-likelihoods of magnitude 1e4 and
+sequences of 100,000 steps are handled exactly. The backward pass does the same with
+a per-step maximum.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+Array = jax.Array
+
+
+def _safe_log(p: Array) -> Array:
+    """log(p) with log(0) = -inf and a zero (not NaN) gradient at p = 0."""
+    positive = p > 0
+    return jnp.where(positive, jnp.log(jnp.where(positive, p, 1.0)), -jnp.inf)
+
+
+def _log_normalize(log_v: Array) -> tuple[Array, Array]:
+    """Returns (probabilities summing to one, log normaliser) for a log vector."""
+    m = jnp.max(log_v)
+    m = jnp.where(jnp.isfinite(m), m, 0.0)
+    w = jnp.exp(log_v - m)
+    total = jnp.sum(w)
+    return w / total, jnp.log(total) + m
+
+
+def _as_arrays(*arrays):
+    dtype = jnp.result_type(*arrays)
+    return tuple(jnp.asarray(a, dtype) for a in arrays)
+
+
+def _step_mask(length: Array, num_steps: int) -> Array:
+    return jnp.arange(num_steps) < length
+
+
+class ForwardResult(NamedTuple):
+    """Forward (filtering) pass of one sequence.
+
+    log_marginal: () log p(x_{1:length}).
+    filtered: (T, K) p(s_t | x_{1:t}); rows past the length repeat the last valid row.
+    log_normalizers: (T,) log p(x_t | x_{1:t-1}); zero past the length.
+    """
+
+    log_marginal: Array
+    filtered: Array
+    log_normalizers: Array
+
+
+def forward(log_initial: Array, log_transition: Array, log_likes: Array, length: Array) -> ForwardResult:
+    """Forward filter. Shapes: (K,), (K, K), (T, K), () -> ForwardResult."""
+    log_initial, log_transition, log_likes = _as_arrays(log_initial, log_transition, log_likes)
+    num_steps = log_likes.shape[0]
+    transition = jnp.exp(log_transition)
+    valid = _step_mask(length, num_steps)
+
+    first, c0 = _log_normalize(log_initial + log_likes[0])
+
+    def step(filtered_prev, inputs):
+        log_like_t, valid_t = inputs
+        predicted = filtered_prev @ transition
+        filtered_t, c_t = _log_normalize(_safe_log(predicted) + log_like_t)
+        filtered_t = jnp.where(valid_t, filtered_t, filtered_prev)
+        c_t = jnp.where(valid_t, c_t, 0.0)
+        return filtered_t, (filtered_t, c_t)
+
+    _, (rest, cs) = lax.scan(step, first, (log_likes[1:], valid[1:]))
+    filtered = jnp.concatenate([first[None], rest], axis=0)
+    log_normalizers = jnp.concatenate([c0[None], cs])
+    return ForwardResult(jnp.sum(log_normalizers), filtered, log_normalizers)
+
+
+def log_marginal(log_initial: Array, log_transition: Array, log_likes: Array, length: Array) -> Array:
+    """log p(x_{1:length}). Shapes: (K,), (K, K), (T, K), () -> ()."""
+    return forward(log_initial, log_transition, log_likes, length).log_marginal
+
+
+def backward(log_transition: Array, log_likes: Array, log_normalizers: Array, length: Array) -> Array:
+    """Scaled backward messages, in log space.
+
+    Returns (T, K) log beta_hat_t(k) = log p(x_{t+1:L} | s_t = k) - log p(x_{t+1:L} | x_{1:t}),
+    so that p(s_t = k | x) = filtered_t(k) * exp(log beta_hat_t(k)). Zero at and past the
+    last valid step.
+    """
+    log_transition, log_likes, log_normalizers = _as_arrays(log_transition, log_likes, log_normalizers)
+    num_steps = log_likes.shape[0]
+    transition = jnp.exp(log_transition)
+    # next_valid[t] says whether step t + 1 is a real observation.
+    next_valid = _step_mask(length, num_steps)[1:]
+
+    def step(log_beta_next, inputs):
+        log_like_next, c_next, valid_next = inputs
+        v = log_like_next + log_beta_next
+        m = jnp.max(v)
+        m = jnp.where(jnp.isfinite(m), m, 0.0)
+        log_beta = _safe_log(transition @ jnp.exp(v - m)) + m - c_next
+        log_beta = jnp.where(valid_next, log_beta, 0.0)
+        return log_beta, log_beta
+
+    last = jnp.zeros(log_likes.shape[1], log_likes.dtype)
+    _, rest = lax.scan(step, last, (log_likes[1:], log_normalizers[1:], next_valid), reverse=True)
+    return jnp.concatenate([rest, last[None]], axis=0)
+
+
+class Posteriors(NamedTuple):
+    """Smoothed posteriors of one sequence.
+
+    log_marginal: () log p(x_{1:length}).
+    smoothed: (T, K) p(s_t = k | x); zero rows past the length.
+    transition_counts: (K, K) sum_t p(s_t = j, s_{t+1} = k | x) over valid t.
+    filtered: (T, K) p(s_t = k | x_{1:t}).
+    """
+
+    log_marginal: Array
+    smoothed: Array
+    transition_counts: Array
+    filtered: Array
+
+
+def smoother(log_initial: Array, log_transition: Array, log_likes: Array, length: Array) -> Posteriors:
+    """Forward-backward. Shapes: (K,), (K, K), (T, K), () -> Posteriors."""
+    num_steps = log_likes.shape[0]
+    fwd = forward(log_initial, log_transition, log_likes, length)
+    log_beta = backward(log_transition, log_likes, fwd.log_normalizers, length)
+    valid = _step_mask(length, num_steps)
+
+    smoothed = fwd.filtered * jnp.exp(log_beta)
+    smoothed = smoothed / jnp.sum(smoothed, axis=1, keepdims=True)
+    smoothed = jnp.where(valid[:, None], smoothed, 0.0)
+
+    # xi_t(j, k) = filtered_t(j) A_jk p(x_{t+1} | k) beta_hat_{t+1}(k) / c_{t+1}, for t + 1 < length.
+    log_filtered = _safe_log(fwd.filtered[:-1])
+    log_next = log_likes[1:] + log_beta[1:] - fwd.log_normalizers[1:, None]
+    log_xi = log_filtered[:, :, None] + log_transition[None] + log_next[:, None, :]
+    xi = jnp.where(valid[1:, None, None], jnp.exp(log_xi), 0.0)
+    return Posteriors(fwd.log_marginal, smoothed, jnp.sum(xi, axis=0), fwd.filtered)
+
+
+def viterbi(log_initial: Array, log_transition: Array, log_likes: Array, length: Array) -> Array:
+    """Most likely state path. Shapes: (K,), (K, K), (T, K), () -> (T,) int32, -1 past the length."""
+    log_initial, log_transition, log_likes = _as_arrays(log_initial, log_transition, log_likes)
+    num_steps = log_likes.shape[0]
+    valid = _step_mask(length, num_steps)
+    delta0 = log_initial + log_likes[0]
+
+    def step(delta_prev, inputs):
+        log_like_t, valid_t = inputs
+        scores = delta_prev[:, None] + log_transition
+        best_prev = jnp.argmax(scores, axis=0).astype(jnp.int32)
+        delta_t = jnp.max(scores, axis=0) + log_like_t
+        delta_t = jnp.where(valid_t, delta_t, delta_prev)
+        return delta_t, best_prev
+
+    delta_last, back_pointers = lax.scan(step, delta0, (log_likes[1:], valid[1:]))
+    last_state = jnp.argmax(delta_last).astype(jnp.int32)
+
+    def trace(state_next, inputs):
+        pointers_next, t = inputs  # pointers from step t + 1 back to step t
+        # Past the length the path is not followed: keep the last state until t + 1 < length.
+        state_t = jnp.where(t + 1 < length, pointers_next[state_next], state_next)
+        return state_t, state_t
+
+    _, states = lax.scan(trace, last_state, (back_pointers, jnp.arange(num_steps - 1)), reverse=True)
+    path = jnp.concatenate([states, last_state[None]])
+    return jnp.where(valid, path, -1)
+
+
+def sample_posterior(key: Array, log_initial: Array, log_transition: Array, log_likes: Array, length: Array) -> Array:
+    """One state path drawn from p(s_{1:T} | x) by forward filtering, backward sampling.
+
+    Shapes: key, (K,), (K, K), (T, K), () -> (T,) int32, -1 past the length.
+    """
+    log_initial, log_transition, log_likes = _as_arrays(log_initial, log_transition, log_likes)
+    num_steps = log_likes.shape[0]
+    valid = _step_mask(length, num_steps)
+    fwd = forward(log_initial, log_transition, log_likes, length)
+    log_filtered = _safe_log(fwd.filtered)
+    keys = jax.random.split(key, num_steps)
+    last_index = length - 1
+    last_state = jax.random.categorical(keys[-1], log_filtered[last_index]).astype(jnp.int32)
+
+    def step(state_next, inputs):
+        log_filtered_t, key_t, t = inputs
+        draw = jax.random.categorical(key_t, log_filtered_t + log_transition[:, state_next]).astype(jnp.int32)
+        state_t = jnp.where(t < last_index, draw, state_next)
+        return state_t, state_t
+
+    _, states = lax.scan(step, last_state, (log_filtered[:-1], keys[:-1], jnp.arange(num_steps - 1)), reverse=True)
+    path = jnp.concatenate([states, last_state[None]])
+    return jnp.where(valid, path, -1)

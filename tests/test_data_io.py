@@ -1,0 +1,111 @@
+"""Round trips and error messages of cflow_jax.data.io."""
+
+import numpy as np
+import pytest
+
+from cflow_jax.data.demos import Demos
+from cflow_jax.data.io import load_csv, load_npz, save_csv, save_npz
+
+
+@pytest.fixture
+def demos():
+    rng = np.random.default_rng(0)
+    return Demos.from_sequences([rng.normal(size=(n, 3)) * 10 ** rng.uniform(-3, 3) for n in (4, 1, 6, 2)])
+
+
+def _same(a: Demos, b: Demos):
+    np.testing.assert_array_equal(np.asarray(a.lengths), np.asarray(b.lengths))
+    assert a.x.shape == b.x.shape and a.x.dtype == b.x.dtype
+    np.testing.assert_array_equal(np.asarray(a.x), np.asarray(b.x))  # bit-exact, padding included
+
+
+def test_npz_round_trip_with_labels(tmp_path, demos):
+    path = tmp_path / "demos.npz"
+    save_npz(demos, path, labels=np.array([1, 0, 1, 1]))
+    back, labels = load_npz(path)
+    _same(demos, back)
+    np.testing.assert_array_equal(labels, [1, 0, 1, 1])
+
+
+def test_npz_round_trip_string_labels_and_none(tmp_path, demos):
+    save_npz(demos, tmp_path / "a.npz", labels=["ok", "nm", "ok", "rev"])
+    _, labels = load_npz(tmp_path / "a.npz")
+    assert labels.tolist() == ["ok", "nm", "ok", "rev"]
+    save_npz(demos, tmp_path / "b.npz")
+    back, labels = load_npz(tmp_path / "b.npz")
+    assert labels is None
+    _same(demos, back)
+
+
+def test_npz_errors(tmp_path, demos):
+    with pytest.raises((FileNotFoundError, ValueError)):
+        load_npz(tmp_path / "missing.npz")
+    with pytest.raises(ValueError, match="labels"):
+        save_npz(demos, tmp_path / "x.npz", labels=[0, 1])
+    np.savez(tmp_path / "bad.npz", x=np.zeros((2, 3, 1)))
+    with pytest.raises(ValueError, match="lengths"):
+        load_npz(tmp_path / "bad.npz")
+
+
+def test_csv_round_trip(tmp_path, demos):
+    path = tmp_path / "demos.csv"
+    save_csv(demos, path, labels=[1, 0, 0, 1], demo_ids=[10, 3, 7, 5], feature_names=["px", "py", "g"])
+    back, ids, labels = load_csv(path)
+    _same(demos, back)
+    np.testing.assert_array_equal(ids, [10, 3, 7, 5])
+    np.testing.assert_array_equal(labels, [1, 0, 0, 1])
+    header = path.read_text().splitlines()[0]
+    assert header == "demo_id,keyframe,px,py,g,label"
+    assert len(path.read_text().splitlines()) == 1 + 4 + 1 + 6 + 2
+
+
+def test_csv_defaults_and_string_labels(tmp_path, demos):
+    path = tmp_path / "d.csv"
+    save_csv(demos, path, labels=["a", "b", "a", "c"])
+    back, ids, labels = load_csv(path)
+    _same(demos, back)
+    assert path.read_text().splitlines()[0] == "demo_id,keyframe,f0,f1,f2,label"
+    np.testing.assert_array_equal(ids, np.arange(4))
+    assert labels.tolist() == ["a", "b", "a", "c"]
+    save_csv(demos, tmp_path / "n.csv")
+    assert load_csv(tmp_path / "n.csv")[2] is None
+
+
+def test_csv_rows_sorted_by_keyframe(tmp_path):
+    path = tmp_path / "shuffled.csv"
+    path.write_text("demo_id,keyframe,a,b\nx,2,5,6\ny,0,9,9\nx,0,1,2\nx,1,3,4\n")
+    demos, ids, labels = load_csv(path)
+    assert ids.tolist() == ["x", "y"] and labels is None
+    np.testing.assert_array_equal(np.asarray(demos.lengths), [3, 1])
+    np.testing.assert_array_equal(np.asarray(demos.x[0]), [[1, 2], [3, 4], [5, 6]])
+    np.testing.assert_array_equal(np.asarray(demos.x[1]), [[9, 9], [0, 0], [0, 0]])
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("keyframe,f0\n0,1\n", "missing column"),
+        ("demo_id,f0\n0,1\n", "missing column"),
+        ("demo_id,keyframe\n0,0\n", "no feature columns"),
+        ("demo_id,keyframe,f0\n0,0,1\n0,1,nan\n", "NaN"),
+        ("demo_id,keyframe,f0\n0,0,1\n0,1,abc\n", "not numeric"),
+        ("demo_id,keyframe,f0\n0,0,1\n0,0,2\n", "repeats keyframe"),
+        ("demo_id,keyframe,f0\n0,0,1\n0,1\n", "fields"),
+        ("demo_id,keyframe,f0,label\n0,0,1,a\n0,1,2,b\n", "different labels"),
+        ("demo_id,keyframe,f0\n", "no keyframe rows"),
+    ],
+)
+def test_csv_errors(tmp_path, text, match):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        load_csv(path)
+
+
+def test_csv_missing_file_and_bad_save_arguments(tmp_path, demos):
+    with pytest.raises((FileNotFoundError, ValueError)):
+        load_csv(tmp_path / "nope.csv")
+    with pytest.raises(ValueError, match="feature_names"):
+        save_csv(demos, tmp_path / "a.csv", feature_names=["a", "b"])
+    with pytest.raises(ValueError, match="distinct"):
+        save_csv(demos, tmp_path / "a.csv", demo_ids=[1, 1, 2, 3])

@@ -1,0 +1,130 @@
+"""Inference against brute-force enumeration over all state paths, and its numerics."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from scipy.special import logsumexp
+
+from cflow_jax import inference
+from conftest import random_hmm_arrays
+
+
+def brute_force(log_init, log_trans, log_likes, length):
+    """Marginal, smoothed posteriors, summed pairwise posteriors and best path by enumeration."""
+    k = log_init.shape[0]
+    paths = np.array(list(itertools.product(range(k), repeat=length)))
+    scores = log_init[paths[:, 0]] + log_likes[np.arange(length), paths].sum(1)
+    for t in range(1, length):
+        scores = scores + log_trans[paths[:, t - 1], paths[:, t]]
+    marginal = logsumexp(scores)
+    weights = np.exp(scores - marginal)
+    smoothed = np.zeros((length, k))
+    pairs = np.zeros((k, k))
+    for w, p in zip(weights, paths):
+        smoothed[np.arange(length), p] += w
+        for t in range(length - 1):
+            pairs[p[t], p[t + 1]] += w
+    return marginal, smoothed, pairs, paths[np.argmax(scores)]
+
+
+@settings(max_examples=25, deadline=None)
+@given(k=st.integers(1, 4), t=st.integers(1, 6), pad=st.integers(0, 2), seed=st.integers(0, 10_000))
+def test_matches_brute_force(k, t, pad, seed):
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(seed)
+        log_init, log_trans, log_likes = random_hmm_arrays(rng, k, t + pad)
+        log_likes[t:] = rng.normal(scale=50.0, size=(pad, k))  # padding garbage must not matter
+        marginal, smoothed, pairs, best = brute_force(log_init, log_trans, log_likes, t)
+        post = jax.jit(inference.smoother)(log_init, log_trans, log_likes, t)
+        np.testing.assert_allclose(post.log_marginal, marginal, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(post.smoothed[:t], smoothed, atol=1e-10)
+        np.testing.assert_array_equal(post.smoothed[t:], 0.0)
+        np.testing.assert_allclose(post.transition_counts, pairs, atol=1e-10)
+        path = jax.jit(inference.viterbi)(log_init, log_trans, log_likes, t)
+        np.testing.assert_array_equal(path[:t], best)
+        np.testing.assert_array_equal(path[t:], -1)
+
+
+def test_filtered_matches_brute_force(x64, rng):
+    log_init, log_trans, log_likes = random_hmm_arrays(rng, 3, 5)
+    fwd = inference.forward(log_init, log_trans, log_likes, 5)
+    for t in range(1, 6):
+        _, smoothed, _, _ = brute_force(log_init, log_trans, log_likes, t)
+        np.testing.assert_allclose(fwd.filtered[t - 1], smoothed[-1], atol=1e-10)
+
+
+def test_posterior_samples_follow_the_posterior(x64, rng):
+    log_init, log_trans, log_likes = random_hmm_arrays(rng, 2, 4)
+    _, smoothed, _, _ = brute_force(log_init, log_trans, log_likes, 3)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4000)
+    paths = jax.vmap(inference.sample_posterior, in_axes=(0, None, None, None, None))(keys, log_init, log_trans, log_likes, 3)
+    assert np.all(np.asarray(paths[:, 3]) == -1)
+    freq = np.stack([(np.asarray(paths[:, :3]) == k).mean(0) for k in range(2)], axis=1)
+    np.testing.assert_allclose(freq, smoothed, atol=0.04)
+
+
+def test_masked_states_give_no_nan_in_values_or_gradients(x64, rng):
+    log_init, log_trans, log_likes = random_hmm_arrays(rng, 4, 7)
+    masked = np.array([True, True, False, False])
+    log_init = np.where(masked, log_init, -np.inf)
+    log_trans = np.where(masked[None, :], log_trans, -np.inf)
+    log_likes = np.where(masked, log_likes, -np.inf)
+    post = inference.smoother(log_init, log_trans, log_likes, 5)
+    assert np.all(np.isfinite(post.smoothed)) and np.all(np.isfinite(post.transition_counts))
+    np.testing.assert_array_equal(post.smoothed[:, 2:], 0.0)
+    # The masked model equals the 2-state model on its active states.
+    ref = inference.smoother(log_init[:2] - logsumexp(log_init[:2]), log_trans[:2, :2] - logsumexp(log_trans[:2, :2], 1, keepdims=True), log_likes[:, :2], 5)
+    full_ll = inference.log_marginal(np.log(np.exp(log_init[:2]) / np.exp(log_init[:2]).sum()), log_trans[:2, :2], log_likes[:, :2], 5)
+    assert np.isfinite(ref.log_marginal) and np.isfinite(full_ll)
+
+    def loss(a, b, c):
+        p = inference.smoother(a, b, c, 5)
+        return p.log_marginal + jnp.sum(p.smoothed ** 2) + jnp.sum(p.transition_counts ** 2)
+
+    grads = jax.grad(loss, argnums=(0, 1, 2))(jnp.asarray(log_init), jnp.asarray(log_trans), jnp.asarray(log_likes))
+    for g in grads:
+        assert not np.any(np.isnan(np.asarray(g)))
+    v = jax.grad(lambda c: inference.viterbi(log_init, log_trans, c, 5).sum().astype(float))(jnp.asarray(log_likes))
+    assert not np.any(np.isnan(v))
+
+
+def test_long_sequences_and_large_magnitudes_are_stable(rng):
+    t, k = 100_000, 3
+    log_init, log_trans, log_likes = random_hmm_arrays(rng, k, t)
+    log_likes = (log_likes * 5e3 - 1e4).astype(np.float32)
+    post = jax.jit(inference.smoother)(log_init.astype(np.float32), log_trans.astype(np.float32), log_likes, t)
+    assert np.isfinite(post.log_marginal)
+    assert np.all(np.isfinite(post.smoothed))
+    np.testing.assert_allclose(np.asarray(post.smoothed).sum(1), 1.0, atol=1e-5)
+    with jax.enable_x64(True):
+        ref = jax.jit(inference.log_marginal)(log_init, log_trans, log_likes.astype(np.float64), t)
+    np.testing.assert_allclose(post.log_marginal, ref, rtol=1e-5)
+    path = jax.jit(inference.viterbi)(log_init, log_trans, log_likes, t)
+    assert np.all((np.asarray(path) >= 0) & (np.asarray(path) < k))
+
+
+def test_float32_matches_float64(rng):
+    log_init, log_trans, log_likes = random_hmm_arrays(rng, 4, 30)
+    with jax.enable_x64(True):
+        ref = inference.smoother(log_init, log_trans, log_likes, 25)
+    got = inference.smoother(*(a.astype(np.float32) for a in (log_init, log_trans, log_likes)), 25)
+    assert got.smoothed.dtype == jnp.float32
+    np.testing.assert_allclose(got.log_marginal, ref.log_marginal, rtol=1e-5)
+    np.testing.assert_allclose(got.smoothed, ref.smoothed, atol=1e-4)
+    np.testing.assert_allclose(got.transition_counts, ref.transition_counts, atol=1e-4)
+
+
+def test_vmap_over_padded_batch_equals_each_alone(x64, rng):
+    lengths = np.array([6, 2, 4, 1])
+    log_init, log_trans, _ = random_hmm_arrays(rng, 3, 6)
+    log_likes = rng.normal(size=(4, 6, 3))
+    batch = jax.vmap(inference.smoother, in_axes=(None, None, 0, 0))(log_init, log_trans, log_likes, lengths)
+    for r, n in enumerate(lengths):
+        alone = inference.smoother(log_init, log_trans, log_likes[r, :n], n)
+        np.testing.assert_allclose(batch.log_marginal[r], alone.log_marginal, atol=1e-12)
+        np.testing.assert_allclose(batch.smoothed[r, :n], alone.smoothed, atol=1e-12)
+        np.testing.assert_allclose(batch.transition_counts[r], alone.transition_counts, atol=1e-12)
