@@ -4,6 +4,8 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export JAX_PLATFORMS ?= cpu
+# hmmlearn / numpy on small matrices: threads only add overhead (tens of times slower here).
+export OPENBLAS_NUM_THREADS ?= 1
 
 .PHONY: demo test bench clean venv
 

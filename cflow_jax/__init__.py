@@ -4,7 +4,11 @@ from cflow_jax import datasets
 from cflow_jax.data import PCA, Demos, load_csv, load_npz, save_csv, save_npz
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.emissions.gaussian import GaussianHMMConfig
+from cflow_jax.emissions.flow import CFlowHMMConfig
+from cflow_jax.emissions.genhmm import GenHMMConfig
 from cflow_jax.em import fit
+from cflow_jax.sweep import SweepResult, sweep
+from cflow_jax.checkpoint import load, save
 from cflow_jax.hmm import (
     HMM,
     FitInfo,
@@ -17,5 +21,8 @@ from cflow_jax.hmm import (
     terminal_probability,
     viterbi,
 )
+from cflow_jax import metrics
+from cflow_jax.monitor import Monitor, fit_monitor, monitor_features, monitor_online
+from cflow_jax.transfer import fine_tune, state_traversal_transfer
 
 __version__ = "0.1.0"

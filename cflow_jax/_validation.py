@@ -52,9 +52,11 @@ def as_demos(demos):
             raise ValueError("Demos is empty: at least one sequence is needed")
         if np.any(lengths < 1) or np.any(lengths > x.shape[1]):
             raise ValueError(f"Demos lengths must lie in 1..{x.shape[1]}; got {lengths.min()}..{lengths.max()}")
-        valid = np.arange(x.shape[1])[None, :] < lengths[:, None]
-        if not np.all(np.isfinite(x[valid])):
-            raise ValueError("Demos contain NaN or inf values: remove or impute them")
+        # A finite sum proves every value finite; only then is the slower masked check skipped.
+        if not np.isfinite(x.sum(dtype=np.float64)):
+            valid = np.arange(x.shape[1])[None, :] < lengths[:, None]
+            if not np.all(np.isfinite(x[valid])):
+                raise ValueError("Demos contain NaN or inf values: remove or impute them")
         return demos
     return Demos.from_sequences(demos)
 

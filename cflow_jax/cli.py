@@ -1,15 +1,45 @@
-"""The ``cflow-jax`` command."""
+"""The ``cflow-jax`` command: thesis experiments on LASA, and fit / score / monitor on your own demos.
+
+  cflow-jax experiment monitoring [--full] [--out DIR] [--resume]
+  cflow-jax experiment multi-object [--full] [--out DIR] [--resume]
+  cflow-jax experiment transfer [--full] [--out DIR] [--resume]
+  cflow-jax fit --data demos.npz|.csv --model cflow --num-states 5 --out MODEL_DIR
+  cflow-jax score --model MODEL_DIR --data demos.npz|.csv [--csv scores.csv]
+  cflow-jax monitor --model MODEL_DIR --positives pos.npz --negatives neg.npz|reversed --test test.npz
+  cflow-jax demo      (a Gaussian HMM on an embedded example, in seconds)
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
 
+def _load_demos(path: str):
+    """(Demos, labels or None) from a .npz or .csv file."""
+    from cflow_jax.data import load_csv, load_npz
+
+    p = Path(path)
+    if not p.exists():
+        raise SystemExit(f"error: no such file: {path}")
+    try:
+        if p.suffix == ".npz":
+            return load_npz(p)
+        if p.suffix == ".csv":
+            demos, _, labels = load_csv(p)
+            return demos, labels
+    except ValueError as e:
+        raise SystemExit(f"error: {path}: {e}") from None
+    raise SystemExit(f"error: {path}: demos must be a .npz or .csv file")
+
+
 def _embedded_example():
-    """Three-stage reach demonstrations (D = 2): a left-to-right Gaussian HMM fits them well."""
+    """Reach demonstrations through four waypoints (D = 2)."""
     rng = np.random.default_rng(0)
     stages = np.array([[0.0, 0.0], [1.0, 2.0], [3.0, 2.5], [4.0, 0.5]])
     seqs = []
@@ -27,24 +57,186 @@ def _demo(args) -> int:
     import cflow_jax as cj
 
     demos = cj.Demos.from_sequences(_embedded_example())
-    model = cj.fit(cj.GaussianHMMConfig(num_states=4), demos, key=jax.random.PRNGKey(0), progress=True)
+    model = cj.fit(cj.GaussianHMMConfig(num_states=4), demos, key=jax.random.PRNGKey(0))
     print(f"Gaussian HMM, K=4, fitted on {len(demos)} embedded demonstrations: "
           f"{int(model.info.iterations)} EM iterations, converged={bool(model.info.converged)}")
+    _print_scores(model, demos)
+    return 0
+
+
+def _print_scores(model, demos, csv_path=None) -> None:
+    import cflow_jax as cj
+
     ll = np.asarray(cj.log_likelihood(model, demos))
-    rev = np.asarray(cj.log_likelihood(model, demos.reversed()))
     term = np.asarray(cj.terminal_probability(model, demos))
-    print(f"{'demo':>4} {'T':>3} {'loglik/kf':>10} {'reversed/kf':>12} {'terminal':>9}")
+    paths = np.asarray(cj.viterbi(model, demos))
     lengths = np.asarray(demos.lengths)
+    rows = []
+    print(f"{'demo':>4} {'T':>3} {'loglik':>10} {'loglik/kf':>10} {'terminal':>9}  viterbi")
     for r in range(len(demos)):
-        print(f"{r:>4} {lengths[r]:>3} {ll[r] / lengths[r]:>10.3f} {rev[r] / lengths[r]:>12.3f} {term[r]:>9.3f}")
+        path = " ".join(str(s) for s in paths[r, : lengths[r]])
+        print(f"{r:>4} {lengths[r]:>3} {ll[r]:>10.3f} {ll[r] / lengths[r]:>10.3f} {term[r]:>9.3f}  {path}")
+        rows.append((r, lengths[r], ll[r], ll[r] / lengths[r], term[r], path))
+    if csv_path:
+        import csv
+
+        with open(csv_path, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["demo", "length", "log_likelihood", "log_likelihood_per_keyframe", "terminal_probability", "viterbi"])
+            w.writerows(rows)
+        print(f"scores written to {csv_path}")
+
+
+def _fit(args) -> int:
+    import jax
+
+    import cflow_jax as cj
+    from cflow_jax.experiments.models import model_config
+
+    demos, _ = _load_demos(args.data)
+    cfg = model_config(args.model, args.num_states)
+    if args.max_iters:
+        cfg = cfg.replace(max_iters=args.max_iters)
+    try:
+        model = cj.fit(cfg, demos, key=jax.random.PRNGKey(args.seed), progress=True)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    try:
+        cj.save(model, args.out, overwrite=args.overwrite)
+    except (FileExistsError, ValueError) as e:
+        raise SystemExit(f"error: {e} (pass --overwrite to replace it)") from None
+    print(f"{args.model} with K={args.num_states} fitted on {len(demos)} demos in {int(model.info.iterations)} EM iterations "
+          f"({'criterion met' if bool(model.info.converged) else 'iteration cap reached'}); saved to {args.out}")
+    return 0
+
+
+def _load_model(path):
+    import cflow_jax as cj
+
+    try:
+        return cj.load(path)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from None
+
+
+def _score(args) -> int:
+    demos, _ = _load_demos(args.data)
+    model = _load_model(args.model)
+    try:
+        _print_scores(model, demos, args.csv)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    return 0
+
+
+def _monitor(args) -> int:
+    import cflow_jax as cj
+
+    model = _load_model(args.model)
+    positives, _ = _load_demos(args.positives)
+    negatives = positives.reversed() if args.negatives == "reversed" else _load_demos(args.negatives)[0]
+    try:
+        mon = cj.fit_monitor(model, positives, negatives, features=args.features)
+        test, labels = _load_demos(args.test)
+        pred = np.asarray(mon.predict(model, test))
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    features = np.asarray(cj.monitor_features(model, test))
+    print(f"{'demo':>4} {'loglik/kf':>10} {'log terminal':>13} {'prediction':>11}")
+    for r in range(len(test)):
+        print(f"{r:>4} {features[r, 0]:>10.3f} {features[r, 1]:>13.3f} {'success' if pred[r] else 'failure':>11}")
+    if labels is not None:
+        y = np.asarray(labels).astype(bool)
+        print(f"macro-F1 against the file's labels: {cj.metrics.macro_f1(y, pred):.3f}")
+    return 0
+
+
+def _experiment(args) -> int:
+    from cflow_jax.experiments import monitoring, transfer
+
+    out = Path(args.out or f"results/{args.name}")
+    if args.name == "transfer":
+        protocol = transfer.FULL_TRANSFER_PROTOCOL if args.full else transfer.TransferProtocol()
+        if args.repeats:
+            protocol = dataclasses.replace(protocol, repeats=args.repeats)
+        if args.num_states:
+            protocol = dataclasses.replace(protocol, num_states=tuple(args.num_states))
+        if args.pairs:
+            protocol = dataclasses.replace(protocol, pairs=tuple(tuple(p.split(":")) for p in args.pairs))
+        if args.traversal_steps:
+            protocol = dataclasses.replace(protocol, traversal_steps=args.traversal_steps)
+        summary = transfer.run(protocol, out, resume=args.resume)
+        print((out / "table.md").read_text())
+    else:
+        if args.name == "monitoring":
+            protocol = monitoring.FULL_PROTOCOL if args.full else monitoring.MonitoringProtocol()
+        else:
+            protocol = monitoring.MULTI_OBJECT_FULL_PROTOCOL if args.full else monitoring.MULTI_OBJECT_PROTOCOL
+        changes = {}
+        if args.shapes:
+            changes["shapes"] = tuple(tuple(s.split("+")) if "+" in s else s for s in args.shapes)
+        if args.models:
+            changes["models"] = tuple(args.models)
+        if args.num_states:
+            changes["num_states"] = tuple(args.num_states)
+        if args.repeats:
+            changes["repeats"] = args.repeats
+        if args.no_cross_fit:
+            changes["cross_fit"] = False
+        try:
+            protocol = dataclasses.replace(protocol, **changes)
+        except ValueError as e:
+            raise SystemExit(f"error: {e}") from None
+        summary = monitoring.run(protocol, out, resume=args.resume, name=args.name)
+        print((out / "table.md").read_text())
+    print(f"finished in {summary['seconds']:.0f} s; results, table and plots in {out}/")
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cflow-jax", description=__doc__)
+    parser = argparse.ArgumentParser(prog="cflow-jax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
+
     p = sub.add_parser("demo", help="fit a Gaussian HMM on an embedded example and print its scores")
     p.set_defaults(func=_demo)
+
+    p = sub.add_parser("experiment", help="thesis experiments on the LASA handwriting demonstrations")
+    p.add_argument("name", choices=("monitoring", "multi-object", "transfer"))
+    p.add_argument("--full", action="store_true", help="the thesis-sized protocol (K = 3..9, 5 repeats, more shapes)")
+    p.add_argument("--out", help="output folder (default results/NAME)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run, skipping finished work")
+    p.add_argument("--shapes", nargs="+", help="LASA shapes; pool several as A+B")
+    p.add_argument("--models", nargs="+", help="model kinds: hmm genhmm-2 genhmm-5 cflow hmmlearn")
+    p.add_argument("--num-states", nargs="+", type=int, help="values of K")
+    p.add_argument("--repeats", type=int)
+    p.add_argument("--no-cross-fit", action="store_true", help="skip the cross-fitted monitors")
+    p.add_argument("--pairs", nargs="+", help="transfer: SOURCE:TARGET shape pairs")
+    p.add_argument("--traversal-steps", type=int, help="transfer: State Traversal iterations (target demos 1..N)")
+    p.set_defaults(func=_experiment)
+
+    p = sub.add_parser("fit", help="fit a model on demos in a .npz or .csv file and save it")
+    p.add_argument("--data", required=True)
+    p.add_argument("--model", default="cflow", help="hmm, cflow, genhmm-2 or genhmm-5")
+    p.add_argument("--num-states", type=int, default=5)
+    p.add_argument("--max-iters", type=int)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="checkpoint directory")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=_fit)
+
+    p = sub.add_parser("score", help="log-likelihood, terminal probability and Viterbi path of each demo")
+    p.add_argument("--model", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--csv", help="also write the scores to this CSV file")
+    p.set_defaults(func=_score)
+
+    p = sub.add_parser("monitor", help="fit a success monitor and classify test demos")
+    p.add_argument("--model", required=True)
+    p.add_argument("--positives", required=True, help="successful training demos")
+    p.add_argument("--negatives", required=True, help="near-miss demos, or 'reversed' for the reversed positives")
+    p.add_argument("--features", choices=("2d", "1d"), default="2d")
+    p.add_argument("--test", required=True, help="demos to classify (labels in the file, if any, give the F1)")
+    p.set_defaults(func=_monitor)
     return parser
 
 

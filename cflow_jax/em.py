@@ -180,17 +180,53 @@ def _criterion(trace: Array, i: Array, config: HMMConfig) -> Array:
     return (i >= w) & (jnp.abs(change) < config.tol)
 
 
-def run_em(model: HMM, z: Array, lengths: Array, key, freeze: tuple = (), progress: bool = False) -> HMM:
-    """EM from a starting model on standardised data. Pure and jittable (freeze, progress static)."""
+class EMState(NamedTuple):
+    """The full carry of the EM loop: everything needed to continue a fit exactly.
+
+    iteration: () int32, EM iterations done so far.
+    model: the current model (after ``iteration`` M-steps).
+    opt_state: the emission family's optimizer state.
+    trace: (max_iters,) mean per-demo training log-likelihood per iteration, NaN after the last.
+    streak: () int32, consecutive iterations below tolerance.
+    key: PRNGKey for the remaining M-steps.
+    """
+
+    iteration: Array
+    model: HMM
+    opt_state: object
+    trace: Array
+    streak: Array
+    key: Array
+
+
+def em_init(model: HMM, z: Array, key) -> EMState:
+    """The EM carry before the first iteration. Pure and jittable."""
     config = model.config
     family = family_of(config)
-    log_scale_per_demo = jnp.mean(lengths) * jnp.sum(jnp.log(model.scale))
     trace0 = jnp.full((config.max_iters,), jnp.nan, z.dtype)
     opt_state0 = family.init_optimizer(config, model.emission)
+    return EMState(jnp.array(0, jnp.int32), model.replace(info=None), opt_state0, trace0, jnp.array(0, jnp.int32), key)
+
+
+def em_done(state: EMState, config: HMMConfig) -> Array:
+    """() bool: the fit has stopped (criterion held ``patience`` times, or the cap)."""
+    return (state.iteration >= config.max_iters) | (state.streak >= config.patience)
+
+
+def em_continue(state: EMState, z: Array, lengths: Array, stop_at=None, freeze: tuple = (), progress: bool = False) -> EMState:
+    """Runs EM iterations from ``state`` until it is done or ``stop_at`` iterations are reached.
+
+    stop_at: () int (may be traced), default max_iters. Running in chunks
+    (``em_continue(em_continue(s, stop_at=n), stop_at=m)``) gives exactly the iterations
+    of one call: the loop body sees nothing but the carry. Pure and jittable (freeze,
+    progress static); under vmap each member stops on its own (finished members are frozen).
+    """
+    config = state.model.config
+    stop_at = config.max_iters if stop_at is None else jnp.minimum(stop_at, config.max_iters)
+    log_scale_per_demo = jnp.mean(lengths) * jnp.sum(jnp.log(state.model.scale))
 
     def cond(carry):
-        i, _, _, _, streak, _ = carry
-        return (i < config.max_iters) & (streak < config.patience)
+        return (carry.iteration < stop_at) & ~em_done(carry, config)
 
     def body(carry):
         i, model, opt_state, trace, streak, key = carry
@@ -201,14 +237,25 @@ def run_em(model: HMM, z: Array, lengths: Array, key, freeze: tuple = (), progre
         model, opt_state = m_step(model, opt_state, stats, z, lengths, k_m, freeze)
         if progress:
             progress_callback(i, trace[i])
-        return i + 1, model, opt_state, trace, streak, key
+        return EMState(i + 1, model, opt_state, trace, streak, key)
 
-    carry = (jnp.array(0, jnp.int32), model, opt_state0, trace0, jnp.array(0, jnp.int32), key)
-    iterations, model, _, trace, streak, _ = lax.while_loop(cond, body, carry)
-    return model.replace(info=FitInfo(iterations, trace, streak >= config.patience))
+    return lax.while_loop(cond, body, state)
+
+
+def em_result(state: EMState) -> HMM:
+    """The model of an EM carry, with its FitInfo."""
+    config = state.model.config
+    return state.model.replace(info=FitInfo(state.iteration, state.trace, state.streak >= config.patience))
+
+
+def run_em(model: HMM, z: Array, lengths: Array, key, freeze: tuple = (), progress: bool = False) -> HMM:
+    """EM from a starting model on standardised data. Pure and jittable (freeze, progress static)."""
+    return em_result(em_continue(em_init(model, z, key), z, lengths, freeze=freeze, progress=progress))
 
 
 _run_em_jit = jax.jit(run_em, static_argnames=("freeze", "progress"))
+_em_init_jit = jax.jit(em_init)
+_em_continue_jit = jax.jit(em_continue, static_argnames=("freeze", "progress"))
 
 
 @jax.jit
@@ -224,7 +271,30 @@ def _validate_freeze(freeze) -> tuple:
     return freeze
 
 
-def fit(config: HMMConfig, demos, key=None, *, init_model: HMM | None = None, freeze=(), progress: bool = False) -> HMM:
+def data_fingerprint(demos: Demos, *extra) -> str:
+    """A hash of the valid keyframes, the lengths and ``extra`` (to refuse resuming on other data)."""
+    import hashlib
+
+    x = np.asarray(demos.x, np.float64)[np.asarray(demos.mask)]
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(np.asarray(demos.lengths, np.int64)).tobytes())
+    h.update(np.ascontiguousarray(x).tobytes())
+    h.update(repr(extra).encode())
+    return h.hexdigest()
+
+
+def fit(
+    config: HMMConfig,
+    demos,
+    key=None,
+    *,
+    init_model: HMM | None = None,
+    freeze=(),
+    progress: bool = False,
+    checkpoint_path=None,
+    checkpoint_every: int | None = None,
+    resume: bool = False,
+) -> HMM:
     """Fits a model of the kind ``config`` names to demos by EM.
 
     demos: Demos or a list of (T_i, D) arrays. key: PRNGKey (initialisation, noise).
@@ -232,25 +302,66 @@ def fit(config: HMMConfig, demos, key=None, *, init_model: HMM | None = None, fr
         initialising from the data; its config must have the same number of states.
     freeze: names among "initial", "transition", "end", "emission" kept fixed.
     progress: show a progress bar of EM iterations.
+    checkpoint_path: a directory; with ``checkpoint_every=N`` EM runs in chunks of N
+        iterations and the full EM state (iteration, model, optimizer state, trace,
+        streak, key) is saved there (atomically, replacing the previous one) after each
+        chunk. Chunking does not change the result.
+    resume: continue from the EM state saved at ``checkpoint_path`` if there is one (it must
+        come from the same config and data; ``key``/``init_model`` are then not used) and
+        otherwise start afresh. A finished checkpoint returns its model at once.
     Returns the fitted HMM; ``model.info`` holds iterations, the log-likelihood trace and
     whether the criterion (not the cap) stopped it.
     """
     if not isinstance(config, HMMConfig):
         raise ValueError(f"config must be a model config such as GaussianHMMConfig; got {type(config).__name__}")
+    if checkpoint_path is None and (checkpoint_every is not None or resume):
+        raise ValueError("checkpoint_every and resume need a checkpoint_path")
+    if checkpoint_every is not None and (not isinstance(checkpoint_every, (int, np.integer)) or checkpoint_every < 1):
+        raise ValueError(f"checkpoint_every must be an integer >= 1; got {checkpoint_every!r}")
     demos = as_demos(demos)
     check_num_states(config.num_states, demos)
     freeze = _validate_freeze(freeze)
     key = jax.random.PRNGKey(0) if key is None else key
-    k_init, k_em = jax.random.split(key)
+    if checkpoint_path is None:
+        model, z = _starting_model(config, demos, key, init_model)
+        with progress_bar(config.max_iters, enabled=progress, desc=type(config).__name__):
+            return _run_em_jit(model, z, demos.lengths, jax.random.split(key)[1], freeze=freeze, progress=progress)
+
+    from cflow_jax import checkpoint
+
+    fingerprint = data_fingerprint(demos, freeze)
+    state = checkpoint.load_fit_state(checkpoint_path, config, fingerprint) if resume and checkpoint.exists(checkpoint_path) else None
+    if state is None:
+        model, z = _starting_model(config, demos, key, init_model)
+        state = _em_init_jit(model, z, jax.random.split(key)[1])
+    else:
+        model = state.model
+        z = _standardized(jnp.asarray(demos.x, model.shift.dtype), model.shift, model.scale, demos.mask)
+    every = int(checkpoint_every or config.max_iters)
+    with progress_bar(config.max_iters, enabled=progress, desc=type(config).__name__) as bar:
+        if bar is not None:
+            bar.update(int(state.iteration))
+        while not bool(em_done(state, config)):
+            stop_at = jnp.asarray(min(int(state.iteration) + every, config.max_iters), jnp.int32)
+            state = _em_continue_jit(state, z, demos.lengths, stop_at, freeze=freeze, progress=progress)
+            checkpoint.save_fit_state(state, checkpoint_path, fingerprint)
+    return em_result(state)
+
+
+# One compiled program instead of op-by-op dispatch: about 1 s less of a cold fit.
+_initial_model_jit = jax.jit(initial_model, static_argnums=0)
+
+
+def _starting_model(config: HMMConfig, demos: Demos, key, init_model: HMM | None):
+    """The model EM starts from and the standardised data. key: the fit's key (its first half initialises)."""
+    k_init = jax.random.split(key)[0]
     if init_model is None:
         shift, scale = fit_standardizer(demos)
         z = _standardized(demos.x, shift, scale, demos.mask)
-        model = initial_model(config, k_init, z, demos.lengths, shift, scale)
-    else:
-        check_feature_dim(init_model.num_features, demos)
-        if init_model.num_states != config.num_states:
-            raise ValueError(f"init_model has {init_model.num_states} states but config asks for {config.num_states}")
-        model = init_model.replace(config=config, info=None)
-        z = _standardized(jnp.asarray(demos.x, model.shift.dtype), model.shift, model.scale, demos.mask)
-    with progress_bar(config.max_iters, enabled=progress, desc=type(config).__name__):
-        return _run_em_jit(model, z, demos.lengths, k_em, freeze=freeze, progress=progress)
+        return _initial_model_jit(config, k_init, z, demos.lengths, shift, scale), z
+    check_feature_dim(init_model.num_features, demos)
+    if init_model.num_states != config.num_states:
+        raise ValueError(f"init_model has {init_model.num_states} states but config asks for {config.num_states}")
+    model = init_model.replace(config=config, info=None)
+    z = _standardized(jnp.asarray(demos.x, model.shift.dtype), model.shift, model.scale, demos.mask)
+    return model, z

@@ -137,22 +137,46 @@ class Posteriors(NamedTuple):
 
 
 def smoother(log_initial: Array, log_transition: Array, log_likes: Array, length: Array) -> Posteriors:
-    """Forward-backward. Shapes: (K,), (K, K), (T, K), () -> Posteriors."""
+    """Forward-backward. Shapes: (K,), (K, K), (T, K), () -> Posteriors.
+
+    The backward pass works on the smoothed distributions themselves (the
+    Rauch-Tung-Striebel form of the HMM smoother):
+    ``gamma_t = filtered_t * (A @ (gamma_{t+1} / predicted_{t+1}))`` with
+    ``predicted_{t+1} = filtered_t @ A``, renormalised at every step. It needs only the
+    forward pass's probabilities, no exponential or logarithm per step, so it is exactly
+    as stable as the forward pass (the emission magnitudes never enter it). The
+    expected transition counts are one matrix product over time,
+    ``A * (filtered[:-1]^T @ (gamma / predicted)[1:])``: every term of it is a
+    ``p(s_t = j, s_{t+1} = k | x) <= 1``, so nothing overflows.
+    """
+    log_initial, log_transition, log_likes = _as_arrays(log_initial, log_transition, log_likes)
     num_steps = log_likes.shape[0]
     fwd = forward(log_initial, log_transition, log_likes, length)
-    log_beta = backward(log_transition, log_likes, fwd.log_normalizers, length)
+    transition = jnp.exp(log_transition)
     valid = _step_mask(length, num_steps)
+    filtered = fwd.filtered
+    predicted = filtered[:-1] @ transition  # (T - 1, K) p(s_{t+1} | x_{1:t})
+    reached = predicted > 0  # a state the filter cannot reach has zero filtered and smoothed mass
 
-    smoothed = fwd.filtered * jnp.exp(log_beta)
-    smoothed = smoothed / jnp.sum(smoothed, axis=1, keepdims=True)
-    smoothed = jnp.where(valid[:, None], smoothed, 0.0)
+    def ratio(gamma_next, predicted_next, reached_next):
+        return jnp.where(reached_next, gamma_next / jnp.where(reached_next, predicted_next, 1.0), 0.0)
 
-    # xi_t(j, k) = filtered_t(j) A_jk p(x_{t+1} | k) beta_hat_{t+1}(k) / c_{t+1}, for t + 1 < length.
-    log_filtered = _safe_log(fwd.filtered[:-1])
-    log_next = log_likes[1:] + log_beta[1:] - fwd.log_normalizers[1:, None]
-    log_xi = log_filtered[:, :, None] + log_transition[None] + log_next[:, None, :]
-    xi = jnp.where(valid[1:, None, None], jnp.exp(log_xi), 0.0)
-    return Posteriors(fwd.log_marginal, smoothed, jnp.sum(xi, axis=0), fwd.filtered)
+    def step(gamma_next, inputs):
+        filtered_t, predicted_next, reached_next, valid_t, valid_next = inputs
+        gamma = filtered_t * (transition @ ratio(gamma_next, predicted_next, reached_next))
+        gamma = gamma / jnp.where(valid_next, jnp.sum(gamma), 1.0)
+        # At the last valid step the smoothed distribution is the filtered one; zero past it.
+        gamma = jnp.where(valid_next, gamma, jnp.where(valid_t, filtered_t, 0.0))
+        return gamma, gamma
+
+    last = jnp.where(valid[-1], filtered[-1], 0.0)
+    _, rest = lax.scan(step, last, (filtered[:-1], predicted, reached, valid[:-1], valid[1:]), reverse=True)
+    smoothed = jnp.concatenate([rest, last[None]], axis=0)
+
+    # sum_t xi_t(j, k) = A_jk sum_t filtered_t(j) gamma_{t+1}(k) / predicted_{t+1}(k); gamma is zero past the length.
+    ratios = ratio(smoothed[1:], predicted, reached)
+    transition_counts = transition * (filtered[:-1].T @ ratios)
+    return Posteriors(fwd.log_marginal, smoothed, transition_counts, filtered)
 
 
 def viterbi(log_initial: Array, log_transition: Array, log_likes: Array, length: Array) -> Array:

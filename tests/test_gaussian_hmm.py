@@ -104,8 +104,7 @@ def test_fit_agrees_with_hmmlearn_em(x64, rng):
     ours = cj.fit(cfg, demos, key=jax.random.PRNGKey(0))
     # hmmlearn from our standardised starting point: run both on standardised data.
     z = (np.asarray(demos.x) - np.asarray(ours.shift)) / np.asarray(ours.scale)
-    start = cj.fit(cfg.replace(max_iters=1), demos, key=jax.random.PRNGKey(0))
-    from cflow_jax.em import initial_model, _standardized
+    from cflow_jax.em import initial_model
     m0 = initial_model(cfg, jax.random.split(jax.random.PRNGKey(0))[0], jnp.asarray(z), demos.lengths, ours.shift, ours.scale)
     ref = GaussianHMM(n_components=3, covariance_type="full", n_iter=30, tol=0.0, init_params="", params="stmc", min_covar=1e-3)
     ref.startprob_ = np.exp(np.asarray(m0.log_initial))
@@ -115,7 +114,6 @@ def test_fit_agrees_with_hmmlearn_em(x64, rng):
     ref.fit(z.reshape(-1, 2), lengths=np.full(40, 15))
     ref_ll = ref.score(z.reshape(-1, 2), lengths=np.full(40, 15)) / 40
     our_ll = float(np.mean(cj.log_likelihood(ours, demos))) + 15 * np.sum(np.log(np.asarray(ours.scale)))
-    del start
     np.testing.assert_allclose(our_ll, ref_ll, rtol=1e-3)
 
 

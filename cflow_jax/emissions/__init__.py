@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from cflow_jax.emissions import gaussian
+from cflow_jax.emissions import flow, gaussian, genhmm
 from cflow_jax.emissions.base import EmissionFamily, HMMConfig
 
 _REGISTRY: dict[type, EmissionFamily] = {
     gaussian.GaussianHMMConfig: gaussian.FAMILY,
+    flow.CFlowHMMConfig: flow.FAMILY,
+    genhmm.GenHMMConfig: genhmm.FAMILY,
 }
 
 

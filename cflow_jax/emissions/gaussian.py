@@ -11,6 +11,7 @@ where hmmlearn stops with "covars must be symmetric, positive-definite".
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -53,17 +54,28 @@ class GaussianParams:
 
 
 def gaussian_log_prob(means: Array, scale_trils: Array, x: Array) -> Array:
-    """log N(x; mu_k, L_k L_k^T) for all k. Shapes: (K, D), (K, D, D), (..., D) -> (..., K)."""
+    """log N(x; mu_k, L_k L_k^T) for all k. Shapes: (K, D), (K, D, D), (..., D) -> (..., K).
+
+    Computed as |L_k^{-1} (x - mu_k)|^2 with the K small triangular inverses formed once:
+    one (N, D) @ (D, D) product per state (a loop over states, not a batched triangular
+    solve, which XLA runs ~20x slower on CPU). Subtracting the mean before the product
+    keeps the result as accurate as the solve (no expansion of the square).
+    """
     batch_shape = x.shape[:-1]
     dim = x.shape[-1]
-    points = x.reshape(-1, dim)
+    dtype = jnp.result_type(means, scale_trils, x)
+    points = x.reshape(-1, dim).astype(dtype)
+    eye = jnp.broadcast_to(jnp.eye(dim, dtype=dtype), scale_trils.shape)
+    inv_trils = solve_triangular(scale_trils.astype(dtype), eye, lower=True)  # (K, D, D) L_k^{-1}
 
-    def one_state(mean, tril):
-        y = solve_triangular(tril, (points - mean).T, lower=True)  # (D, N)
-        half_log_det = jnp.sum(jnp.log(jnp.diagonal(tril)))
-        return -0.5 * jnp.sum(y * y, axis=0) - half_log_det
+    def one_state(args):
+        mean, inv_tril = args
+        y = (points - mean) @ inv_tril.T  # (N, D)
+        return jnp.sum(y * y, axis=-1)
 
-    out = jax.vmap(one_state)(means, scale_trils).T - 0.5 * dim * math.log(2 * math.pi)
+    maha = jax.lax.map(one_state, (means.astype(dtype), inv_trils))  # (K, N)
+    half_log_det = jnp.sum(jnp.log(jnp.diagonal(scale_trils, axis1=-2, axis2=-1)), axis=-1).astype(dtype)
+    out = -0.5 * maha.T - half_log_det - 0.5 * dim * math.log(2 * math.pi)
     return out.reshape(*batch_shape, means.shape[0])
 
 
@@ -86,11 +98,18 @@ def weighted_moments(x: Array, weights: Array, min_covar: float, prior: float, p
     return GaussianParams(means=means, scale_trils=trils)
 
 
-def init_params(config: GaussianHMMConfig, key, x: Array, weights: Array) -> GaussianParams:
-    del key
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _init_moments(min_covar: float, prior: float, x: Array, weights: Array) -> GaussianParams:
     k, d = weights.shape[1], x.shape[1]
     start = GaussianParams(jnp.zeros((k, d), x.dtype), jnp.broadcast_to(jnp.eye(d, dtype=x.dtype), (k, d, d)))
-    return weighted_moments(x, weights, config.min_covar, config.covariance_prior, start)
+    return weighted_moments(x, weights, min_covar, prior, start)
+
+
+def init_params(config: GaussianHMMConfig, key, x: Array, weights: Array) -> GaussianParams:
+    # One compiled program: called outside jit (as em.initial_model does), op-by-op
+    # dispatch of the moments and the Cholesky costs ~0.6 s of compilation per fit.
+    del key
+    return _init_moments(float(config.min_covar), float(config.covariance_prior), x, weights)
 
 
 def log_prob(config: GaussianHMMConfig, params: GaussianParams, x: Array) -> Array:

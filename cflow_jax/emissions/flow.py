@@ -1,0 +1,283 @@
+"""C-FlowHMM emissions: ONE RealNVP flow conditioned on the hidden state (thesis chapter 5).
+
+log p(x | s = k) = log N(g(x, k); 0, I) + log|det dg/dx|, with g (x -> z) a stack of L
+affine coupling layers (``coupling.py``) whose conditioners see the state code
+c = one_hot(k, K) concatenated to their input (K = config.num_states, i.e. K_max in a
+sweep, so padded models share shapes; inactive states are masked by the HMM).
+
+Base (``config.base``):
+  "gaussian_init" (default): before the couplings, a state-conditioned affine layer
+      z_0 = P_k (x - mu_k), P_k lower triangular (P_k = L_k^{-1} for the Cholesky factor
+      L_k of a Gaussian covariance). With the couplings at the identity this IS a
+      full-covariance Gaussian HMM emission, so the flow starts where the Gaussian HMM is
+      and learns only the non-Gaussian part. The affine layer and the couplings are
+      trained jointly in the M-step.
+  "standard": the thesis' plain standard-normal base (every state starts as N(0, I) on
+      the standardised data; only the transitions tell the states apart at first).
+
+Where a fit starts:
+  * ``init_params`` sees only flattened keyframes and initial responsibilities, so it
+    sets the affine layer to the closed-form Gaussian moments of those responsibilities
+    (the same floor and prior as ``GaussianHMMConfig``): ``cj.fit(CFlowHMMConfig(...))``
+    starts exactly at the Gaussian HMM's *initial* model and then trains the flow by EM.
+  * ``from_gaussian_hmm(config, gaussian_model, key)`` builds a C-FlowHMM whose initial,
+    transition, end probabilities, standardisation and affine layer are those of a
+    FITTED Gaussian HMM, couplings at the identity: its log-likelihood equals the
+    Gaussian HMM's. ``cj.fit(config, demos, key, init_model=...)`` then continues EM,
+    and ``fit_from_gaussian`` does both fits in one call ("start where the Gaussian HMM
+    ends").
+
+M-step: ``m_step_steps`` AdamW steps (global-norm clipping, decay of the coupling
+networks only) on the weighted objective
+    - sum_n sum_k w_nk log p(x_n + noise | k) / sum_nk w_nk,
+which is (1/R) sum_r sum_t sum_k gamma_t^r(k) log p(x_t^r | k) up to the constant
+(total keyframes / R), so the step size does not depend on the amount of data. The
+optimiser state is carried across EM iterations (em.py threads it).
+
+Finiteness: every coupling log-scale is bounded (scale_bound), the affine layer's scale
+has a floor (``min_scale``: the smallest std it can express, like a covariance floor),
+input noise keeps states whose keyframes coincide from collapsing, and a gradient step
+that would produce a non-finite parameter is skipped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax.scipy.linalg import solve_triangular
+
+from cflow_jax.emissions import coupling
+from cflow_jax.emissions.base import EmissionFamily
+from cflow_jax.emissions.coupling import CouplingParams, FlowTrainingConfig
+from cflow_jax.emissions.gaussian import GaussianParams, weighted_moments
+
+Array = jax.Array
+
+BASES = ("gaussian_init", "standard")
+
+
+@dataclasses.dataclass(frozen=True)
+class CFlowHMMConfig(FlowTrainingConfig):
+    """C-FlowHMM. Flow, training and EM settings: see ``FlowTrainingConfig``.
+
+    base: "gaussian_init" (a state-conditioned affine layer started from the Gaussian
+        moments, default) or "standard" (standard-normal base only, as in the thesis).
+    min_covar, covariance_prior: floor and identity prior of the Gaussian moments that
+        start the affine layer (as in GaussianHMMConfig).
+    min_scale: the smallest std (standardised units) the affine layer can express; must
+        be below sqrt(min_covar) so that every Gaussian start is representable exactly.
+    """
+
+    base: str = "gaussian_init"
+    min_covar: float = 1e-3
+    covariance_prior: float = 1.0
+    min_scale: float = 1e-2
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.base not in BASES:
+            raise ValueError(f"base must be one of {BASES}; got {self.base!r}")
+        if self.min_covar < 0 or self.covariance_prior < 0:
+            raise ValueError("min_covar and covariance_prior must be >= 0")
+        if not self.min_scale > 0 or (self.min_covar > 0 and self.min_scale >= math.sqrt(self.min_covar)):
+            raise ValueError(f"min_scale must lie in (0, sqrt(min_covar)); got {self.min_scale}")
+
+
+@struct.dataclass
+class AffineParams:
+    """State-conditioned affine layer z = P_k (x - mu_k).
+
+    means: (K, D) mu_k; tril: (K, D, D), only the strictly lower part is used;
+    log_diag: (K, D) unconstrained; the diagonal of P_k is exp(cap - softplus(cap - log_diag))
+    with cap = -log(min_scale), a smooth upper bound (std floor) that keeps a gradient.
+    """
+
+    means: Array
+    tril: Array
+    log_diag: Array
+
+
+@struct.dataclass
+class CFlowParams:
+    """couplings: CouplingParams (leading layer axis, code size K); affine: AffineParams or None."""
+
+    couplings: CouplingParams
+    affine: AffineParams | None = None
+
+    @property
+    def dim(self) -> int:
+        return int(self.couplings.w_in.shape[-2] + self.couplings.b_out.shape[-1] // 2)
+
+
+def _softplus_inverse(y: Array) -> Array:
+    y = jnp.maximum(y, 1e-6)
+    return jnp.where(y > 20.0, y, jnp.log(jnp.expm1(jnp.minimum(y, 20.0))))
+
+
+def precision_factors(config: CFlowHMMConfig, affine: AffineParams) -> tuple[Array, Array]:
+    """(P (K, D, D) lower triangular, log diag(P) (K, D)) of the affine layer."""
+    cap = -math.log(config.min_scale)
+    log_diag = cap - jax.nn.softplus(cap - affine.log_diag)
+    eye = jnp.eye(affine.means.shape[-1], dtype=affine.means.dtype)
+    return jnp.tril(affine.tril, -1) + eye * jnp.exp(log_diag)[..., None, :], log_diag
+
+
+def affine_from_gaussian(config: CFlowHMMConfig, means: Array, scale_trils: Array) -> AffineParams:
+    """The affine layer equal to N(mu_k, L_k L_k^T): P_k = L_k^{-1}. Shapes (K, D), (K, D, D)."""
+    dim = means.shape[-1]
+    eye = jnp.broadcast_to(jnp.eye(dim, dtype=means.dtype), scale_trils.shape)
+    prec = jax.vmap(lambda l, e: solve_triangular(l, e, lower=True))(scale_trils, eye)
+    cap = -math.log(config.min_scale)
+    target = jnp.minimum(-jnp.log(jnp.diagonal(scale_trils, axis1=-2, axis2=-1)), cap - 1e-3)
+    return AffineParams(means=means, tril=jnp.tril(prec, -1), log_diag=cap - _softplus_inverse(cap - target))
+
+
+def state_inverse(config: CFlowHMMConfig, params: CFlowParams, x: Array, c: Array) -> tuple[Array, Array]:
+    """g: x -> z for one sample x (D,) and state code c (K,). Returns (z (D,), log|det dz/dx| ()).
+
+    Leading axes broadcast (x (N, 1, D) with c = eye(K) evaluates every state)."""
+    log_det = jnp.zeros((), x.dtype)
+    if params.affine is not None:
+        prec, log_diag = precision_factors(config, params.affine)
+        x = jnp.einsum("...de,...e->...d", jnp.tensordot(c, prec, 1), x - c @ params.affine.means)
+        log_det = c @ jnp.sum(log_diag, axis=-1)
+    z, ld = coupling.inverse(params.couplings, x, c, config.scale_bound, config.activation)
+    return z, ld + log_det
+
+
+def state_forward(config: CFlowHMMConfig, params: CFlowParams, z: Array, c: Array) -> Array:
+    """f = g^-1: z -> x (the generative direction) for one base point z (D,) and code c (K,)."""
+    x, _ = coupling.forward(params.couplings, z, c, config.scale_bound, config.activation)
+    if params.affine is not None:
+        prec, _ = precision_factors(config, params.affine)
+        x = c @ params.affine.means + solve_triangular(jnp.tensordot(c, prec, 1), x, lower=True)
+    return x
+
+
+def _state_log_prob(config: CFlowHMMConfig, params: CFlowParams, x: Array, c: Array) -> Array:
+    z, log_det = state_inverse(config, params, x, c)
+    return coupling.standard_normal_log_prob(z) + log_det
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def init_params(config: CFlowHMMConfig, key, x: Array, weights: Array) -> CFlowParams:
+    """Identity couplings; for base="gaussian_init" the affine layer is the Gaussian of the weighted moments."""
+    k, d = weights.shape[1], x.shape[1]
+    couplings = coupling.init_couplings(key, d, k, config.num_layers, config.hidden_width, config.hidden_layers, x.dtype)
+    if config.base == "standard":
+        return CFlowParams(couplings=couplings)
+    start = GaussianParams(jnp.zeros((k, d), x.dtype), jnp.broadcast_to(jnp.eye(d, dtype=x.dtype), (k, d, d)))
+    g = weighted_moments(x, weights, config.min_covar, config.covariance_prior, start)
+    return CFlowParams(couplings=couplings, affine=affine_from_gaussian(config, g.means, g.scale_trils))
+
+
+def log_prob(config: CFlowHMMConfig, params: CFlowParams, x: Array) -> Array:
+    """log p(x | s = k) for all K states at once. (..., D) -> (..., K)."""
+    batch_shape, dim = x.shape[:-1], x.shape[-1]
+    points = x.reshape(-1, dim)
+    codes = jnp.eye(config.num_states, dtype=x.dtype)
+    # Broadcast (N, 1, D) against the K codes: one batched program for all states.
+    out = _state_log_prob(config, params, points[:, None, :], codes)  # (N, K)
+    return out.reshape(*batch_shape, config.num_states)
+
+
+def _decay_mask(params: CFlowParams) -> Array:
+    """Weight decay on the coupling networks (toward the identity flow), not on the affine layer."""
+    return coupling.flat_mask(
+        CFlowParams(
+            couplings=jax.tree_util.tree_map(lambda a: jnp.ones(a.shape, bool), params.couplings),
+            affine=jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, bool), params.affine),
+        )
+    )
+
+
+def _optimizer(config: CFlowHMMConfig, params: CFlowParams):
+    return coupling.optimizer(config, decay_mask=_decay_mask(params))
+
+
+def init_optimizer(config: CFlowHMMConfig, params: CFlowParams):
+    return coupling.init_optimizer(_optimizer(config, params), params)
+
+
+def m_step(config: CFlowHMMConfig, params: CFlowParams, opt_state, x: Array, weights: Array, key):
+    """m_step_steps AdamW steps on the posterior-weighted log-likelihood. x (N, D), weights (N, K)."""
+    total = jnp.maximum(jnp.sum(weights), 1e-12)
+
+    def loss(p, xb):
+        lp = log_prob(config, p, xb)
+        return -jnp.sum(jnp.where(weights > 0, weights * lp, 0.0)) / total
+
+    return coupling.gradient_steps(config, _optimizer(config, params), loss, params, opt_state, x, key)
+
+
+def sample(config: CFlowHMMConfig, params: CFlowParams, key, states: Array) -> Array:
+    """One draw of x | s for each of states (N,) int -> (N, D): base draw, then the forward flow."""
+    z = jax.random.normal(key, (states.shape[0], params.dim), params.couplings.w_out.dtype)
+    codes = jax.nn.one_hot(states, config.num_states, dtype=z.dtype)
+    return jax.vmap(lambda zi, c: state_forward(config, params, zi, c))(z, codes)
+
+
+FAMILY = EmissionFamily(init_params, log_prob, init_optimizer, m_step, sample)
+
+
+def from_gaussian_hmm(config: CFlowHMMConfig, gaussian_model, key=None):
+    """A C-FlowHMM equal to a fitted Gaussian HMM: same initial, transition and end
+    probabilities, standardisation and state mask; the affine layer holds its means and
+    covariances; couplings at the identity (hidden weights drawn from key).
+
+    Continue with ``cj.fit(config, demos, key, init_model=model)``. config.base must be
+    "gaussian_init" and config.num_states the Gaussian model's.
+    """
+    from cflow_jax.emissions.gaussian import GaussianHMMConfig
+    from cflow_jax.hmm import HMM
+
+    if not isinstance(config, CFlowHMMConfig) or config.base != "gaussian_init":
+        raise ValueError("from_gaussian_hmm needs a CFlowHMMConfig with base='gaussian_init'")
+    if not isinstance(gaussian_model.config, GaussianHMMConfig):
+        raise ValueError(f"gaussian_model must be a Gaussian HMM; got a {type(gaussian_model.config).__name__} model")
+    if gaussian_model.num_states != config.num_states:
+        raise ValueError(f"gaussian_model has {gaussian_model.num_states} states but config asks for {config.num_states}")
+    key = jax.random.PRNGKey(0) if key is None else key
+    g = gaussian_model.emission
+    k, d = g.means.shape
+    couplings = coupling.init_couplings(key, d, k, config.num_layers, config.hidden_width, config.hidden_layers, g.means.dtype)
+    emission = CFlowParams(couplings=couplings, affine=affine_from_gaussian(config, g.means, g.scale_trils))
+    return HMM(
+        config=config,
+        log_initial=gaussian_model.log_initial,
+        log_transition=gaussian_model.log_transition,
+        log_end=gaussian_model.log_end,
+        emission=emission,
+        shift=gaussian_model.shift,
+        scale=gaussian_model.scale,
+        state_mask=gaussian_model.state_mask,
+    )
+
+
+def fit_from_gaussian(config: CFlowHMMConfig, demos, key=None, gaussian_config=None, **fit_kwargs):
+    """Fits a Gaussian HMM, then continues EM with the C-FlowHMM started from it.
+
+    gaussian_config: default GaussianHMMConfig with config's num_states, init,
+        pseudo_count, min_covar and covariance_prior. fit_kwargs go to the flow fit.
+    Returns the fitted C-FlowHMM; its info.trace[0] is the Gaussian HMM's log-likelihood.
+    """
+    from cflow_jax.em import fit
+    from cflow_jax.emissions.gaussian import GaussianHMMConfig
+
+    key = jax.random.PRNGKey(0) if key is None else key
+    k_gauss, k_init, k_flow = jax.random.split(key, 3)
+    if gaussian_config is None:
+        gaussian_config = GaussianHMMConfig(
+            num_states=config.num_states,
+            init=config.init,
+            pseudo_count=config.pseudo_count,
+            min_covar=config.min_covar,
+            covariance_prior=config.covariance_prior,
+        )
+    gaussian_model = fit(gaussian_config, demos, k_gauss)
+    return fit(config, demos, k_flow, init_model=from_gaussian_hmm(config, gaussian_model, k_init), **fit_kwargs)

@@ -1,0 +1,1 @@
+"""Thesis-style experiment runners used by the CLI and the notebooks."""

@@ -1,0 +1,83 @@
+"""The model kinds the experiments compare, by name, and the hmmlearn reference."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Callable
+
+import jax
+import numpy as np
+
+from cflow_jax.emissions.base import HMMConfig
+from cflow_jax.emissions.flow import CFlowHMMConfig
+from cflow_jax.emissions.gaussian import GaussianHMMConfig
+from cflow_jax.emissions.genhmm import GenHMMConfig
+
+MODEL_KINDS: dict[str, Callable[[int], HMMConfig]] = {
+    "hmm": lambda k: GaussianHMMConfig(num_states=k),
+    "genhmm-2": lambda k: GenHMMConfig(num_states=k, num_components=2),
+    "genhmm-5": lambda k: GenHMMConfig(num_states=k, num_components=5),
+    "cflow": lambda k: CFlowHMMConfig(num_states=k),
+}
+
+REFERENCE_KINDS = ("hmmlearn",)
+
+ALL_KINDS = tuple(MODEL_KINDS) + REFERENCE_KINDS
+
+
+def model_config(kind: str, num_states: int) -> HMMConfig:
+    if kind not in MODEL_KINDS:
+        raise ValueError(f"unknown model kind {kind!r}; choose from {sorted(MODEL_KINDS)}")
+    return MODEL_KINDS[kind](num_states)
+
+
+def check_kinds(kinds) -> tuple[str, ...]:
+    kinds = tuple(kinds)
+    bad = [k for k in kinds if k not in ALL_KINDS]
+    if bad:
+        raise ValueError(f"unknown model kinds {bad}; choose from {list(ALL_KINDS)}")
+    return kinds
+
+
+def fit_hmmlearn(demos, num_states: int, seed: int, n_iter: int = 100):
+    """hmmlearn's GaussianHMM (full covariance, its own defaults) on the same demos, converted
+    to a cj Gaussian HMM; end probabilities by our closed form (mean of p(s_T | x)).
+
+    Returns the model, or None when hmmlearn fails (it does on small data: "transmat_ rows
+    must sum to 1", non positive-definite covariances).
+    """
+    import cflow_jax as cj
+    from hmmlearn.hmm import GaussianHMM
+
+    seqs = demos.to_sequences()
+    x = np.concatenate(seqs)
+    lengths = [len(s) for s in seqs]
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ref = GaussianHMM(n_components=num_states, covariance_type="full", n_iter=n_iter, random_state=seed)
+            ref.fit(x, lengths)
+            model = cj.gaussian_hmm(ref.startprob_, ref.transmat_, ref.means_, ref.covars_)
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    post = np.asarray(cj.posteriors(model, demos), np.float64)
+    last = post[np.arange(len(seqs)), np.array(lengths) - 1]
+    end = last.mean(0)
+    if not np.all(np.isfinite(end)) or end.sum() <= 0:
+        return None
+    return cj.gaussian_hmm(ref.startprob_, ref.transmat_, ref.means_, ref.covars_, end_probs=end / end.sum())
+
+
+def fit_over_k(kind: str, demos, num_states, seed: int, progress: bool = False) -> dict:
+    """One model per K: our kinds by one ``cj.sweep`` program, hmmlearn by its own loop.
+
+    Returns {K: model or None}.
+    """
+    import cflow_jax as cj
+
+    num_states = tuple(int(k) for k in num_states)
+    if kind == "hmmlearn":
+        return {k: fit_hmmlearn(demos, k, seed) for k in num_states}
+    cfg = model_config(kind, max(num_states))
+    res = cj.sweep(cfg, demos, num_states=num_states, seeds=(seed,), progress=progress)
+    return {k: res.model(num_states=k, seed=seed) for k in num_states}

@@ -1,0 +1,86 @@
+"""Matplotlib figures: monitoring F1 against K (thesis figures 5.5-5.8), log-likelihood traces
+(figure 5.9), densities and samples in 2-D (figures 5.11-5.13)."""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import numpy as np
+
+
+def _pyplot():
+    import matplotlib
+
+    if matplotlib.get_backend().lower() not in ("agg",) and not _in_notebook():
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _in_notebook() -> bool:
+    try:
+        from IPython import get_ipython
+
+        return get_ipython() is not None and "IPKernelApp" in get_ipython().config
+    except Exception:
+        return False
+
+
+def f1_against_k(curves: Mapping[str, tuple[Sequence[int], Sequence[float], Sequence[float]]], title: str = "", ax=None):
+    """One line per model: curves[name] = (Ks, mean F1, std F1). Returns the figure."""
+    plt = _pyplot()
+    fig, ax = (ax.figure, ax) if ax is not None else plt.subplots(figsize=(5.5, 3.8))
+    for name, (ks, mean, std) in curves.items():
+        ks, mean, std = (np.asarray(v, float) for v in (ks, mean, std))
+        ax.plot(ks, mean, marker="o", label=name)
+        ax.fill_between(ks, mean - std, mean + std, alpha=0.15)
+    ax.set_xlabel("number of hidden states K")
+    ax.set_ylabel("macro-F1 (test)")
+    ax.set_ylim(0.0, 1.02)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def log_likelihood_traces(traces: Mapping[str, Sequence[float]], stop_iteration: int | None = None, title: str = "", ax=None):
+    """Mean per-keyframe log-likelihood against EM iteration, one line per data set (figure 5.9)."""
+    plt = _pyplot()
+    fig, ax = (ax.figure, ax) if ax is not None else plt.subplots(figsize=(5.5, 3.8))
+    for name, values in traces.items():
+        values = np.asarray(values, float)
+        ax.plot(np.arange(1, len(values) + 1), values, label=name)
+    if stop_iteration is not None:
+        ax.axvline(stop_iteration, color="k", ls="--", lw=1, label="convergence criterion met")
+    ax.set_xlabel("EM iteration")
+    ax.set_ylabel("log-likelihood per keyframe")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def density_2d(log_density_fn, extent=(-4.5, 4.5, -3.0, 3.0), resolution=200, points=None, title: str = "", ax=None):
+    """Heat map of exp(log_density_fn(grid (N, 2))) with optional scattered points (N, 2)."""
+    plt = _pyplot()
+    fig, ax = (ax.figure, ax) if ax is not None else plt.subplots(figsize=(5, 3.6))
+    xs = np.linspace(extent[0], extent[1], resolution)
+    ys = np.linspace(extent[2], extent[3], resolution)
+    gx, gy = np.meshgrid(xs, ys)
+    grid = np.stack([gx.ravel(), gy.ravel()], 1)
+    dens = np.exp(np.asarray(log_density_fn(grid), float)).reshape(gy.shape)
+    ax.imshow(dens, extent=extent, origin="lower", aspect="auto", cmap="viridis")
+    if points is not None:
+        points = np.asarray(points)
+        ax.scatter(points[:, 0], points[:, 1], s=4, c="w", alpha=0.6)
+    ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
+def save(fig, path) -> None:
+    fig.savefig(path, dpi=120)
+    _pyplot().close(fig)

@@ -1,0 +1,232 @@
+"""Checkpoints: round trips for every model kind and for sweeps, atomic saves, clear errors, resumable fits."""
+
+import dataclasses
+import json
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import cflow_jax as cj
+from cflow_jax import checkpoint, emissions
+
+SMALL = {"num_layers": 2, "hidden_width": 8, "hidden_layers": 1, "m_step_steps": 2, "num_components": 2}
+
+
+def small_config(cls, **changes):
+    """A small config of a registered kind: num_states and max_iters, and small flows where it has such fields."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    return cls(num_states=3, max_iters=3, **{k: v for k, v in SMALL.items() if k in names}, **changes)
+
+
+def ramp_sequences(rng, count=10, dim=3):
+    return [rng.normal(size=(n, dim)) + np.linspace(0, 4, n)[:, None] for n in rng.integers(4, 9, size=count)]
+
+
+def assert_same_tree(a, b):
+    la, ta = jax.tree_util.tree_flatten(a)
+    lb, tb = jax.tree_util.tree_flatten(b)
+    assert ta == tb
+    for x, y in zip(la, lb):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype and x.shape == y.shape
+        np.testing.assert_array_equal(x, y)
+
+
+@pytest.fixture(scope="module")
+def seqs():
+    return ramp_sequences(np.random.default_rng(0))
+
+
+@pytest.fixture(scope="module")
+def gaussian_model(seqs):
+    return cj.fit(cj.GaussianHMMConfig(num_states=3, max_iters=10), seqs, key=jax.random.PRNGKey(0))
+
+
+@pytest.mark.parametrize("config_cls", list(emissions._REGISTRY), ids=lambda c: c.__name__)
+def test_round_trip_for_every_registered_kind(config_cls, seqs, tmp_path):
+    """A model of every registered kind, and a fit's EM state (optimizer state included), round-trip."""
+    from cflow_jax.em import _standardized, em_init, fit_standardizer, initial_model
+
+    cfg = small_config(config_cls)
+    demos = cj.Demos.from_sequences(seqs)
+    shift, scale = fit_standardizer(demos)
+    z = _standardized(demos.x, shift, scale, demos.mask)
+    model = initial_model(cfg, jax.random.PRNGKey(1), z, demos.lengths, shift, scale)
+    model = model.replace(info=cj.FitInfo(jnp.array(3, jnp.int32), jnp.arange(cfg.max_iters, dtype=z.dtype), jnp.array(True)))
+    cj.save(model, tmp_path / "m")
+    loaded = cj.load(tmp_path / "m")
+    assert type(loaded) is cj.HMM and loaded.config == model.config
+    assert type(loaded.emission) is type(model.emission)
+    assert_same_tree(loaded, model)
+    np.testing.assert_array_equal(np.asarray(cj.log_likelihood(loaded, seqs)), np.asarray(cj.log_likelihood(model, seqs)))
+    # A model without FitInfo (e.g. built from parameters) round-trips too.
+    cj.save(model.replace(info=None), tmp_path / "bare")
+    assert cj.load(tmp_path / "bare").info is None
+    state = em_init(model, z, jax.random.PRNGKey(2))
+    checkpoint.save_fit_state(state, tmp_path / "state", "fingerprint")
+    assert_same_tree(checkpoint.load_fit_state(tmp_path / "state", cfg, "fingerprint"), state)
+
+
+def test_fitted_model_round_trip(gaussian_model, seqs, tmp_path):
+    cj.save(gaussian_model, tmp_path / "m")
+    loaded = cj.load(tmp_path / "m")
+    assert_same_tree(loaded, gaussian_model)
+    np.testing.assert_array_equal(np.asarray(cj.log_likelihood(loaded, seqs)), np.asarray(cj.log_likelihood(gaussian_model, seqs)))
+
+
+def test_gaussian_hmm_from_parameters_and_float64_round_trip(x64, tmp_path):
+    model = cj.gaussian_hmm([0.5, 0.5], [[0.9, 0.1], [0.2, 0.8]], [[0.0, 0.0], [3.0, 1.0]], [np.eye(2), 2 * np.eye(2)])
+    cj.save(model, tmp_path / "g")
+    loaded = cj.load(tmp_path / "g")
+    assert loaded.log_transition.dtype == jnp.float64
+    assert_same_tree(loaded, model)
+
+
+def test_sweep_round_trip(seqs, tmp_path):
+    cfg = cj.GaussianHMMConfig(num_states=3, max_iters=10)
+    res = cj.sweep(cfg, seqs, num_states=[2, 3], seeds=[0, 4], held_out=seqs[:3])
+    cj.save(res, tmp_path / "s")
+    loaded = cj.load(tmp_path / "s")
+    assert isinstance(loaded, cj.SweepResult)
+    assert loaded.num_states == (2, 3) and loaded.seeds == (0, 4)
+    assert_same_tree(loaded, res)
+    for k in (2, 3):
+        a, b = loaded.model(num_states=k, seed=4), res.model(num_states=k, seed=4)
+        np.testing.assert_array_equal(np.asarray(cj.log_likelihood(a, seqs)), np.asarray(cj.log_likelihood(b, seqs)))
+    cj.save(res.replace(held_out_log_likelihood=None), tmp_path / "s2")
+    assert cj.load(tmp_path / "s2").held_out_log_likelihood is None
+
+
+def two_state_model():
+    return cj.gaussian_hmm([0.5, 0.5], [[0.9, 0.1], [0.2, 0.8]], [[0.0, 0.0, 0.0], [3.0, 1.0, 0.0]], [np.eye(3), 2 * np.eye(3)])
+
+
+def test_overwrite_rules(gaussian_model, tmp_path):
+    path = tmp_path / "m"
+    cj.save(gaussian_model, path)
+    other = two_state_model()
+    with pytest.raises(FileExistsError, match="overwrite=True"):
+        cj.save(other, path)
+    assert cj.load(path).num_states == 3
+    cj.save(other, path, overwrite=True)
+    assert cj.load(path).num_states == 2
+    assert sorted(os.listdir(tmp_path)) == ["m"]  # no temporary or old directories left
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="not a cflow_jax checkpoint"):
+        cj.save(other, foreign, overwrite=True)
+    assert (foreign / "notes.txt").read_text() == "mine"
+
+
+def test_save_is_atomic_under_a_crash(gaussian_model, tmp_path, monkeypatch):
+    path = tmp_path / "m"
+    cj.save(gaussian_model, path)
+    original = checkpoint._write_arrays
+
+    def crash(directory, arrays):
+        first = dict(list(arrays.items())[:2])
+        original(directory, first)  # a partial write...
+        raise RuntimeError("disk full")  # ...then the crash
+
+    monkeypatch.setattr(checkpoint, "_write_arrays", crash)
+    other = two_state_model()
+    with pytest.raises(RuntimeError, match="disk full"):
+        cj.save(other, path, overwrite=True)
+    with pytest.raises(RuntimeError, match="disk full"):
+        cj.save(other, tmp_path / "new")
+    monkeypatch.undo()
+    assert sorted(os.listdir(tmp_path)) == ["m"]
+    assert_same_tree(cj.load(path), gaussian_model)
+
+
+def test_clear_errors_for_missing_foreign_and_corrupt_directories(gaussian_model, tmp_path):
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        cj.load(tmp_path / "missing")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match="not a cflow_jax checkpoint"):
+        cj.load(tmp_path / "file")
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "weights.bin").write_bytes(b"\0" * 10)
+    with pytest.raises(ValueError, match="not a cflow_jax checkpoint"):
+        cj.load(tmp_path / "foreign")
+
+    def fresh(name):
+        path = tmp_path / name
+        cj.save(gaussian_model, path)
+        return path
+
+    path = fresh("bad_json")
+    (path / checkpoint.META_FILE).write_text("{not json")
+    with pytest.raises(ValueError, match="corrupt"):
+        cj.load(path)
+    path = fresh("other_format")
+    (path / checkpoint.META_FILE).write_text(json.dumps({"format": "something-else"}))
+    with pytest.raises(ValueError, match="not a cflow_jax checkpoint"):
+        cj.load(path)
+    path = fresh("future")
+    meta = json.loads((path / checkpoint.META_FILE).read_text())
+    (path / checkpoint.META_FILE).write_text(json.dumps({**meta, "version": checkpoint.VERSION + 1}))
+    with pytest.raises(ValueError, match="upgrade"):
+        cj.load(path)
+    path = fresh("unknown_kind")
+    meta["config"]["class"] = "NoSuchHMMConfig"
+    (path / checkpoint.META_FILE).write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="not a registered emission family"):
+        cj.load(path)
+    path = fresh("no_arrays")
+    shutil.rmtree(path / checkpoint.ARRAYS_DIR)
+    with pytest.raises(ValueError, match="truncated"):
+        cj.load(path)
+    path = fresh("truncated_arrays")
+    for root, _, files in os.walk(path / checkpoint.ARRAYS_DIR):
+        for name in files:
+            with open(os.path.join(root, name), "r+b") as f:
+                f.truncate(max(0, os.path.getsize(os.path.join(root, name)) // 3))
+    with pytest.raises(ValueError, match="truncated or corrupt"):
+        cj.load(path)
+    with pytest.raises(ValueError, match="a model \\(HMM\\) or a SweepResult"):
+        cj.save({"a": np.zeros(3)}, tmp_path / "dict")
+
+
+def test_resumed_fit_reaches_the_same_parameters(seqs, tmp_path, monkeypatch):
+    cfg = cj.GaussianHMMConfig(num_states=4, max_iters=30, tol=0.0, init="kmeans")
+    key = jax.random.key(3)  # a typed key: the checkpoint stores its implementation
+    straight = cj.fit(cfg, seqs, key=key)
+    chunked = cj.fit(cfg, seqs, key=key, checkpoint_path=tmp_path / "a", checkpoint_every=7)
+    assert_same_tree(chunked, straight)  # chunking does not change the result
+    state = cj.load(tmp_path / "a")
+    assert int(state.iteration) == 30 and int(chunked.info.iterations) == 30
+
+    saves = []
+    original = checkpoint.save_fit_state
+
+    def interrupted(*args, **kwargs):
+        original(*args, **kwargs)
+        saves.append(1)
+        if len(saves) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint, "save_fit_state", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        cj.fit(cfg, seqs, key=key, checkpoint_path=tmp_path / "b", checkpoint_every=7)
+    monkeypatch.undo()
+    assert int(cj.load(tmp_path / "b").iteration) == 14
+    resumed = cj.fit(cfg, seqs, key=jax.random.key(99), checkpoint_path=tmp_path / "b", checkpoint_every=7, resume=True)
+    assert_same_tree(resumed, straight)
+    # A finished checkpoint returns its model; resume without a checkpoint starts afresh.
+    assert_same_tree(cj.fit(cfg, seqs, key=key, checkpoint_path=tmp_path / "b", resume=True), straight)
+    assert_same_tree(cj.fit(cfg, seqs, key=key, checkpoint_path=tmp_path / "c", resume=True), straight)
+
+    with pytest.raises(ValueError, match="other data"):
+        cj.fit(cfg, seqs[:5], key=key, checkpoint_path=tmp_path / "b", resume=True)
+    with pytest.raises(ValueError, match="same config"):
+        cj.fit(cfg.replace(tol=1e-3), seqs, key=key, checkpoint_path=tmp_path / "b", resume=True)
+    with pytest.raises(ValueError, match="need a checkpoint_path"):
+        cj.fit(cfg, seqs, checkpoint_every=5)
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        cj.fit(cfg, seqs, checkpoint_path=tmp_path / "d", checkpoint_every=0)

@@ -1,0 +1,86 @@
+"""Every CLI command on a tiny configuration, end to end."""
+
+import json
+
+import numpy as np
+import pytest
+
+import cflow_jax as cj
+from cflow_jax.cli import main
+
+
+@pytest.fixture
+def demo_files(tmp_path, rng):
+    def seqs(n, reverse=False):
+        out = []
+        for _ in range(n):
+            t = np.linspace(0, 1, rng.integers(5, 8))[:, None]
+            x = np.hstack([t, t ** 2]) + rng.normal(scale=0.05, size=(len(t), 2))
+            out.append(x[::-1] if reverse else x)
+        return out
+
+    pos = cj.Demos.from_sequences(seqs(10))
+    neg = cj.Demos.from_sequences(seqs(10, reverse=True))
+    cj.save_npz(pos, tmp_path / "pos.npz")
+    cj.save_npz(neg, tmp_path / "neg.npz")
+    test = pos.concatenate(neg)
+    cj.save_csv(test, tmp_path / "test.csv", labels=np.r_[np.ones(10, int), np.zeros(10, int)])
+    return tmp_path
+
+
+def test_fit_score_monitor(demo_files, capsys):
+    d = demo_files
+    assert main(["fit", "--data", str(d / "pos.npz"), "--model", "hmm", "--num-states", "3", "--out", str(d / "model")]) == 0
+    assert "saved to" in capsys.readouterr().out
+    assert main(["score", "--model", str(d / "model"), "--data", str(d / "test.csv"), "--csv", str(d / "scores.csv")]) == 0
+    out = capsys.readouterr().out
+    assert "viterbi" in out and (d / "scores.csv").exists()
+    assert len((d / "scores.csv").read_text().strip().splitlines()) == 21
+    assert main(["monitor", "--model", str(d / "model"), "--positives", str(d / "pos.npz"), "--negatives", "reversed", "--test", str(d / "test.csv")]) == 0
+    out = capsys.readouterr().out
+    f1 = float(out.strip().splitlines()[-1].split(":")[-1])
+    assert f1 > 0.9
+    with pytest.raises(SystemExit, match="already exists|exists"):
+        main(["fit", "--data", str(d / "pos.npz"), "--model", "hmm", "--num-states", "3", "--out", str(d / "model")])
+
+
+def test_cli_errors_are_clear(demo_files):
+    d = demo_files
+    with pytest.raises(SystemExit, match="no such file"):
+        main(["score", "--model", str(d / "model"), "--data", str(d / "missing.npz")])
+    with pytest.raises(SystemExit, match="error"):
+        main(["score", "--model", str(d / "nothing-here"), "--data", str(d / "pos.npz")])
+    with pytest.raises(SystemExit, match="larger than"):
+        main(["fit", "--data", str(d / "pos.npz"), "--model", "hmm", "--num-states", "500", "--out", str(d / "m2")])
+
+
+def test_experiment_monitoring_writes_results_and_resumes(tmp_path, capsys):
+    out = tmp_path / "mon"
+    args = ["experiment", "monitoring", "--shapes", "Angle", "--models", "hmm", "--num-states", "3", "--repeats", "1", "--out", str(out)]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "| hmm |" in printed
+    summary = json.loads((out / "results.json").read_text())
+    entry = summary["models"]["hmm"]["3"]
+    for key in ("f1/nm/2d/in-sample", "f1/nm/2d/cross-fit", "f1/reversed/1d/in-sample"):
+        assert 0.0 <= entry[key]["mean"] <= 1.0
+    assert (out / "table.md").exists() and list(out.glob("f1_vs_k_*.png"))
+    lines = (out / "results.jsonl").read_text().splitlines()
+    with pytest.raises(FileExistsError):
+        main(args)
+    assert main(args + ["--resume"]) == 0
+    assert (out / "results.jsonl").read_text().splitlines() == lines  # nothing redone
+
+
+def test_experiment_transfer_tiny(tmp_path, capsys):
+    out = tmp_path / "tr"
+    args = ["experiment", "transfer", "--pairs", "JShape:JShape_2", "--num-states", "3", "--repeats", "1", "--traversal-steps", "2", "--out", str(out)]
+    assert main(args) == 0
+    assert "fine-tune" in capsys.readouterr().out
+    summary = json.loads((out / "results.json").read_text())
+    ft = summary["fine-tune"]["3"]
+    assert set(ft) == {"cflow fine-tuned", "cflow target only", "hmm target only", "cflow source only"}
+    assert all(0.0 <= v["mean"] <= 1.0 for v in ft.values())
+    assert set(summary["traversal"]) == {"1", "2"}
+    assert summary["traversal"]["1"]["transferred states"]["mean"] >= 5
+    assert (out / "table.md").exists() and (out / "transfer_fine-tune.png").exists()

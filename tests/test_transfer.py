@@ -1,0 +1,172 @@
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import cflow_jax as cj
+from cflow_jax.emissions.base import HMMConfig
+from cflow_jax.transfer import default_log_prob_threshold, traverse_states
+
+LOG_2PI = np.log(2 * np.pi)
+
+
+def two_state_source():
+    """Two unit-covariance states at (0, 0) and (10, 0)."""
+    return cj.gaussian_hmm([0.9, 0.1], [[0.8, 0.2], [0.1, 0.9]], [[0.0, 0.0], [10.0, 0.0]], [np.eye(2), np.eye(2)])
+
+
+def covariances_x(model):
+    """Covariances in the data's units."""
+    s = np.asarray(model.scale, np.float64)
+    return np.asarray(model.emission.covariances, np.float64) * s[None, :, None] * s[None, None, :]
+
+
+def means_x(model):
+    return np.asarray(model.emission.means, np.float64) * np.asarray(model.scale) + np.asarray(model.shift)
+
+
+# Worked by hand, alpha = 0.3, threshold = -6 (log N of a unit Gaussian at distance 1 is
+# -0.5 - log 2 pi = -2.34; at distance sqrt(50) it is -25 - log 2 pi = -26.8):
+#  demo 0, kf (1, 0): state 0, -2.34 >= -6 -> update
+#      mu0 = 0 + 0.3 (1 - 0) = (0.3, 0); mu0 - kf = (-0.7, 0) -> outer diag(0.49, 0)
+#      Z0 = I + 0.3 (diag(0.49, 0) - I) = diag(0.847, 0.7)
+#  demo 0, kf (5, 5): best is state 1 at -26.8 < -6 -> new state 2
+#      mu2 = (5, 5), Z2 = mean(Z0, Z1) = diag((0.847 + 1) / 2, (0.7 + 1) / 2) = diag(0.9235, 0.85)
+#  demo 0, kf (10, 1): state 1 at -2.34 -> update
+#      mu1 = (10, 0.3), mu1 - kf = (0, -0.7) -> Z1 = diag(0.7, 0.847)
+#  demo 1, kf (5, 5.5): state 2 (the new one): Mahalanobis^2 = 0.25 / 0.85 = 0.294,
+#      log N = -0.147 - log 2 pi - log(0.9235 * 0.85) / 2 = -1.86 >= -6 -> update
+#      mu2 = (5, 5 + 0.3 * 0.5) = (5, 5.15); mu2 - kf = (0, -0.35) -> outer diag(0, 0.1225)
+#      Z2 = diag(0.9235 * 0.7, 0.85 * 0.7 + 0.3 * 0.1225) = diag(0.64645, 0.63175)
+TARGET = [np.array([[1.0, 0.0], [5.0, 5.0], [10.0, 1.0]]), np.array([[5.0, 5.5]])]
+EXPECTED_MEANS = np.array([[0.3, 0.0], [10.0, 0.3], [5.0, 5.15]])
+EXPECTED_COVS = np.array([np.diag([0.847, 0.7]), np.diag([0.7, 0.847]), np.diag([0.64645, 0.63175])])
+
+
+def test_traverse_states_hand_worked_example():
+    res = traverse_states([[0.0, 0.0], [10.0, 0.0]], [np.eye(2), np.eye(2)], TARGET, alpha=0.3, log_prob_threshold=-6.0)
+    assert res.events == [(0, 0, 0, "update"), (0, 1, 2, "new"), (0, 2, 1, "update"), (1, 0, 2, "update")]
+    np.testing.assert_allclose(res.means, EXPECTED_MEANS, atol=1e-12)
+    np.testing.assert_allclose(res.covariances, EXPECTED_COVS, atol=1e-12)
+    assert res.num_source_states == 2
+
+
+def test_traverse_states_demo_order_is_the_thesis_literal_variant():
+    # Two novel keyframes in one demo: per keyframe, the second joins the state the first
+    # opened; per demo (log-probs computed once at the demo's start) each opens its own.
+    demo = [np.array([[5.0, 5.0], [5.0, 5.5]])]
+    kw = dict(alpha=0.3, log_prob_threshold=-6.0)
+    by_kf = traverse_states([[0.0, 0.0], [10.0, 0.0]], [np.eye(2), np.eye(2)], demo, assign="keyframe", **kw)
+    by_demo = traverse_states([[0.0, 0.0], [10.0, 0.0]], [np.eye(2), np.eye(2)], demo, assign="demo", **kw)
+    assert [e[3] for e in by_kf.events] == ["new", "update"] and len(by_kf.means) == 3
+    assert [e[3] for e in by_demo.events] == ["new", "new"] and len(by_demo.means) == 4
+    # the second new state's covariance is the mean over the three states then present
+    np.testing.assert_allclose(by_demo.covariances[3], np.eye(2), atol=1e-12)
+
+
+def test_state_traversal_transfer_model(rng):
+    source = two_state_source()
+    target = TARGET + [np.array([[0.2, 0.1], [5.1, 5.2], [9.8, 0.4]])]
+    # the last demo moves the states again; compute what the traversal gives and compare
+    expected = traverse_states([[0.0, 0.0], [10.0, 0.0]], [np.eye(2), np.eye(2)], target, 0.3, -6.0)
+    model = cj.state_traversal_transfer(source, target, alpha=0.3, log_prob_threshold=-6.0, key=jax.random.PRNGKey(0))
+    assert model.num_states == 3 and isinstance(model.config, cj.GaussianHMMConfig)
+    np.testing.assert_allclose(means_x(model), expected.means, atol=1e-5)
+    np.testing.assert_allclose(covariances_x(model), expected.covariances, atol=1e-5)
+    # the first two demos alone reproduce the hand-worked numbers
+    model2 = cj.state_traversal_transfer(source, TARGET, alpha=0.3, log_prob_threshold=-6.0)
+    np.testing.assert_allclose(means_x(model2), EXPECTED_MEANS, atol=1e-5)
+    np.testing.assert_allclose(covariances_x(model2), EXPECTED_COVS, atol=1e-5)
+    # Baum-Welch learned valid probabilities and never decreased the likelihood
+    for p in (model.initial_probs, model.end_probs):
+        assert float(np.sum(p)) == pytest.approx(1.0, abs=1e-5)
+    np.testing.assert_allclose(np.asarray(model.transition_matrix).sum(1), 1.0, atol=1e-5)
+    trace = np.asarray(model.info.trace)[: int(model.info.iterations)]
+    assert int(model.info.iterations) >= 2 and np.all(np.diff(trace) >= -1e-4)
+    # the demos go 0 -> 2 -> 1: Baum-Welch finds it
+    a = np.asarray(model.transition_matrix)
+    assert a[0, 2] > 0.5 and a[2, 1] > 0.5 and float(model.initial_probs[0]) > 0.5 and float(model.end_probs[1]) > 0.5
+
+
+def test_transfer_undoes_the_source_standardisation(rng):
+    # a source fitted by EM standardises the data; the traversal runs in the data's units
+    seqs = [np.array([[100.0, -50.0], [110.0, -40.0], [120.0, -30.0]]) + rng.normal(scale=1.0, size=(3, 2)) for _ in range(6)]
+    source = cj.fit(cj.GaussianHMMConfig(num_states=3, max_iters=20), seqs, jax.random.PRNGKey(0))
+    assert not np.allclose(np.asarray(source.scale), 1.0)
+    target = [np.array([[101.0, -49.0], [112.0, -39.0], [150.0, 0.0]])]
+    m_x, c_x = means_x(source), covariances_x(source)
+    thr = default_log_prob_threshold(m_x, c_x)
+    expected = traverse_states(m_x, c_x, target, 0.3, thr)
+    assert [e[3] for e in expected.events] == ["update", "update", "new"]
+    model = cj.state_traversal_transfer(source, target)  # default threshold
+    np.testing.assert_allclose(means_x(model), expected.means, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(covariances_x(model), expected.covariances, rtol=1e-4, atol=1e-3)
+    np.testing.assert_array_equal(np.asarray(model.shift), np.asarray(source.shift))  # source's standardisation
+    assert model.num_states == 4
+
+
+def test_default_threshold_is_the_99_percent_contour_of_the_broadest_state():
+    # chi2.ppf(0.99, 2) = -2 log 0.01 = 9.2103; broadest state: covariance 4 I, log det(2 pi Z) = 2 log(8 pi)
+    thr = default_log_prob_threshold([[0.0, 0.0], [5.0, 0.0]], [np.eye(2), 4 * np.eye(2)])
+    assert thr == pytest.approx(np.log(0.01) - np.log(8 * np.pi), rel=1e-9)
+
+
+def test_transfer_errors():
+    source = two_state_source()
+
+    @dataclasses.dataclass(frozen=True)
+    class OtherConfig(HMMConfig):
+        pass
+
+    with pytest.raises(ValueError, match="Gaussian HMM source"):
+        cj.state_traversal_transfer(source.replace(config=OtherConfig(num_states=2)), TARGET)
+    with pytest.raises(ValueError, match="alpha"):
+        cj.state_traversal_transfer(source, TARGET, alpha=1.5)
+    with pytest.raises(ValueError, match="features but the model"):
+        cj.state_traversal_transfer(source, [np.zeros((3, 3))])
+    with pytest.raises(ValueError, match="assign"):
+        cj.state_traversal_transfer(source, TARGET, assign="batch")
+
+
+def test_transfer_with_more_states_than_target_keyframes():
+    # Emissions are frozen, so K' larger than the target's keyframes is fine.
+    model = cj.state_traversal_transfer(two_state_source(), [np.array([[50.0, 50.0]])], log_prob_threshold=-6.0)
+    assert model.num_states == 3 and int(model.info.iterations) >= 1
+
+
+# ----------------------------------------------------------------- fine-tune
+
+
+def arc(rng, n, shift):
+    t = np.linspace(0, 1, n)
+    return np.stack([np.cos(3 * t), np.sin(3 * t)], 1) + shift + 0.05 * rng.normal(size=(n, 2))
+
+
+def test_fine_tune_starts_from_the_source(rng):
+    source_demos = [arc(rng, 6, 0.0) for _ in range(8)]
+    target = cj.Demos.from_sequences([arc(rng, 6, 0.4) for _ in range(3)])
+    source = cj.fit(cj.GaussianHMMConfig(num_states=3), source_demos, jax.random.PRNGKey(0))
+    one = cj.fine_tune(source, target, key=jax.random.PRNGKey(1), max_iters=1)
+    assert int(one.info.iterations) == 1
+    # the first trace value is the source's own mean log-likelihood on the target demos
+    assert float(one.info.trace[0]) == pytest.approx(float(np.mean(cj.log_likelihood(source, target))), rel=1e-5, abs=1e-4)
+    np.testing.assert_array_equal(np.asarray(one.shift), np.asarray(source.shift))
+    np.testing.assert_array_equal(np.asarray(one.scale), np.asarray(source.scale))
+    # a from-scratch fit on the target would start elsewhere
+    scratch = cj.fit(cj.GaussianHMMConfig(num_states=3, max_iters=1), target, jax.random.PRNGKey(1))
+    assert abs(float(scratch.info.trace[0]) - float(one.info.trace[0])) > 1e-2
+
+    tuned = cj.fine_tune(source, target, key=jax.random.PRNGKey(1))
+    assert float(np.mean(cj.log_likelihood(tuned, target))) > float(np.mean(cj.log_likelihood(source, target))) + 1.0
+
+
+def test_fine_tune_freeze_transitions(rng):
+    source = cj.fit(cj.GaussianHMMConfig(num_states=3), [arc(rng, 6, 0.0) for _ in range(8)], jax.random.PRNGKey(0))
+    target = [arc(rng, 6, 0.4) for _ in range(3)]
+    tuned = cj.fine_tune(source, target, freeze_transitions=True, max_iters=5)
+    np.testing.assert_array_equal(np.asarray(tuned.log_transition), np.asarray(source.log_transition))
+    np.testing.assert_array_equal(np.asarray(tuned.log_initial), np.asarray(source.log_initial))
+    assert not np.allclose(np.asarray(tuned.emission.means), np.asarray(source.emission.means))
+    with pytest.raises(ValueError, match="features but the model"):
+        cj.fine_tune(source, [np.zeros((4, 5))])
