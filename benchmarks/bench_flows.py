@@ -10,7 +10,7 @@
    with every state's one-hot code, weighted by its posterior). flowjax is optional
    (``pip install flowjax``); without it that row is skipped.
 
-Prints a table and writes JSON with medians (default benchmarks/results/bench_flows.json).
+Prints a table and writes JSON with medians (default results/bench_flows.json).
 
     python benchmarks/bench_flows.py [--cold-repeats 3] [--warm-repeats 5] [--out PATH]
 """
@@ -157,7 +157,7 @@ def main(argv=None) -> None:
     parser.add_argument("--cold-repeats", type=int, default=3)
     parser.add_argument("--warm-repeats", type=int, default=5)
     parser.add_argument("--kinds", default=",".join(KINDS))
-    parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "bench_flows.json"))
+    parser.add_argument("--out", default=os.path.join("results", "bench_flows.json"), help="JSON output (default results/bench_flows.json, git-ignored)")
     parser.add_argument("--worker", nargs=2, metavar=("TASK", "KIND"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
@@ -190,6 +190,7 @@ def main(argv=None) -> None:
     results["m_step"] = bench_m_step()
     for name, s in results["m_step"].items():
         print(f"  {name:<32} " + (f"{1e3 * s['median_s']:8.3f} ms (median of {s['n']})" if "median_s" in s else s["skipped"]))
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     write_json(args.out, results)
     print(f"\nwrote {args.out}")
 

@@ -37,6 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from cflow_jax import hmm as hmm_lib
+
 from cflow_jax import em, inference
 from cflow_jax import metrics as _metrics
 from cflow_jax._validation import as_demos, check_feature_dim
@@ -86,9 +88,15 @@ def monitor_features(model: HMM, demos) -> Array:
     Column 0: log p(x_{1:T}) / T (per keyframe); column 1: log terminal probability
     log sum_k p(s_T = k | x) end_k (floored at log of the dtype's ``tiny``).
     """
-    demos = _prepare(model, demos)
-    ll = log_likelihood(model, demos) / demos.lengths.astype(model.shift.dtype)
-    log_term = _log_floor(terminal_probability(model, demos))
+    return features_core(model, _prepare(model, demos))
+
+
+@jax.jit
+def features_core(model: HMM, demos: Demos) -> Array:
+    """monitor_features without input checks: pure and jittable, so it vmaps over stacked
+    models (e.g. every member of a sweep at once). Demos (R, T_max, D) -> (R, 2)."""
+    ll = hmm_lib._log_likelihood(model, demos) / demos.lengths.astype(model.shift.dtype)
+    log_term = _log_floor(hmm_lib._terminal_probability(model, demos))
     return jnp.stack([ll, log_term], axis=-1)
 
 

@@ -21,10 +21,12 @@ The last linear map of every conditioner starts at zero, so a fresh flow is the 
 
 Parameters of L layers are stacked along a leading axis (``CouplingParams``); extra
 leading axes (one flow per state and component in GenHMM) are handled by ``jax.vmap``.
-Functions here act on ONE sample x (D,) and one code c (C,); lift them with vmap. Under
-``vmap`` over codes with x held fixed, the x-only part of the first layer
-(``x_kept @ w_in``) is computed once and shared by every code: concat(x_kept, c) @ W =
-x_kept @ W_x + c @ W_c.
+``inverse`` and ``forward`` are written for ONE sample x (D,) and one code c (C,) (lift
+them with vmap), and their leading axes also broadcast: x (N, 1, D) with the K one-hot
+codes c = eye(K) evaluates every state at once as plain batched matmuls, and the x-only
+part of the first layer is computed once and shared by all states:
+concat(x_kept, c) @ W = x_kept @ W_x + c @ W_c. Layers 2..L run in a ``lax.scan`` (one
+compiled layer body, which roughly halves compilation time against an unrolled loop).
 
 This module also holds what the two flow families share: the training settings
 (``FlowTrainingConfig``), the optimiser and the scan of weighted gradient steps.

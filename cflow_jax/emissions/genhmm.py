@@ -12,10 +12,11 @@ M-step (generalised EM, all on the full data set):
   2. mixture weights in closed form, w_km = (sum_n r_nkm + c) / (sum_n w_nk + M c)
      (c = config.pseudo_count; a state no keyframe reaches keeps its weights);
   3. m_step_steps AdamW steps on - sum_nkm r_nkm log p_km(x_n + noise) / sum_nkm r_nkm.
-Unlike the reference implementation (github.com/FirstHandScientist/genhmm), the
-log-likelihood is NOT divided by the feature dimension (that changes the relative weight
-of the flows against the transitions in the E-step) and the mixture-weight statistics
-are summed over ALL keyframes, not taken from the last mini-batch of the epoch.
+Two faults reported for the reference implementation (github.com/FirstHandScientist/genhmm)
+are avoided here: the log-likelihood is NOT divided by the feature dimension (that would
+change the weight of the emissions against the transitions in the E-step), and the
+mixture-weight statistics are summed over ALL keyframes, not taken from the last
+mini-batch of an epoch.
 
 Initialisation (``init_params``): component m of state k starts as a diagonal Gaussian,
 written into the coupling biases (``coupling.set_diagonal_affine``): the state's weighted

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import warnings
 from typing import Callable
 
@@ -68,16 +69,54 @@ def fit_hmmlearn(demos, num_states: int, seed: int, n_iter: int = 100):
     return cj.gaussian_hmm(ref.startprob_, ref.transmat_, ref.means_, ref.covars_, end_probs=end / end.sum())
 
 
-def fit_over_k(kind: str, demos, num_states, seed: int, progress: bool = False) -> dict:
-    """One model per K: our kinds by one ``cj.sweep`` program, hmmlearn by its own loop.
+class FittedOverK:
+    """One model per K of one kind on one training set, scored in one program per data set.
 
-    Returns {K: model or None}.
+    models: {K: HMM or None (a failed fit)}; sweep: the SweepResult behind them (our kinds).
     """
+
+    def __init__(self, models: dict, sweep=None):
+        self.models = models
+        self.sweep = sweep
+
+    def features(self, demos) -> dict:
+        """{K: (R, 2) monitoring features, or None for a failed fit}."""
+        from cflow_jax.monitor import features_core, monitor_features
+
+        if self.sweep is None:
+            return {k: None if m is None else np.asarray(monitor_features(m, demos), np.float64) for k, m in self.models.items()}
+        # Every member at once: the padded members share shapes, so one compiled program
+        # scores them all (a model per K would compile once per K and per data shape).
+        models = self.sweep.models
+        demos = cj_demos(demos, models.shift.dtype)
+        stacked = _stacked_features()(models, demos)
+        stacked = np.asarray(stacked, np.float64)
+        return {k: stacked[i, 0] for i, k in enumerate(self.sweep.num_states)}
+
+
+@functools.lru_cache(maxsize=None)
+def _stacked_features():
+    """features_core vmapped over the (K, seed) member axes, compiled once per data shape."""
+    from cflow_jax.monitor import features_core
+
+    return jax.jit(jax.vmap(jax.vmap(features_core, (0, None)), (0, None)))
+
+
+def cj_demos(demos, dtype):
+    from cflow_jax._validation import as_demos
+    from cflow_jax.data.demos import Demos
+
+    demos = as_demos(demos)
+    return Demos(x=jax.numpy.asarray(demos.x, dtype), lengths=demos.lengths)
+
+
+def fit_over_k(kind: str, demos, num_states, seed: int, progress: bool = False) -> FittedOverK:
+    """One model per K: our kinds by one ``cj.sweep`` program, hmmlearn by its own loop."""
     import cflow_jax as cj
 
     num_states = tuple(int(k) for k in num_states)
     if kind == "hmmlearn":
-        return {k: fit_hmmlearn(demos, k, seed) for k in num_states}
+        return FittedOverK({k: fit_hmmlearn(demos, k, seed) for k in num_states})
     cfg = model_config(kind, max(num_states))
     res = cj.sweep(cfg, demos, num_states=num_states, seeds=(seed,), progress=progress)
-    return {k: res.model(num_states=k, seed=seed) for k in num_states}
+    return FittedOverK({k: res.model(num_states=k, seed=seed) for k in num_states}, res)

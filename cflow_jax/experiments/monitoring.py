@@ -23,7 +23,7 @@ from cflow_jax import metrics
 from cflow_jax.data.lasa import lasa_keyframes, train_test_split
 from cflow_jax.experiments.models import check_kinds, fit_over_k
 from cflow_jax.experiments.store import ResultStore, markdown_table, write_json
-from cflow_jax.monitor import fit_monitor_from_features, monitor_features
+from cflow_jax.monitor import fit_monitor_from_features
 
 NEGATIVES = ("nm", "reversed")
 FEATURES = ("2d", "1d")
@@ -64,17 +64,6 @@ def shape_name(shape) -> str:
     return shape if isinstance(shape, str) else "+".join(shape)
 
 
-def _features(models: dict, demos) -> dict:
-    return {k: (None if m is None else np.asarray(monitor_features(m, demos), np.float64)) for k, m in models.items()}
-
-
-def _per_keyframe_ll(models: dict, demos) -> dict:
-    import cflow_jax as cj
-
-    lengths = np.asarray(demos.lengths)
-    return {k: (None if m is None else float(np.mean(np.asarray(cj.log_likelihood(m, demos)) / lengths))) for k, m in models.items()}
-
-
 def _score(pos_f, neg_f, test_pos_f, test_neg_f, kind: str, num_test: tuple[int, int]) -> float:
     """Test macro-F1 of a monitor fitted on (pos_f, neg_f).
 
@@ -97,17 +86,17 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
     data = lasa_keyframes(shape, k_data)
     train, test = train_test_split(data, k_split, train_fraction=protocol.train_fraction)
     t0 = time.perf_counter()
-    models = fit_over_k(kind, train.success, protocol.num_states, seed=repeat, progress=progress)
+    fitted = fit_over_k(kind, train.success, protocol.num_states, seed=repeat, progress=progress)
+    models = fitted.models
     fit_seconds = time.perf_counter() - t0
 
-    reversed_train = train.success.reversed()
     in_sample = {
-        "pos": _features(models, train.success),
-        "nm": _features(models, train.near_miss),
-        "reversed": _features(models, reversed_train),
+        "pos": fitted.features(train.success),
+        "nm": fitted.features(train.near_miss),
+        "reversed": fitted.features(train.success.reversed()),
     }
-    test_pos = _features(models, test.success)
-    test_neg = _features(models, test.near_miss)
+    test_pos = fitted.features(test.success)
+    test_neg = fitted.features(test.near_miss)
 
     cross = None
     if protocol.cross_fit:
@@ -116,11 +105,11 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
         parts = {k: {"pos": [], "nm": [], "reversed": []} for k in protocol.num_states}
         for fold in ids:
             keep = train.success_ids != fold
-            fold_models = fit_over_k(kind, train.success[keep], protocol.num_states, seed=repeat)
+            fold_fitted = fit_over_k(kind, train.success[keep], protocol.num_states, seed=repeat)
             held_pos = train.success[~keep]
             held_nm = train.near_miss[train.near_miss_ids == fold]
             for name, demos in (("pos", held_pos), ("nm", held_nm), ("reversed", held_pos.reversed())):
-                for k, f in _features(fold_models, demos).items():
+                for k, f in fold_fitted.features(demos).items():
                     parts[k][name].append(f)
         for k in protocol.num_states:
             for name in ("pos", "nm", "reversed"):
@@ -133,8 +122,8 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
         rec = {
             "failed": failed,
             "fit_seconds": fit_seconds / len(protocol.num_states),
-            "train_ll_per_kf": None if failed else _per_keyframe_ll({k: models[k]}, train.success)[k],
-            "test_ll_per_kf": None if failed else _per_keyframe_ll({k: models[k]}, test.success)[k],
+            "train_ll_per_kf": None if failed else float(np.mean(in_sample["pos"][k][:, 0])),
+            "test_ll_per_kf": None if failed else float(np.mean(test_pos[k][:, 0])),
         }
         info = None if failed else getattr(models[k], "info", None)
         if info is not None:

@@ -73,9 +73,9 @@ def fine_tune_unit(source: str, target: str, repeat: int, protocol: TransferProt
     k_src, k_tgt, k_ssplit, k_tsplit = jax.random.split(key, 4)
     src_train, _ = train_test_split(lasa_keyframes(source, k_src), k_ssplit, protocol.source_fraction)
     tgt_train, tgt_test = train_test_split(lasa_keyframes(target, k_tgt), k_tsplit, protocol.target_fraction)
-    source_flows = fit_over_k("cflow", src_train.success, protocol.num_states, seed=repeat)
-    target_flows = fit_over_k("cflow", tgt_train.success, protocol.num_states, seed=repeat)
-    target_hmms = fit_over_k("hmm", tgt_train.success, protocol.num_states, seed=repeat)
+    source_flows = fit_over_k("cflow", src_train.success, protocol.num_states, seed=repeat).models
+    target_flows = fit_over_k("cflow", tgt_train.success, protocol.num_states, seed=repeat).models
+    target_hmms = fit_over_k("hmm", tgt_train.success, protocol.num_states, seed=repeat).models
     out = {}
     for k in protocol.num_states:
         tuned = cj.fine_tune(source_flows[k], tgt_train.success, key=jax.random.PRNGKey(repeat))

@@ -1,0 +1,51 @@
+"""Executes every tutorial notebook in notebooks/ end to end (nbclient, kernel "python3").
+
+A notebook fails the test on any cell error. Each run's wall time is printed (see it with
+``pytest -s`` or in the report of a failure) and recorded as a ``user_properties`` entry.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+NOTEBOOK_DIR = Path(__file__).resolve().parent.parent / "notebooks"
+NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
+CELL_TIMEOUT_S = 300
+
+
+@pytest.mark.notebook
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_runs(path: Path, record_property, monkeypatch):
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    pytest.importorskip("ipykernel")
+
+    # The kernel inherits this process' environment: CPU JAX (as in conftest), and the
+    # notebooks do not rewrite the README images (only notebooks/_make_notebooks.py --execute does).
+    monkeypatch.setenv("JAX_PLATFORMS", os.environ.get("JAX_PLATFORMS", "cpu"))
+    monkeypatch.delenv("CFLOW_JAX_WRITE_IMAGES", raising=False)
+    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
+
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(
+        nb,
+        timeout=CELL_TIMEOUT_S,
+        kernel_name="python3",
+        resources={"metadata": {"path": str(NOTEBOOK_DIR)}},
+    )
+    start = time.perf_counter()
+    try:
+        client.execute()
+    except nbclient.exceptions.CellExecutionError as e:
+        pytest.fail(f"{path.name} failed after {time.perf_counter() - start:.1f} s:\n{e}", pytrace=False)
+    seconds = time.perf_counter() - start
+    record_property("notebook_seconds", round(seconds, 1))
+    print(f"\n{path.name}: {seconds:.1f} s")
+
+
+def test_notebooks_found():
+    assert NOTEBOOKS, f"no notebooks in {NOTEBOOK_DIR}"
