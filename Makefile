@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m cflow_jax.cli demo
+	$(BIN)/python -m cflow_jax.cli experiment monitoring --out results/monitoring --resume
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q

@@ -15,6 +15,19 @@ Base (``config.base``):
   "standard": the thesis' plain standard-normal base (every state starts as N(0, I) on
       the standardised data; only the transitions tell the states apart at first).
 
+Mixture base (``config.base_components = M > 1``, thesis 5.9's limitation and a fix beyond
+the thesis): after the flow, each state's base is a learned mixture of M diagonal
+Gaussians in the flow-output space z instead of N(0, I),
+    log p(x | k) = logsumexp_m [log w_km + log N(g(x, k); mu_km, diag(sigma_km^2))] + log|det dg/dx|,
+so one state can put its mass on disjoint clusters (the flow alone is a diffeomorphism
+of a connected, unimodal base and always leaves a bridge of mass between them). The
+mixture (``MixtureParams``: (K, M) logits, (K, M, D) means and log-scales, every leaf
+with a leading K axis so sweeps slice it like the other state axes) is trained by
+gradient in the same M-step as the flow; ``init_params`` starts its means at a weighted
+k-means (k-means++ seeding) of each state's keyframes pushed through the starting flow,
+so the components start apart. M = 1 (default) is the plain base: no mixture leaves, the
+model is exactly the previous one.
+
 Where a fit starts:
   * ``init_params`` sees only flattened keyframes and initial responsibilities, so it
     sets the affine layer to the closed-form Gaussian moments of those responsibilities
@@ -49,6 +62,7 @@ import math
 import jax
 import jax.numpy as jnp
 from flax import struct
+from jax import lax
 from jax.scipy.linalg import solve_triangular
 
 from cflow_jax.emissions import coupling
@@ -67,6 +81,10 @@ class CFlowHMMConfig(FlowTrainingConfig):
 
     base: "gaussian_init" (a state-conditioned affine layer started from the Gaussian
         moments, default) or "standard" (standard-normal base only, as in the thesis).
+    base_components: M, Gaussians in each state's base distribution (1: the unimodal base
+        above; M > 1: a learned mixture of M diagonal Gaussians per state in the flow-output
+        space, after the affine layer if there is one, so that one state can cover
+        disjoint clusters). Its component stds have the floor min_scale.
     min_covar, covariance_prior: floor and identity prior of the Gaussian moments that
         start the affine layer (as in GaussianHMMConfig).
     min_scale: the smallest std (standardised units) the affine layer can express; must
@@ -74,6 +92,7 @@ class CFlowHMMConfig(FlowTrainingConfig):
     """
 
     base: str = "gaussian_init"
+    base_components: int = 1
     min_covar: float = 1e-3
     covariance_prior: float = 1.0
     min_scale: float = 1e-2
@@ -82,6 +101,8 @@ class CFlowHMMConfig(FlowTrainingConfig):
         super().__post_init__()
         if self.base not in BASES:
             raise ValueError(f"base must be one of {BASES}; got {self.base!r}")
+        if not isinstance(self.base_components, int) or isinstance(self.base_components, bool) or self.base_components < 1:
+            raise ValueError(f"base_components must be an integer >= 1; got {self.base_components!r}")
         if self.min_covar < 0 or self.covariance_prior < 0:
             raise ValueError("min_covar and covariance_prior must be >= 0")
         if not self.min_scale > 0 or (self.min_covar > 0 and self.min_scale >= math.sqrt(self.min_covar)):
@@ -103,11 +124,27 @@ class AffineParams:
 
 
 @struct.dataclass
+class MixtureParams:
+    """Per-state mixture base: sum_m softmax(logits_k)_m N(z; means_km, diag(sigma_km^2)).
+
+    logits: (K, M); means: (K, M, D); log_scales: (K, M, D) unconstrained, the component std
+    is sigma = exp(floor + softplus(log_scales - floor)) with floor = log(min_scale) (a smooth
+    lower bound that keeps a gradient, like the affine layer's cap).
+    """
+
+    logits: Array
+    means: Array
+    log_scales: Array
+
+
+@struct.dataclass
 class CFlowParams:
-    """couplings: CouplingParams (leading layer axis, code size K); affine: AffineParams or None."""
+    """couplings: CouplingParams (leading layer axis, code size K); affine: AffineParams or None;
+    mixture: MixtureParams (base_components > 1) or None (the unimodal base)."""
 
     couplings: CouplingParams
     affine: AffineParams | None = None
+    mixture: MixtureParams | None = None
 
     @property
     def dim(self) -> int:
@@ -159,21 +196,118 @@ def state_forward(config: CFlowHMMConfig, params: CFlowParams, z: Array, c: Arra
     return x
 
 
+def mixture_log_scales(config: CFlowHMMConfig, mixture: MixtureParams) -> Array:
+    """log sigma (K, M, D) of the mixture components, with the smooth floor log(min_scale)."""
+    floor = math.log(config.min_scale)
+    return floor + jax.nn.softplus(mixture.log_scales - floor)
+
+
+def mixture_log_prob(config: CFlowHMMConfig, mixture: MixtureParams, z: Array, c: Array) -> Array:
+    """log sum_m w_km N(z; mu_km, sigma_km^2) for base points z (..., D) and codes c (..., K) -> (...)."""
+    log_w = jnp.tensordot(c, jax.nn.log_softmax(mixture.logits, axis=-1), 1)  # (..., M)
+    means = jnp.tensordot(c, mixture.means, 1)  # (..., M, D)
+    log_s = jnp.tensordot(c, mixture_log_scales(config, mixture), 1)  # (..., M, D)
+    u = (z[..., None, :] - means) * jnp.exp(-log_s)
+    comp = -0.5 * jnp.sum(u * u, axis=-1) - jnp.sum(log_s, axis=-1) - 0.5 * z.shape[-1] * coupling.LOG_2PI
+    return jax.scipy.special.logsumexp(log_w + comp, axis=-1)
+
+
+def base_log_prob(config: CFlowHMMConfig, params: CFlowParams, z: Array, c: Array) -> Array:
+    """log p_base(z | k): N(0, I), or the state's mixture when params.mixture is set."""
+    if params.mixture is None:
+        return coupling.standard_normal_log_prob(z)
+    return mixture_log_prob(config, params.mixture, z, c)
+
+
 def _state_log_prob(config: CFlowHMMConfig, params: CFlowParams, x: Array, c: Array) -> Array:
     z, log_det = state_inverse(config, params, x, c)
-    return coupling.standard_normal_log_prob(z) + log_det
+    return base_log_prob(config, params, z, c) + log_det
+
+
+def _weighted_kmeans(key, points: Array, weights: Array, num_components: int, iters: int = 15) -> tuple[Array, Array]:
+    """Weighted k-means with k-means++ seeding on points (N, D), weights (N,) >= 0.
+
+    Returns (centres (M, D), assignment one-hot (N, M)). Without weight the centres fall back
+    to fixed offsets (-1..1 along every axis), so they are always finite and distinct.
+    """
+    n, d = points.shape
+    m = num_components
+    offsets = jnp.linspace(-1.0, 1.0, m, dtype=points.dtype)[:, None] * jnp.ones((1, d), points.dtype)
+    has_weight = jnp.sum(weights) > 1e-8
+    keys = jax.random.split(key, m)
+
+    def add_center(centers, i):
+        d2 = jnp.sum((points[:, None] - centers[None]) ** 2, -1) + jnp.where(jnp.arange(m) < i, 0.0, jnp.inf)[None]
+        d2 = jnp.min(d2, axis=1)
+        d2 = jnp.where(jnp.isfinite(d2), d2, 1.0)  # the first centre: weights alone
+        score = weights * d2
+        ok = jnp.sum(score) > 1e-12
+        logits = jnp.where(score > 0, jnp.log(jnp.where(score > 0, score, 1.0)), -jnp.inf)
+        choice = jax.random.categorical(keys[i], jnp.where(ok, logits, 0.0))
+        return centers.at[i].set(jnp.where(ok & has_weight, points[choice], offsets[i])), None
+
+    centers, _ = lax.scan(add_center, offsets, jnp.arange(m))
+
+    def assign(centers):
+        return jax.nn.one_hot(jnp.argmin(jnp.sum((points[:, None] - centers[None]) ** 2, -1), axis=1), m, dtype=points.dtype)
+
+    def lloyd(centers, _):
+        w = assign(centers) * weights[:, None]
+        counts = w.sum(0)
+        new = (w.T @ points) / jnp.maximum(counts, 1e-12)[:, None]
+        return jnp.where(counts[:, None] > 1e-8, new, centers), None
+
+    centers, _ = lax.scan(lloyd, centers, None, length=iters)
+    return centers, assign(centers)
+
+
+def init_mixture(config: CFlowHMMConfig, key, z: Array, weights: Array) -> MixtureParams:
+    """Mixture base started from weighted k-means of each state's base points.
+
+    z: (N, K, D) every keyframe pushed through every state's starting flow; weights: (N, K).
+    Means: the k-means centres; log-scales: the per-component weighted std (floored at 0.1,
+    at most 1); logits: log of the component weight shares (+ a small floor).
+    """
+    m = config.base_components
+    n, k, d = z.shape
+    # Hard responsibilities so that k-means sees only the state's own keyframes (soft ones,
+    # e.g. from k-means init, are one-hot anyway).
+    w = weights * (weights >= 0.5 * jnp.max(weights, axis=1, keepdims=True))
+
+    def one_state(key, zk, wk):
+        centers, onehot = _weighted_kmeans(key, zk, wk, m)
+        cw = onehot * wk[:, None]  # (N, M)
+        counts = cw.sum(0)
+        var = jnp.einsum("nm,nmd->md", cw, (zk[:, None] - centers[None]) ** 2) / jnp.maximum(counts, 1e-12)[:, None]
+        std = jnp.clip(jnp.sqrt(jnp.where(counts[:, None] > 1e-8, var, 1.0)), 0.1, 1.0)
+        share = counts / jnp.maximum(counts.sum(), 1e-12)
+        logits = jnp.log(jnp.where(counts.sum() > 1e-8, share, 1.0 / m) + 0.05)
+        floor = math.log(config.min_scale)
+        raw = floor + _softplus_inverse(jnp.log(std) - floor)
+        return MixtureParams(logits=logits, means=centers, log_scales=raw)
+
+    keys = jax.random.split(key, k)
+    return jax.vmap(one_state, in_axes=(0, 1, 1))(keys, z, w)
 
 
 @functools.partial(jax.jit, static_argnums=0)
 def init_params(config: CFlowHMMConfig, key, x: Array, weights: Array) -> CFlowParams:
     """Identity couplings; for base="gaussian_init" the affine layer is the Gaussian of the weighted moments."""
     k, d = weights.shape[1], x.shape[1]
+    if config.base_components > 1:
+        # Split off the mixture's key: base_components = 1 draws exactly the couplings it always did.
+        key, k_mix = jax.random.split(key)
     couplings = coupling.init_couplings(key, d, k, config.num_layers, config.hidden_width, config.hidden_layers, x.dtype)
     if config.base == "standard":
-        return CFlowParams(couplings=couplings)
-    start = GaussianParams(jnp.zeros((k, d), x.dtype), jnp.broadcast_to(jnp.eye(d, dtype=x.dtype), (k, d, d)))
-    g = weighted_moments(x, weights, config.min_covar, config.covariance_prior, start)
-    return CFlowParams(couplings=couplings, affine=affine_from_gaussian(config, g.means, g.scale_trils))
+        params = CFlowParams(couplings=couplings)
+    else:
+        start = GaussianParams(jnp.zeros((k, d), x.dtype), jnp.broadcast_to(jnp.eye(d, dtype=x.dtype), (k, d, d)))
+        g = weighted_moments(x, weights, config.min_covar, config.covariance_prior, start)
+        params = CFlowParams(couplings=couplings, affine=affine_from_gaussian(config, g.means, g.scale_trils))
+    if config.base_components > 1:
+        z, _ = state_inverse(config, params, x[:, None, :], jnp.eye(k, dtype=x.dtype))  # (N, K, D)
+        params = params.replace(mixture=init_mixture(config, k_mix, z, weights))
+    return params
 
 
 def log_prob(config: CFlowHMMConfig, params: CFlowParams, x: Array) -> Array:
@@ -187,11 +321,12 @@ def log_prob(config: CFlowHMMConfig, params: CFlowParams, x: Array) -> Array:
 
 
 def _decay_mask(params: CFlowParams) -> Array:
-    """Weight decay on the coupling networks (toward the identity flow), not on the affine layer."""
+    """Weight decay on the coupling networks (toward the identity flow), not on the affine layer or the mixture base."""
     return coupling.flat_mask(
         CFlowParams(
             couplings=jax.tree_util.tree_map(lambda a: jnp.ones(a.shape, bool), params.couplings),
             affine=jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, bool), params.affine),
+            mixture=jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, bool), params.mixture),
         )
     )
 
@@ -216,9 +351,16 @@ def m_step(config: CFlowHMMConfig, params: CFlowParams, opt_state, x: Array, wei
 
 
 def sample(config: CFlowHMMConfig, params: CFlowParams, key, states: Array) -> Array:
-    """One draw of x | s for each of states (N,) int -> (N, D): base draw, then the forward flow."""
-    z = jax.random.normal(key, (states.shape[0], params.dim), params.couplings.w_out.dtype)
+    """One draw of x | s for each of states (N,) int -> (N, D): base draw (for a mixture base:
+    a component, then z from it), then the forward flow."""
+    k_z, k_comp = jax.random.split(key) if params.mixture is not None else (key, None)
+    z = jax.random.normal(k_z, (states.shape[0], params.dim), params.couplings.w_out.dtype)
     codes = jax.nn.one_hot(states, config.num_states, dtype=z.dtype)
+    if params.mixture is not None:
+        mix = params.mixture
+        comp = jax.random.categorical(k_comp, mix.logits[states])  # (N,)
+        sigma = jnp.exp(mixture_log_scales(config, mix))[states, comp]  # (N, D)
+        z = mix.means[states, comp] + sigma * z
     return jax.vmap(lambda zi, c: state_forward(config, params, zi, c))(z, codes)
 
 
@@ -238,6 +380,10 @@ def from_gaussian_hmm(config: CFlowHMMConfig, gaussian_model, key=None):
 
     if not isinstance(config, CFlowHMMConfig) or config.base != "gaussian_init":
         raise ValueError("from_gaussian_hmm needs a CFlowHMMConfig with base='gaussian_init'")
+    if config.base_components != 1:
+        raise ValueError(
+            "from_gaussian_hmm needs base_components=1 (a mixture base is started from the data: use cj.fit)"
+        )
     if not isinstance(gaussian_model.config, GaussianHMMConfig):
         raise ValueError(f"gaussian_model must be a Gaussian HMM; got a {type(gaussian_model.config).__name__} model")
     if gaussian_model.num_states != config.num_states:

@@ -32,12 +32,17 @@ FITS = ("in-sample", "cross-fit")
 
 @dataclasses.dataclass(frozen=True)
 class MonitoringProtocol:
-    """What to run. shapes: names, or tuples of names pooled as one skill (multi-object)."""
+    """What to run. shapes: names, or tuples of names pooled as one skill (multi-object).
 
-    shapes: tuple = ("Angle", "CShape", "Sine", "Multi_Models_1")
-    models: tuple = ("hmm", "genhmm-2", "genhmm-5", "cflow", "hmmlearn")
+    The default is sized for ``make demo`` (about 10 minutes on 2 cores): two shapes, one of
+    them multi-modal, 2 repeats, K in {3, 5, 7, 9}, GenHMM-5 left to ``--full``
+    (FULL_PROTOCOL: 11 shapes, K = 3..9, 5 repeats, every model kind).
+    """
+
+    shapes: tuple = ("Angle", "Multi_Models_1")
+    models: tuple = ("hmm", "genhmm-2", "cflow", "hmmlearn")
     num_states: tuple = (3, 5, 7, 9)
-    repeats: int = 3
+    repeats: int = 2
     train_fraction: float = 0.3
     seed: int = 0
     cross_fit: bool = True
@@ -52,6 +57,7 @@ class MonitoringProtocol:
 
 FULL_PROTOCOL = MonitoringProtocol(
     shapes=("Angle", "CShape", "GShape", "JShape", "Leaf_1", "Sine", "Snake", "Multi_Models_1", "Multi_Models_2", "Multi_Models_3", "Multi_Models_4"),
+    models=("hmm", "genhmm-2", "genhmm-5", "cflow", "hmmlearn"),
     num_states=tuple(range(3, 10)),
     repeats=5,
 )
