@@ -307,7 +307,7 @@ def fit_monitor(
     positives,
     negatives="reversed",
     features: str = "2d",
-    cross_fit: bool = False,
+    cross_fit: bool | str = "auto",
     groups=None,
     num_folds: int | None = None,
     key=None,
@@ -321,6 +321,10 @@ def fit_monitor(
     negatives: Demos of failures (near-misses), or "reversed" for ``positives.reversed()``.
     features: "1d" (threshold on f_1 + f_2) or "2d" (logistic regression on (f_1, f_2)).
     cross_fit: score the training sequences out of fold (see the module docstring).
+        "auto" (default): cross-fit when ``groups`` are given and name at least two
+        demonstrations, else in-sample. Measured on LASA (README, Monitoring), out-of-fold
+        features lift the 2-D near-miss monitor from 0.51 to 0.86 mean macro-F1 for the
+        C-FlowHMM and from 0.69 to 0.76 for the Gaussian HMM.
     groups: (pos_ids, neg_ids), the demonstration id of every positive / negative sequence
         (required with cross_fit; neg_ids may be None when negatives="reversed").
     num_folds: folds over the distinct positive demo ids (default: one per id, i.e.
@@ -347,6 +351,10 @@ def fit_monitor(
     if not l2 >= 0:
         raise ValueError(f"l2 must be >= 0; got {l2}")
 
+    if cross_fit == "auto":
+        cross_fit = groups is not None and len(np.unique(np.asarray(groups[0]))) >= 2
+    elif not isinstance(cross_fit, bool):
+        raise ValueError(f"cross_fit must be True, False or 'auto'; got {cross_fit!r}")
     num_refits = 0
     if cross_fit:
         if groups is None:

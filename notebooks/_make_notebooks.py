@@ -12,6 +12,7 @@ Edit the cells here, not in the .ipynb files, and regenerate.
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import sys
 import textwrap
@@ -534,7 +535,7 @@ MONITORING = [
         fig, ax = plt.subplots(figsize=(7, 4.6))
         scatter(ax, feats, f"{name}: monitoring features and decision boundaries")
         boundaries(ax, lines)
-        ax.legend(fontsize=7, loc="lower right", ncol=2)
+        ax.legend(fontsize=7, loc="center left", ncol=2)
         boundary_fig = fig
         plt.show()
         """
@@ -648,7 +649,7 @@ MONITORING = [
         dec = np.asarray(mon_cf.decide(grid)).reshape(gx.shape)
         axes[0].contour(gx, gy, dec, levels=[0.0], colors=["k"], linewidths=2.2)
         axes[0].plot([], [], "k-", lw=2.2, label=f"2d, near-miss, cross-fitted (F1 {f1_cf:.2f})")
-        axes[0].legend(fontsize=6, loc="lower right", ncol=2)
+        axes[0].legend(fontsize=6, loc="center left", ncol=2)
         for r, (label, color) in enumerate([("success", "C0"), ("near-miss", "C3")]):
             n = int(pair.lengths[r])
             dec = np.asarray(online.decision[r, :n])
@@ -695,6 +696,7 @@ SWEEPS = [
         from IPython.display import Markdown, display
 
         import cflow_jax as cj
+        from cflow_jax.monitor import fit_monitor_from_features
 
         print("cflow_jax", cj.__version__, "| jax", jax.__version__, "| devices:", jax.devices())
         """,
@@ -705,7 +707,12 @@ SWEEPS = [
         ## 1. A sweep over the number of hidden states
 
         Source skill: LASA **JShape**, 2 of 7 demonstrations for training. We sweep K = 3..6 with 2 seeds for
-        the Gaussian HMM (8 members in one program) and pass the held-out successes as `held_out`.
+        the Gaussian HMM (8 members in one program) and pass the held-out successes as `held_out`. Member
+        (K, seed) is exactly `cj.fit(cfg.replace(num_states=K), demos, key=jax.random.PRNGKey(seed))`.
+
+        The default initialisation (`init="segments"`: every sequence split left to right into K segments)
+        does not depend on the key, so for the Gaussian HMM all seeds would give the same model; with
+        `init="kmeans"` (k-means++ seeding) the seed picks the starting point.
         """
     ),
     code(
@@ -715,7 +722,7 @@ SWEEPS = [
         src_train, src_test = cj.datasets.train_test_split(source, jax.random.PRNGKey(1))
 
         t0 = time.perf_counter()
-        res = cj.sweep(cj.GaussianHMMConfig(num_states=3), src_train.success,
+        res = cj.sweep(cj.GaussianHMMConfig(num_states=3, init="kmeans"), src_train.success,
                        num_states=range(3, 7), seeds=range(2), held_out=src_test.success)
         print(res, f"in {time.perf_counter() - t0:.1f} s")
         print("EM iterations per member (K x seed):\\n", np.asarray(res.iterations))
@@ -743,10 +750,11 @@ SWEEPS = [
     ),
     md(
         """
-        The training log-likelihood keeps rising with K (more states fit the 12 training sequences more
-        closely), while the held-out log-likelihood flattens or drops: the gap is over-fitting, and the
-        flat part is where the choice of K does not matter much — robustness to K is what the thesis
-        measures across K = 3..9. Any member is available as an ordinary model with exactly K states:
+        Dots and squares are the two seeds, lines their mean. Both curves climb from K = 3 to K = 4 and then
+        change little: past four states the choice of K hardly matters, which is the robustness to K the
+        thesis measures over K = 3..9. The gap between the curves is what fitting 12 sequences from only two
+        demonstrations costs on new ones. `res.best("held_out")` picks the member with the highest held-out
+        log-likelihood, and any member comes out as an ordinary model with exactly K states:
         """
     ),
     code(
@@ -767,12 +775,15 @@ SWEEPS = [
         for training (`train_fraction=0.15`, the thesis' transfer protocol) — 6 keyframe sequences. We compare
 
         * **fine-tuned**: a C-FlowHMM fitted on the source's training demos, then `cj.fine_tune`d on the
-          target demo (EM continues from the source parameters and keeps the source's standardisation);
+          target demo (EM continues from the source parameters and keeps the source's standardisation) —
+          once briefly (`max_iters=3`) and once to convergence;
         * **target only**: a C-FlowHMM fitted on the target demo alone;
         * **source only**: the source model used as is.
 
         Each is scored by a 2-D monitor with near-miss negatives of the target's training demo, on the
-        target's 6 held-out demonstrations (successes vs near-misses).
+        target's 6 held-out demonstrations (successes vs near-misses). To score each model once, we compute
+        the features of all target sequences in one batch and fit the classifier with
+        `cflow_jax.monitor.fit_monitor_from_features` — what `cj.fit_monitor` does after scoring.
         """
     ),
     code(
@@ -781,26 +792,41 @@ SWEEPS = [
         tgt_train, tgt_test = cj.datasets.train_test_split(target, jax.random.PRNGKey(2), train_fraction=0.15)
         print("target training demos:", np.unique(tgt_train.success_ids), f"({len(tgt_train.success)} sequences)")
 
-        tgt_test_batch = tgt_test.success.concatenate(tgt_test.near_miss)
+        # Every target sequence in one batch: each model is scored by one compiled call.
+        parts = [tgt_train.success, tgt_train.near_miss, tgt_test.success, tgt_test.near_miss]
+        tgt_all = parts[0].concatenate(parts[1]).concatenate(parts[2]).concatenate(parts[3])
+        edges = np.cumsum([0] + [len(p) for p in parts])
         y_true = np.r_[np.ones(len(tgt_test.success), bool), np.zeros(len(tgt_test.near_miss), bool)]
 
         def monitor_f1(model):
-            mon = cj.fit_monitor(model, tgt_train.success, tgt_train.near_miss, features="2d")
-            return cj.metrics.macro_f1(y_true, np.asarray(mon.predict(model, tgt_test_batch)))
+            \"\"\"Test macro-F1 of a 2-D monitor fitted on the target's training successes vs near-misses.
+
+            The same as cj.fit_monitor(model, tgt_train.success, tgt_train.near_miss) followed by
+            mon.predict(model, test demos), with the features computed once for all sequences.
+            \"\"\"
+            f = np.asarray(cj.monitor_features(model, tgt_all))
+            mon = fit_monitor_from_features(f[edges[0]:edges[1]], f[edges[1]:edges[2]], features="2d")
+            return cj.metrics.macro_f1(y_true, np.asarray(mon.decide(f[edges[2]:])) >= 0)
 
         K = 5
         cfg = cj.CFlowHMMConfig(num_states=K)
         t0 = time.perf_counter()
         src_flow = cj.fit(cfg, src_train.success, key=key)
+        brief = cj.fine_tune(src_flow, tgt_train.success, key=key, max_iters=3)
         tuned = cj.fine_tune(src_flow, tgt_train.success, key=key)
         alone = cj.fit(cfg, tgt_train.success, key=key)
-        print(f"three C-FlowHMM fits in {time.perf_counter() - t0:.1f} s; fine-tune ran {int(tuned.info.iterations)} EM iterations")
+        print(f"four C-FlowHMM fits in {time.perf_counter() - t0:.1f} s; "
+              f"the full fine-tune ran {int(tuned.info.iterations)} EM iterations")
 
-        transfer_f1 = {
-            "C-FlowHMM fine-tuned": monitor_f1(tuned),
-            "C-FlowHMM target only": monitor_f1(alone),
-            "C-FlowHMM source only": monitor_f1(src_flow),
+        transfer_models = {
+            "C-FlowHMM source only": src_flow,
+            "C-FlowHMM fine-tuned, 3 EM iterations": brief,
+            "C-FlowHMM fine-tuned to convergence": tuned,
+            "C-FlowHMM target only": alone,
         }
+        transfer_f1 = {name: monitor_f1(model) for name, model in transfer_models.items()}
+        for name, value in transfer_f1.items():
+            print(f"{name:40s} test macro-F1 {value:.3f}")
         """
     ),
     md(
@@ -821,28 +847,35 @@ SWEEPS = [
         hmm_alone = cj.fit(cj.GaussianHMMConfig(num_states=K), tgt_train.success, key=key)
         print(f"states: source {src_hmm.num_states} -> after traversal {traversed.num_states}")
 
-        transfer_f1.update({
-            "Gaussian HMM, state traversal": monitor_f1(traversed),
-            "Gaussian HMM target only": monitor_f1(hmm_alone),
-            "Gaussian HMM source only": monitor_f1(src_hmm),
-        })
+        gaussians = {
+            "Gaussian HMM source only": src_hmm,
+            "Gaussian HMM, state traversal": traversed,
+            "Gaussian HMM target only": hmm_alone,
+        }
+        transfer_models.update(gaussians)
+        transfer_f1.update({name: monitor_f1(model) for name, model in gaussians.items()})
         rows = ["| model (JShape → JShape_2, 1 target demo) | states | test macro-F1 |", "|---|---|---|"]
-        states = {"C-FlowHMM fine-tuned": tuned, "C-FlowHMM target only": alone, "C-FlowHMM source only": src_flow,
-                  "Gaussian HMM, state traversal": traversed, "Gaussian HMM target only": hmm_alone,
-                  "Gaussian HMM source only": src_hmm}
         for name, value in transfer_f1.items():
-            rows.append(f"| {name} | {states[name].num_states} | {value:.3f} |")
+            rows.append(f"| {name} | {transfer_models[name].num_states} | {value:.3f} |")
         display(Markdown("\\n".join(rows)))
         """
     ),
     md(
         """
-        Reading the table: one target demonstration is very little data, so a model trained on it alone
-        knows only one way of performing the skill; starting from the source skill brings in what the two
-        motions share. The source model alone is a reference point for how similar the two skills are.
-        Numbers here come from **one** split and one seed — the thesis protocol averages repeats and K values
-        (`cflow-jax` experiments, `cflow_jax/experiments/transfer.py`); treat single numbers as an example,
-        not as a ranking.
+        **Reading the table** (one split, one seed: an example, not a ranking — the thesis-style runs in
+        `cflow_jax/experiments/transfer.py` average repeats and K). In this run the models that were *not*
+        fitted to the single target demonstration — the source models used as they are — give the best
+        monitors; the models that EM fitted to that one demonstration for long — fine-tuned to convergence,
+        or trained on it alone — are much worse, and the brief 3-iteration fine-tune lies in between. It is
+        the effect notebook 02 found: the
+        monitor is fitted on the features of the very sequences the model was trained on, and with one
+        demonstration those are extremely over-confident, so held-out successes are rejected. Cross-fitting
+        would need at least two target demonstrations. With one, keep fine-tuning short (`max_iters`): early
+        stopping keeps the model close to the source skill and adapts it only a little.
+
+        State Traversal kept the source's states (moving those that explain target keyframes) and opened a
+        new state where no source state fitted; its transition and end probabilities were then learned on
+        the target demonstration alone, which brings the same over-confidence.
 
         Where the traversed model's extra states went: the source states (moved) and the new ones, over the
         target demonstration.
@@ -910,6 +943,9 @@ NOTEBOOKS = {
 
 
 def build(name: str, cells) -> nbformat.NotebookNode:
+    cells = copy.deepcopy(cells)
+    for i, cell in enumerate(cells):
+        cell["id"] = f"{Path(name).stem.split('_')[0]}-{i:02d}"  # stable ids: regenerating gives no diff
     nb = new_notebook(cells=cells)
     nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
     nb.metadata["language_info"] = {"name": "python"}

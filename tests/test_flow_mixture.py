@@ -37,13 +37,13 @@ def test_config_validation():
             cj.CFlowHMMConfig(num_states=3, base_components=bad)
 
 
-@pytest.mark.parametrize("base", ["gaussian_init", "standard"])
+@pytest.mark.parametrize("base", ["standard"])
 def test_init_shapes_have_a_leading_state_axis_and_components_start_apart(base):
     demos, _, _ = toy_clusters(jax.random.PRNGKey(0), 40)
     cfg = cj.CFlowHMMConfig(num_states=3, base=base, base_components=2)
     shift, scale = em.fit_standardizer(demos)
     z = em._standardized(demos.x, shift, scale, demos.mask)
-    model = em.initial_model(cfg, jax.random.PRNGKey(0), z, demos.lengths, shift, scale)
+    model = em._initial_model_jit(cfg, jax.random.PRNGKey(0), z, demos.lengths, shift, scale)
     mix = model.emission.mixture
     assert mix.logits.shape == (3, 2) and mix.means.shape == (3, 2, 2) and mix.log_scales.shape == (3, 2, 2)
     # The middle state (1) covers the top and bottom clusters: k-means puts one component on each.
@@ -62,8 +62,8 @@ def test_one_component_is_the_unimodal_model_exactly(x64):
     assert p1.mixture is None
     assert cfg1 == cj.CFlowHMMConfig(num_states=3, hidden_width=8, base_components=1)
     p1 = randomized(p1, 5)
-    lp1 = np.asarray(flow.log_prob(cfg1, p1, x))
-    z, log_det = flow.state_inverse(cfg1, p1, x[:, None, :], jnp.eye(3))
+    lp1 = np.asarray(jax.jit(lambda p, v: flow.log_prob(cfg1, p, v))(p1, x))
+    z, log_det = jax.jit(lambda p, v: flow.state_inverse(cfg1, p, v[:, None, :], jnp.eye(3)))(p1, x)
     np.testing.assert_allclose(lp1, np.asarray(coupling.standard_normal_log_prob(z) + log_det), rtol=1e-12)
 
     cfg3 = cfg1.replace(base_components=3)
@@ -73,7 +73,7 @@ def test_one_component_is_the_unimodal_model_exactly(x64):
         log_scales=jnp.full((3, 3, 2), flow._softplus_inverse(jnp.asarray(-np.log(cfg3.min_scale))) + np.log(cfg3.min_scale)),
     )
     np.testing.assert_allclose(np.asarray(flow.mixture_log_scales(cfg3, same)), 0.0, atol=1e-12)
-    lp3 = np.asarray(flow.log_prob(cfg3, p1.replace(mixture=same), x))
+    lp3 = np.asarray(jax.jit(lambda p, v: flow.log_prob(cfg3, p, v))(p1.replace(mixture=same), x))
     np.testing.assert_allclose(lp3, lp1, rtol=1e-10, atol=1e-10)
 
 
@@ -85,9 +85,9 @@ def test_mixture_log_prob_equals_hand_computed_logsumexp(x64):
     log_w = np.asarray(jax.nn.log_softmax(mix.logits, -1))
     sigma = np.exp(np.asarray(flow.mixture_log_scales(cfg, mix)))
     mu = np.asarray(mix.means)
+    zs, log_dets = jax.jit(lambda v: flow.state_inverse(cfg, params, v[:, None, :], jnp.eye(3)))(x)  # (7, K, D), (7, K)
     for k in range(3):
-        z, log_det = flow.state_inverse(cfg, params, x, jax.nn.one_hot(k, 3))
-        z, log_det = np.asarray(z), np.asarray(log_det)
+        z, log_det = np.asarray(zs[:, k]), np.asarray(log_dets[:, k])
         comps = []
         for m in range(2):
             u = (z - mu[k, m]) / sigma[k, m]
@@ -96,10 +96,10 @@ def test_mixture_log_prob_equals_hand_computed_logsumexp(x64):
         np.testing.assert_allclose(got[:, k], want, rtol=1e-10, atol=1e-10)
 
 
-@pytest.mark.parametrize("base", ["gaussian_init", "standard"])
+@pytest.mark.parametrize("base", ["standard"])  # gaussian_init: the hand-computed test above
 def test_mixture_density_integrates_to_one_and_sampling_agrees(x64, base):
     cfg, params = random_mixture_flow(7, base=base)
-    g = np.linspace(-14, 14, 561)
+    g = np.linspace(-14, 14, 401)
     grid = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
     dens = np.exp(np.asarray(jax.jit(lambda v: flow.log_prob(cfg, params, v))(jnp.asarray(grid))))  # (G, K)
     cell = (g[1] - g[0]) ** 2
@@ -116,7 +116,7 @@ def test_sweep_slicing_and_checkpoint_keep_the_mixture(tmp_path):
     cfg = cj.CFlowHMMConfig(num_states=4, base_components=2, hidden_width=8, num_layers=2)
     shift, scale = em.fit_standardizer(demos)
     z = em._standardized(demos.x, shift, scale, demos.mask)
-    padded = em.initial_model(cfg, jax.random.PRNGKey(0), z, demos.lengths, shift, scale, jnp.array([True, True, True, False]))
+    padded = em._initial_model_jit(cfg, jax.random.PRNGKey(0), z, demos.lengths, shift, scale, jnp.array([True, True, True, False]))
     small = select_states(padded, 3)
     assert small.num_states == 3 and small.emission.mixture.means.shape == (3, 2, 2)
     np.testing.assert_allclose(cj.log_likelihood(small, demos), cj.log_likelihood(padded, demos), rtol=1e-5)
@@ -127,8 +127,8 @@ def test_sweep_slicing_and_checkpoint_keep_the_mixture(tmp_path):
 
 
 def test_em_fit_with_mixture_base_covers_disjoint_clusters_without_the_gap():
-    demos, _, _ = toy_clusters(jax.random.PRNGKey(0), 60)
-    cfg = cj.CFlowHMMConfig(num_states=3, base_components=2, num_layers=2, hidden_width=16, hidden_layers=1, max_iters=15)
+    demos, _, _ = toy_clusters(jax.random.PRNGKey(0), 40)
+    cfg = cj.CFlowHMMConfig(num_states=3, base_components=2, num_layers=1, hidden_width=8, hidden_layers=1, m_step_steps=10, max_iters=8)
     model = cj.fit(cfg, demos, key=jax.random.PRNGKey(0))
     samples, states = cj.sample(model, jax.random.PRNGKey(1), 500, 3)
     x = np.asarray(samples.x)

@@ -20,15 +20,19 @@ CELL_TIMEOUT_S = 300
 @pytest.mark.notebook
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs(path: Path, record_property, monkeypatch):
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
-    pytest.importorskip("ipykernel")
+    # nbformat, nbclient and ipykernel are dev dependencies (pyproject): missing ones fail the test.
+    import ipykernel  # noqa: F401  (provides the "python3" kernel)
+    import nbclient
+    import nbclient.exceptions
+    import nbformat
 
     # The kernel inherits this process' environment: CPU JAX (as in conftest), and the
     # notebooks do not rewrite the README images (only notebooks/_make_notebooks.py --execute does).
     monkeypatch.setenv("JAX_PLATFORMS", os.environ.get("JAX_PLATFORMS", "cpu"))
     monkeypatch.delenv("CFLOW_JAX_WRITE_IMAGES", raising=False)
-    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
+    # Kernel "python3" = the kernel spec of this environment (whose "python" jupyter_client maps to
+    # sys.executable), not one a user-level Jupyter directory may hold for another interpreter.
+    monkeypatch.setenv("JUPYTER_PREFER_ENV_PATH", "1")
 
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(

@@ -13,6 +13,9 @@ disjoint modes.
   gap_fraction_middle: the same among keyframes emitted by the middle state(s) (the states
       whose samples have mean |x| < 1.5);
   held_out_ll_per_keyframe: sum of forward log-likelihoods of fresh toy sequences / their keyframes;
+  off_cluster_fraction: fraction of sampled keyframes more than 3 std (0.9) from every true
+      cluster centre (true data: exp(-4.5) = 1.1 %); catches a bridge of mass that curves
+      around the gap box instead of through it;
   mean_dist_to_centre: mean distance of sampled keyframes to their nearest true cluster centre
       (true data: 0.3 sqrt(pi/2) = 0.376); well below it means the samples collapse onto the modes.
 
@@ -84,6 +87,7 @@ def sample_metrics(x, states, num_states: int) -> dict:
         "gap_fraction_middle": gap_fraction(x[mid]) if mid.any() else float("nan"),
         "middle_states": middle,
         "mean_dist_to_centre": float(dist.mean()),
+        "off_cluster_fraction": float(np.mean(dist > 3 * TOY_STD)),
         "num_keyframes": int(len(x)),
     }
 
@@ -103,6 +107,7 @@ def run_disjoint(
     guided_keep: float = 0.1,
     components: int = 2,
     base: str = "gaussian_init",
+    restarts: int = 3,
     return_models: bool = True,
     **config_overrides,
 ) -> dict:
@@ -114,6 +119,9 @@ def run_disjoint(
     Likelihood-guided sampling (the thesis' weak fix): draw ``guided_pool`` sequences from the
     unimodal K=3 model and keep the ``guided_keep`` fraction with the highest log p(x).
     components, base, config_overrides: the models' settings (``variant_configs``).
+    restarts: every variant is fitted from this many keys and the fit with the highest final
+    training log-likelihood is kept (the EM program compiles once per config, so extra
+    restarts cost well under a second each here); it guards K=4 against a bad k-means start.
 
     Returns {"results": {variant: metrics}, "settings": {...}, "seconds": ..., and with
     return_models: "models", "samples" (variant -> (N, T, 2) array), "train" (Demos)}.
@@ -130,7 +138,9 @@ def run_disjoint(
     results, models, samples = {}, {}, {}
     for name, cfg in configs.items():
         t = time.perf_counter()
-        model = cj.fit(cfg, train, key=k_fit)
+        fits = [cj.fit(cfg, train, key=jax.random.fold_in(k_fit, r)) for r in range(max(1, restarts))]
+        final = [float(np.asarray(m.info.trace)[int(m.info.iterations) - 1]) for m in fits]
+        model = fits[int(np.nanargmax(final))]
         fit_s = time.perf_counter() - t
         s, st = cj.sample(model, k_sample, num_samples, length)
         ll = _per_keyframe(model, test)
@@ -139,7 +149,8 @@ def run_disjoint(
             "base": cfg.base,
             "base_components": cfg.base_components,
             "held_out_ll_per_keyframe": ll,
-            "train_ll_per_keyframe": _per_keyframe(model, train),
+            "train_ll_per_keyframe": max(final) / length,  # the E-step's value at the last iteration
+            "restart_train_ll_per_keyframe": [f / length for f in final],
             "em_iterations": int(model.info.iterations),
             "fit_seconds": fit_s,
             **sample_metrics(s.x, st, cfg.num_states),
@@ -173,6 +184,7 @@ def run_disjoint(
             "guided_pool": guided_pool,
             "guided_keep": guided_keep,
             "components": components,
+            "restarts": restarts,
             "base": base,
             "config_overrides": config_overrides,
             "gap_region": TOY_GAP_REGION._asdict(),
@@ -187,9 +199,10 @@ def run_disjoint(
 
 def summary_rows(result: dict) -> tuple[list[str], list[list]]:
     """(header, rows) of the table of gap fractions and held-out log-likelihoods."""
-    header = ["model", "K", "gap fraction (all)", "gap fraction (middle state)", "held-out log-lik / keyframe", "mean dist. to centre"]
+    header = ["model", "K", "gap fraction (all)", "gap fraction (middle state)", "off-cluster fraction", "held-out log-lik / keyframe", "mean dist. to centre"]
+    pct = lambda v: f"{100 * v:.2f} %"
     rows = [
-        [n, r["num_states"], r["gap_fraction"], r["gap_fraction_middle"], r["held_out_ll_per_keyframe"], r["mean_dist_to_centre"]]
+        [n, r["num_states"], pct(r["gap_fraction"]), pct(r["gap_fraction_middle"]), pct(r["off_cluster_fraction"]), r["held_out_ll_per_keyframe"], r["mean_dist_to_centre"]]
         for n, r in result["results"].items()
     ]
     return header, rows
