@@ -46,7 +46,10 @@ def f1_against_k(curves: Mapping[str, tuple[Sequence[int], Sequence[float], Sequ
 
 
 def log_likelihood_traces(traces: Mapping[str, Sequence[float]], stop_iteration: int | None = None, title: str = "", ax=None):
-    """Mean per-keyframe log-likelihood against EM iteration, one line per data set (figure 5.9)."""
+    """Log-likelihood per keyframe against EM iteration, one line per fit or data set (figure 5.9).
+
+    traces: name -> values (divide ``model.info.trace``, a per-demo mean, by the mean length,
+    and drop its NaN tail past ``model.info.iterations``)."""
     plt = _pyplot()
     fig, ax = (ax.figure, ax) if ax is not None else plt.subplots(figsize=(5.5, 3.8))
     for name, values in traces.items():

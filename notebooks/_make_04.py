@@ -12,41 +12,18 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import textwrap
 import time
 from pathlib import Path
 
 import nbformat
-from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+from nbformat.v4 import new_notebook
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from _make_notebooks import INSTALL, code, md  # noqa: E402  (shared cell helpers)
+
 NAME = "04_disjoint_clusters.ipynb"
 
-
-def md(text: str):
-    return new_markdown_cell(textwrap.dedent(text).strip("\n"))
-
-
-def code(*parts: str):
-    return new_code_cell("\n\n".join(textwrap.dedent(p).strip("\n") for p in parts))
-
-
-INSTALL = code(
-    """
-    # Colab / hosted notebooks: install cflow_jax if it is not importable (a no-op otherwise).
-    import importlib.util, pathlib, sys
-
-    if importlib.util.find_spec("cflow_jax") is None:
-        repo = next((p for p in (pathlib.Path.cwd(), *pathlib.Path.cwd().parents)
-                     if (p / "pyproject.toml").exists() and (p / "cflow_jax").is_dir()), None)
-        if repo is not None:
-            %pip install -q -e {repo}
-            sys.path.insert(0, str(repo))  # the editable install is seen only after a restart
-        else:
-            print("cflow_jax is not installed: clone its repository, run `pip install -e .` "
-                  "in it (or upload it and `%pip install -e /path/to/repo`), then restart the kernel.")
-    """
-)
 
 IMAGE_HELPER = """
     def save_readme_image(fig, name):

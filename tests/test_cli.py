@@ -64,7 +64,7 @@ def test_experiment_monitoring_writes_results_and_resumes(tmp_path, capsys):
     entry = summary["models"]["hmm"]["3"]
     for key in ("f1/nm/2d/in-sample", "f1/nm/2d/cross-fit", "f1/reversed/1d/in-sample"):
         assert 0.0 <= entry[key]["mean"] <= 1.0
-    assert (out / "table.md").exists() and list(out.glob("f1_vs_k_*.png"))
+    assert (out / "table.md").exists() and list(out.glob("f1_vs_k_*.png")) and (out / "em_traces.png").exists()
     lines = (out / "results.jsonl").read_text().splitlines()
     with pytest.raises(FileExistsError):
         main(args)

@@ -135,6 +135,9 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
         if info is not None:
             rec["iterations"] = int(info.iterations)
             rec["converged"] = bool(info.converged)
+            mean_length = float(np.mean(np.asarray(train.success.lengths)))
+            trace = np.asarray(info.trace, np.float64)[: rec["iterations"]] / mean_length
+            rec["trace_per_kf"] = [float(v) for v in trace]
         num_test = (len(test.success), len(test.near_miss))
         for neg in NEGATIVES:
             for feat in FEATURES:
@@ -268,3 +271,29 @@ def write_outputs(summary: dict, out: Path, title: str) -> None:
         if curves:
             fig = plots.f1_against_k(curves, title=f"{title}: {metric[3:].replace('/', ', ')}")
             plots.save(fig, out / f"f1_vs_k_{metric[3:].replace('/', '_')}.png")
+    write_trace_plot(out, title)
+
+
+def write_trace_plot(out: Path, title: str) -> None:
+    """Training log-likelihood per keyframe against EM iteration for the first unit of every
+    model kind at its middle K (thesis figure 5.9), from ``results.jsonl``."""
+    import json
+
+    from cflow_jax import plots
+
+    traces = {}
+    with open(out / "results.jsonl") as f:
+        records = [json.loads(line) for line in f if line.strip()]
+    by_model: dict = {}
+    for r in records:
+        if "trace_per_kf" in r:
+            by_model.setdefault(r["key"]["model"], []).append(r)
+    for kind, rows in by_model.items():
+        first = [r for r in rows if r["key"]["shape"] == rows[0]["key"]["shape"] and r["key"]["repeat"] == rows[0]["key"]["repeat"]]
+        ks = sorted(r["key"]["K"] for r in first)
+        mid = ks[len(ks) // 2]
+        row = next(r for r in first if r["key"]["K"] == mid)
+        traces[f"{kind} (K={mid}, {row['key']['shape']}, {'criterion' if row['converged'] else 'cap'} at {row['iterations']})"] = row["trace_per_kf"]
+    if traces:
+        fig = plots.log_likelihood_traces(traces, title=f"{title}: EM traces (training successes)")
+        plots.save(fig, out / "em_traces.png")
