@@ -35,7 +35,7 @@ def test_perfect_and_zero_division():
 
 
 def test_matches_sklearn(rng):
-    sklearn_metrics = pytest.importorskip("sklearn.metrics")
+    from sklearn import metrics as sklearn_metrics
     for _ in range(20):
         y_true = rng.random(15) < 0.5
         y_pred = rng.random(15) < 0.5
