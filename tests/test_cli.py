@@ -84,3 +84,18 @@ def test_experiment_transfer_tiny(tmp_path, capsys):
     assert set(summary["traversal"]) == {"1", "2"}
     assert summary["traversal"]["1"]["transferred states"]["mean"] >= 5
     assert (out / "table.md").exists() and (out / "transfer_fine-tune.png").exists()
+
+
+def test_summary_averages_scalars_and_ignores_traces():
+    from cflow_jax.experiments.monitoring import MonitoringProtocol, summarize
+
+    protocol = MonitoringProtocol(shapes=("Angle",), models=("hmm",), num_states=(3,), repeats=2)
+    records = [
+        {"key": {"shape": "Angle", "model": "hmm", "repeat": r, "K": 3}, "failed": False, "converged": True,
+         "f1/nm/2d/in-sample": f1, "train_ll_per_kf": -1.0, "iterations": n, "trace_per_kf": [-2.0] * n}
+        for r, (f1, n) in enumerate([(0.5, 3), (1.0, 5)])
+    ]
+    entry = summarize(records, protocol)["models"]["hmm"]["3"]
+    assert entry["f1/nm/2d/in-sample"] == {"mean": 0.75, "std": 0.25}
+    assert entry["iterations"]["mean"] == 4.0 and entry["stopped_on_criterion"] == 2
+    assert "trace_per_kf" not in entry

@@ -205,7 +205,7 @@ def summarize(records: Sequence[dict], protocol: MonitoringProtocol) -> dict:
                 continue
             entry = {"n": len(rows), "failed": int(sum(r["failed"] for r in rows))}
             for metric in rows[0]:
-                if metric.startswith("f1/") or metric.endswith("_per_kf") or metric == "iterations":
+                if metric.startswith("f1/") or metric.endswith("_ll_per_kf") or metric == "iterations":
                     vals = np.array([r[metric] for r in rows if r.get(metric) is not None], float)
                     if vals.size:
                         entry[metric] = {"mean": float(vals.mean()), "std": float(vals.std())}
