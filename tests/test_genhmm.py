@@ -6,28 +6,8 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
+from conftest import SMALL_FLOW as SMALL, shapes_hmm
 from cflow_jax.emissions import genhmm
-
-SMALL = dict(num_layers=2, hidden_width=16, hidden_layers=1, m_step_steps=10, max_iters=40)
-
-
-def shapes_hmm(rng, num_sequences, noise=0.15):
-    """3 left-to-right states, 2-3 keyframes each: a banana, a ring, a flipped banana (2-D)."""
-    seqs = []
-    for _ in range(num_sequences):
-        points = []
-        for k, duration in enumerate(rng.integers(2, 4, size=3)):
-            for _ in range(duration):
-                u = rng.normal()
-                if k == 0:
-                    points.append([u - 4.0, 0.6 * u * u - 1.0 + noise * rng.normal()])
-                elif k == 1:
-                    a, r = rng.uniform(0, 2 * np.pi), 1.5 + noise * rng.normal()
-                    points.append([r * np.cos(a), r * np.sin(a)])
-                else:
-                    points.append([u + 4.0, -0.6 * u * u + 1.0 + noise * rng.normal()])
-        seqs.append(np.array(points))
-    return seqs
 
 
 def random_genhmm(seed, dim=2, num_states=3, num_components=2):
