@@ -91,3 +91,18 @@ def write_json(path: str, obj: dict) -> None:
     with open(path, "w") as f:
         json.dump(obj, f, indent=2, sort_keys=False)
         f.write("\n")
+
+
+# Pinned OpenBLAS settings some machines export; unset together so numpy picks its own kernel.
+OPENBLAS_PINS = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")
+
+# (label, env, unset) for timing hmmlearn / numpy with one OpenBLAS thread and with the default.
+HMMLEARN_THREAD_SETTINGS = (
+    ("OPENBLAS_NUM_THREADS=1", {"OPENBLAS_NUM_THREADS": "1"}, OPENBLAS_PINS),
+    ("default threads", {}, OPENBLAS_PINS + ("OPENBLAS_NUM_THREADS",)),
+)
+
+
+def spawn_self(script: str, args, timeout: float, env=None, unset=()) -> dict:
+    """Runs ``python script --worker ARGS...`` in a fresh process (see run_worker)."""
+    return run_worker([sys.executable, os.path.abspath(script), "--worker", *map(str, args)], env=env, unset=unset, timeout=timeout)

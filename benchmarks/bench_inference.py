@@ -38,7 +38,7 @@ import _timing  # noqa: E402
 
 FWD = dict(N=1000, T=200, D=16, K=9)
 EM = dict(N=200, T=100, D=8, K=9, iters=20)
-OPENBLAS_PINS = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")
+OPENBLAS_PINS = _timing.OPENBLAS_PINS
 
 
 # ----------------------------------------------------------------------------- data
@@ -385,15 +385,12 @@ WORKERS = {
 
 
 def _spawn(args, timeout, env=None, unset=()):
-    return _timing.run_worker([sys.executable, os.path.abspath(__file__), "--worker", *map(str, args)], env=env, unset=unset, timeout=timeout)
+    return _timing.spawn_self(__file__, args, timeout, env=env, unset=unset)
 
 
 def _hmmlearn_settings():
     """(label, env, unset) for the two thread settings."""
-    return [
-        ("OPENBLAS_NUM_THREADS=1", {"OPENBLAS_NUM_THREADS": "1"}, OPENBLAS_PINS),
-        ("default threads", {}, OPENBLAS_PINS + ("OPENBLAS_NUM_THREADS",)),
-    ]
+    return _timing.HMMLEARN_THREAD_SETTINGS
 
 
 def _best(entries, key):

@@ -37,7 +37,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _timing  # noqa: E402
 
 GAUSS = dict(R=30, T=8, D=8, K=list(range(3, 10)), seeds=5, iters=50)
-OPENBLAS_PINS = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")
+OPENBLAS_PINS = _timing.OPENBLAS_PINS
 
 
 # ----------------------------------------------------------------------------- data
@@ -222,7 +222,7 @@ WORKERS = {
 
 
 def _spawn(args, timeout, env=None, unset=()):
-    return _timing.run_worker([sys.executable, os.path.abspath(__file__), "--worker", *map(str, args)], env=env, unset=unset, timeout=timeout)
+    return _timing.spawn_self(__file__, args, timeout, env=env, unset=unset)
 
 
 def _median(entries, key="cold_s"):
@@ -252,10 +252,7 @@ def run_gaussian(args, tmp, results):
     warm_reps = 3 if args.quick else args.repeats
     ours = [_spawn(["ours_gauss", data, GAUSS["seeds"], warm_reps if i == 0 else 0], args.timeout) for i in range(cold_reps)]
     hmml = {}
-    for label, env, unset in [
-        ("OPENBLAS_NUM_THREADS=1", {"OPENBLAS_NUM_THREADS": "1"}, OPENBLAS_PINS),
-        ("default threads", {}, OPENBLAS_PINS + ("OPENBLAS_NUM_THREADS",)),
-    ]:
+    for label, env, unset in _timing.HMMLEARN_THREAD_SETTINGS:
         reps = 1 if args.quick else max(1, cold_reps - 1)
         hmml[label] = [_spawn(["hmmlearn_gauss", data, GAUSS["seeds"]], args.hmmlearn_timeout, env=env, unset=unset) for _ in range(reps)]
     dyn = [_spawn(["dynamax_gauss", data, GAUSS["seeds"], warm_reps if i == 0 else 0], args.timeout) for i in range(1 if args.quick else max(1, cold_reps - 1))]

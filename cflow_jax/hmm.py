@@ -113,10 +113,19 @@ def _smoother(model, demos):
 
 
 @jax.jit
-def _terminal_probability(model, demos):
-    fwd = _batched(inference.forward, model, demos)
-    last = jnp.take_along_axis(fwd.filtered, (demos.lengths - 1)[:, None, None], axis=1)[:, 0]
+def _forward(model, demos):
+    return _batched(inference.forward, model, demos)
+
+
+def terminal_from_forward(model: HMM, fwd: inference.ForwardResult, lengths: Array) -> Array:
+    """sum_k p(s_T = k | x) end_k from a batched forward pass. -> (R,)."""
+    last = jnp.take_along_axis(fwd.filtered, (lengths - 1)[:, None, None], axis=1)[:, 0]
     return last @ model.end_probs
+
+
+@jax.jit
+def _terminal_probability(model, demos):
+    return terminal_from_forward(model, _batched(inference.forward, model, demos), demos.lengths)
 
 
 @jax.jit
@@ -150,8 +159,7 @@ def posteriors(model: HMM, demos) -> Array:
 
 def filtered_posteriors(model: HMM, demos) -> Array:
     """Filtered p(s_t = k | x_{1:t}). -> (R, T_max, K); rows past a length repeat the last."""
-    demos = _checked(model, demos)
-    return jax.jit(lambda m, d: _batched(inference.forward, m, d).filtered)(model, demos)
+    return _forward(model, _checked(model, demos)).filtered
 
 
 def terminal_probability(model: HMM, demos) -> Array:
@@ -192,6 +200,9 @@ def sample(model: HMM, key, num_sequences: int, length: int) -> tuple[Demos, Arr
     return _sample(model, key, int(num_sequences), int(length))
 
 
+_sample_chain_jit = jax.jit(_sample_chain, static_argnums=(2, 3))
+
+
 @jax.jit
 def _sample_core(model, key, states):
     family = family_of(model.config)
@@ -201,7 +212,7 @@ def _sample_core(model, key, states):
 
 def _sample(model, key, num_sequences, length):
     k_states, k_x = jax.random.split(key)
-    states = jax.jit(_sample_chain, static_argnums=(2, 3))(model, k_states, num_sequences, length)
+    states = _sample_chain_jit(model, k_states, num_sequences, length)
     x = _sample_core(model, k_x, states)
     demos = Demos(x=x, lengths=jnp.full((num_sequences,), length, jnp.int32))
     return demos, states

@@ -37,13 +37,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from cflow_jax import hmm as hmm_lib
-
 from cflow_jax import em, inference
+from cflow_jax import hmm as hmm_lib
 from cflow_jax import metrics as _metrics
 from cflow_jax._validation import as_demos, check_feature_dim
 from cflow_jax.data.demos import Demos
-from cflow_jax.hmm import HMM, emission_log_likes, log_likelihood, terminal_probability
+from cflow_jax.hmm import HMM, emission_log_likes
 
 Array = jax.Array
 
@@ -95,8 +94,9 @@ def monitor_features(model: HMM, demos) -> Array:
 def features_core(model: HMM, demos: Demos) -> Array:
     """monitor_features without input checks: pure and jittable, so it vmaps over stacked
     models (e.g. every member of a sweep at once). Demos (R, T_max, D) -> (R, 2)."""
-    ll = hmm_lib._log_likelihood(model, demos) / demos.lengths.astype(model.shift.dtype)
-    log_term = _log_floor(hmm_lib._terminal_probability(model, demos))
+    fwd = hmm_lib._batched(inference.forward, model, demos)  # one pass gives both features
+    ll = fwd.log_marginal / demos.lengths.astype(model.shift.dtype)
+    log_term = _log_floor(hmm_lib.terminal_from_forward(model, fwd, demos.lengths))
     return jnp.stack([ll, log_term], axis=-1)
 
 

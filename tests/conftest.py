@@ -48,3 +48,27 @@ def shapes_hmm(rng, num_sequences, noise=0.15):
                     points.append([u + 4.0, -0.6 * u * u + 1.0 + noise * rng.normal()])
         seqs.append(np.array(points))
     return seqs
+
+
+def badly_scaled_sequences(rng, num_sequences=8):
+    """(6, 3) sequences with values near 1e4, a constant column, and the last two keyframes of
+    every demo at one point (as every LASA demo ends at the origin)."""
+    seqs = []
+    for _ in range(num_sequences):
+        x = rng.normal(size=(6, 3))
+        x[:, 0] = x[:, 0] * 1e4 + 1e4
+        x[:, 2] = 5.0
+        x[-2:, :2] = [2e4, 0.0]
+        seqs.append(x)
+    return seqs
+
+
+def grid_density(log_prob_fn, half_width: float, num: int):
+    """Densities of every state on a square 2-D grid. -> grid (G, 2), density (G, K), cell area."""
+    import jax
+    import jax.numpy as jnp
+
+    g = np.linspace(-half_width, half_width, num)
+    grid = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    dens = np.exp(np.asarray(jax.jit(log_prob_fn)(jnp.asarray(grid))))
+    return grid, dens, (g[1] - g[0]) ** 2

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from conftest import SMALL_FLOW as SMALL, shapes_hmm
+from conftest import SMALL_FLOW as SMALL, badly_scaled_sequences, grid_density, shapes_hmm
 from cflow_jax import em
 from cflow_jax.emissions import coupling, flow
 
@@ -88,10 +88,7 @@ def test_state_flow_round_trip_and_log_det(x64, dim, base):
 @pytest.mark.parametrize("base", ["gaussian_init", "standard"])
 def test_each_state_density_integrates_to_one_and_sampling_agrees(x64, base):
     cfg, params = random_flow(jax.random.PRNGKey(7), 2, base=base)
-    g = np.linspace(-12, 12, 481)
-    grid = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
-    dens = np.exp(np.asarray(jax.jit(lambda v: flow.log_prob(cfg, params, v))(jnp.asarray(grid))))  # (G, K)
-    cell = (g[1] - g[0]) ** 2
+    grid, dens, cell = grid_density(lambda v: flow.log_prob(cfg, params, v), 12, 481)  # dens (G, K)
     np.testing.assert_allclose(dens.sum(0) * cell, 1.0, atol=5e-3)
     grid_means = (dens * cell).T @ grid  # (K, 2)
     states = jnp.repeat(jnp.arange(3), 20000)
@@ -204,13 +201,7 @@ def test_tiny_data_with_many_states_stays_finite(rng):
 
 def test_badly_scaled_constant_and_coinciding_features_stay_finite(rng):
     """Values near 1e4, a constant column, and every demo ending at the same point (LASA)."""
-    seqs = []
-    for _ in range(8):
-        x = rng.normal(size=(6, 3))
-        x[:, 0] = x[:, 0] * 1e4 + 1e4
-        x[:, 2] = 5.0
-        x[-2:, :2] = [2e4, 0.0]  # the last two keyframes of every demo coincide
-        seqs.append(x)
+    seqs = badly_scaled_sequences(rng)
     # No input noise: nothing but the scale bounds keeps the coinciding state finite.
     model = cj.fit(cj.CFlowHMMConfig(num_states=3, input_noise=0.0, **SMALL), seqs, key=jax.random.PRNGKey(0))
     assert all_finite(model)

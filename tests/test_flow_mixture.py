@@ -7,6 +7,7 @@ import pytest
 from scipy.special import logsumexp
 
 import cflow_jax as cj
+from conftest import grid_density
 from cflow_jax import em
 from cflow_jax.data.toy import gap_fraction, toy_clusters
 from cflow_jax.emissions import coupling, flow
@@ -99,10 +100,7 @@ def test_mixture_log_prob_equals_hand_computed_logsumexp(x64):
 @pytest.mark.parametrize("base", ["standard"])  # gaussian_init: the hand-computed test above
 def test_mixture_density_integrates_to_one_and_sampling_agrees(x64, base):
     cfg, params = random_mixture_flow(7, base=base)
-    g = np.linspace(-14, 14, 401)
-    grid = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
-    dens = np.exp(np.asarray(jax.jit(lambda v: flow.log_prob(cfg, params, v))(jnp.asarray(grid))))  # (G, K)
-    cell = (g[1] - g[0]) ** 2
+    grid, dens, cell = grid_density(lambda v: flow.log_prob(cfg, params, v), 14, 401)  # dens (G, K)
     np.testing.assert_allclose(dens.sum(0) * cell, 1.0, atol=5e-3)
     grid_means = (dens * cell).T @ grid  # (K, 2)
     states = jnp.repeat(jnp.arange(3), 20000)

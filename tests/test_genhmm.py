@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from conftest import SMALL_FLOW as SMALL, shapes_hmm
+from conftest import SMALL_FLOW as SMALL, badly_scaled_sequences, shapes_hmm
 from cflow_jax.emissions import genhmm
 
 
@@ -115,13 +115,7 @@ def test_tiny_data_with_many_states_and_five_components_stays_finite(rng):
 
 
 def test_badly_scaled_constant_and_coinciding_features_stay_finite(rng):
-    seqs = []
-    for _ in range(8):
-        x = rng.normal(size=(6, 3))
-        x[:, 0] = x[:, 0] * 1e4 + 1e4
-        x[:, 2] = 5.0
-        x[-2:, :2] = [2e4, 0.0]
-        seqs.append(x)
+    seqs = badly_scaled_sequences(rng)
     model = cj.fit(cj.GenHMMConfig(num_states=3, num_components=2, input_noise=0.0, **SMALL), seqs, key=jax.random.PRNGKey(0))
     assert _finite(model)
     assert np.all(np.isfinite(np.asarray(cj.log_likelihood(model, seqs))))
