@@ -124,7 +124,22 @@ def config_from_json(data: dict) -> HMMConfig:
 # Templates: the exact pytree structure of what a checkpoint holds, rebuilt from its config.
 
 
-def _template_model(config: HMMConfig, num_features: int, dtype, with_info: bool) -> HMM:
+def _capacity_template(capacity_info, dtype):
+    """The CapacitySelection shapes of a model fitted with capacity="auto" ([levels, folds] in the metadata)."""
+    if not capacity_info:
+        return None
+    from cflow_jax.capacity import CapacitySelection
+
+    num_levels, num_folds = (int(v) for v in capacity_info)
+    return CapacitySelection(
+        levels=jax.ShapeDtypeStruct((num_levels, 4), dtype),
+        held_out=jax.ShapeDtypeStruct((num_levels,), dtype),
+        chosen=jax.ShapeDtypeStruct((), jnp.int32),
+        num_folds=num_folds,
+    )
+
+
+def _template_model(config: HMMConfig, num_features: int, dtype, with_info: bool, capacity_info=None) -> HMM:
     from cflow_jax.em import initial_model
 
     k = config.num_states
@@ -143,6 +158,7 @@ def _template_model(config: HMMConfig, num_features: int, dtype, with_info: bool
                 jax.ShapeDtypeStruct((), jnp.int32),
                 jax.ShapeDtypeStruct((config.max_iters,), dtype),
                 jax.ShapeDtypeStruct((), jnp.bool_),
+                _capacity_template(capacity_info, dtype),
             )
         )
     return model
@@ -155,10 +171,10 @@ def _template_fit_state(config: HMMConfig, num_features: int, dtype):
     return jax.eval_shape(lambda m: em_init(m, jnp.zeros((1, 1, num_features), dtype), jax.random.PRNGKey(0)), model)
 
 
-def _template_sweep(config: HMMConfig, num_features: int, dtype, num_states, seeds, held_out: bool):
+def _template_sweep(config: HMMConfig, num_features: int, dtype, num_states, seeds, held_out: bool, capacity_info=None):
     from cflow_jax.sweep import SweepResult
 
-    model = _template_model(config, num_features, dtype, with_info=True)
+    model = _template_model(config, num_features, dtype, with_info=True, capacity_info=capacity_info)
     grid = jax.ShapeDtypeStruct((len(num_states), len(seeds)), dtype)
     return SweepResult(model, grid, grid if held_out else None, tuple(num_states), tuple(seeds))
 
@@ -168,9 +184,9 @@ def _template(meta: dict):
     d, dtype = int(meta["num_features"]), jax.dtypes.canonicalize_dtype(np.dtype(meta["dtype"]))
     kind = meta["kind"]
     if kind == "model":
-        return _template_model(config, d, dtype, bool(meta["with_info"]))
+        return _template_model(config, d, dtype, bool(meta["with_info"]), meta.get("capacity_info"))
     if kind == "sweep":
-        return _template_sweep(config, d, dtype, meta["num_states"], meta["seeds"], bool(meta["held_out"]))
+        return _template_sweep(config, d, dtype, meta["num_states"], meta["seeds"], bool(meta["held_out"]), meta.get("capacity_info"))
     if kind == "fit_state":
         return _template_fit_state(config, d, dtype)
     raise ValueError(f"unknown checkpoint kind {kind!r}")
@@ -195,6 +211,9 @@ def _describe(obj) -> dict:
         model, meta = obj.model, {"kind": "fit_state"}
     else:
         raise ValueError(f"cj.save stores a model (HMM) or a SweepResult; got {type(obj).__name__}")
+    selection = getattr(model.info, "capacity", None)
+    if selection is not None:
+        meta["capacity_info"] = [int(np.shape(selection.held_out)[-1]), int(selection.num_folds)]
     meta.update(
         config=config_to_json(model.config),
         num_features=int(model.shift.shape[-1]),

@@ -2,3 +2,4 @@
 
 from cflow_jax.data.lasa import LASA_SHAPES, LasaKeyframes, lasa_keyframes, load_lasa_trajectories, split_by_demo, train_test_split
 from cflow_jax.data.toy import TOY_GAP_REGION, gap_fraction, toy_clusters
+from cflow_jax.data.ring_banana import ring_banana, ring_banana_log_likelihood

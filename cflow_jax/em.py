@@ -104,13 +104,20 @@ def kmeans_responsibilities(key, x: Array, mask: Array, num_states: int, state_m
     return w.reshape(*mask.shape, num_states)
 
 
-def e_step(model: HMM, z: Array, lengths: Array) -> Statistics:
-    """Posteriors of standardised data z (R, T, D)."""
+def e_step(model: HMM, z: Array, lengths: Array, seq_weights: Array | None = None) -> Statistics:
+    """Posteriors of standardised data z (R, T, D).
+
+    seq_weights: optional (R,) weight of each sequence in the statistics (0 leaves a
+    sequence out, as if it were not in the batch: how folds share one padded batch)."""
     family = family_of(model.config)
     log_likes = family.log_prob(model.config, model.emission, z)
     log_likes = jnp.where(model.state_mask, log_likes, -jnp.inf)
     posts = jax.vmap(inference.smoother, in_axes=(None, None, 0, 0))(model.log_initial, model.log_transition, log_likes, lengths)
-    return Statistics(jnp.mean(posts.log_marginal), posts.smoothed, jnp.sum(posts.transition_counts, axis=0))
+    if seq_weights is None:
+        return Statistics(jnp.mean(posts.log_marginal), posts.smoothed, jnp.sum(posts.transition_counts, axis=0))
+    w = seq_weights.astype(z.dtype)
+    mean_ll = jnp.sum(jnp.where(w > 0, w * posts.log_marginal, 0.0)) / jnp.maximum(jnp.sum(w), 1e-12)
+    return Statistics(mean_ll, posts.smoothed * w[:, None, None], jnp.einsum("r,rjk->jk", w, posts.transition_counts))
 
 
 def _normalized_log(counts: Array, allowed: Array) -> Array:
@@ -153,12 +160,18 @@ def m_step(model: HMM, opt_state, stats: Statistics, z: Array, lengths: Array, k
     return model, keep("emission", opt_state_new, opt_state)
 
 
-def initial_model(config: HMMConfig, key, z: Array, lengths: Array, shift: Array, scale: Array, state_mask: Array | None = None) -> HMM:
-    """A starting model: initial responsibilities (segments or k-means) and one closed-form M-step."""
+def initial_model(
+    config: HMMConfig, key, z: Array, lengths: Array, shift: Array, scale: Array, state_mask: Array | None = None, seq_weights: Array | None = None
+) -> HMM:
+    """A starting model: initial responsibilities (segments or k-means) and one closed-form M-step.
+
+    seq_weights: optional (R,) sequence weights (see ``e_step``)."""
     family = family_of(config)
     k = config.num_states
     state_mask = jnp.ones(k, bool) if state_mask is None else state_mask
     mask = jnp.arange(z.shape[1])[None, :] < lengths[:, None]
+    if seq_weights is not None:
+        mask = mask & (seq_weights[:, None] > 0)
     k_init, k_emission = jax.random.split(key)
     if config.init == "kmeans":
         resp = kmeans_responsibilities(k_init, z, mask, k, state_mask)
@@ -166,6 +179,8 @@ def initial_model(config: HMMConfig, key, z: Array, lengths: Array, shift: Array
         # Active states come first (sweeps pad with inactive states at the end).
         resp = segment_responsibilities(lengths, k, z.shape[1], jnp.sum(state_mask))
     resp = resp.astype(z.dtype) * state_mask
+    if seq_weights is not None:
+        resp = resp * seq_weights.astype(z.dtype)[:, None, None]
     stats = Statistics(jnp.zeros((), z.dtype), resp, jnp.einsum("rtj,rtk->jk", resp[:, :-1], resp[:, 1:]))
     log_initial, log_transition, log_end = closed_form_probabilities(config, stats, lengths, state_mask)
     emission = family.init_params(config, k_emission, z.reshape(-1, z.shape[-1]), resp.reshape(-1, k))
@@ -213,17 +228,24 @@ def em_done(state: EMState, config: HMMConfig) -> Array:
     return (state.iteration >= config.max_iters) | (state.streak >= config.patience)
 
 
-def em_continue(state: EMState, z: Array, lengths: Array, stop_at=None, freeze: tuple = (), progress: bool = False) -> EMState:
+def em_continue(
+    state: EMState, z: Array, lengths: Array, stop_at=None, freeze: tuple = (), progress: bool = False, seq_weights: Array | None = None
+) -> EMState:
     """Runs EM iterations from ``state`` until it is done or ``stop_at`` iterations are reached.
 
     stop_at: () int (may be traced), default max_iters. Running in chunks
     (``em_continue(em_continue(s, stop_at=n), stop_at=m)``) gives exactly the iterations
     of one call: the loop body sees nothing but the carry. Pure and jittable (freeze,
     progress static); under vmap each member stops on its own (finished members are frozen).
+    seq_weights: optional (R,) sequence weights (see ``e_step``).
     """
     config = state.model.config
     stop_at = config.max_iters if stop_at is None else jnp.minimum(stop_at, config.max_iters)
-    log_scale_per_demo = jnp.mean(lengths) * jnp.sum(jnp.log(state.model.scale))
+    if seq_weights is None:
+        mean_length = jnp.mean(lengths)
+    else:
+        mean_length = jnp.sum(seq_weights * lengths) / jnp.maximum(jnp.sum(seq_weights), 1e-12)
+    log_scale_per_demo = mean_length * jnp.sum(jnp.log(state.model.scale))
 
     def cond(carry):
         return (carry.iteration < stop_at) & ~em_done(carry, config)
@@ -231,7 +253,7 @@ def em_continue(state: EMState, z: Array, lengths: Array, stop_at=None, freeze: 
     def body(carry):
         i, model, opt_state, trace, streak, key = carry
         key, k_m = jax.random.split(key)
-        stats = e_step(model, z, lengths)
+        stats = e_step(model, z, lengths, seq_weights)
         trace = trace.at[i].set(stats.mean_log_likelihood - log_scale_per_demo)
         streak = jnp.where(_criterion(trace, i, config), streak + 1, 0)
         model, opt_state = m_step(model, opt_state, stats, z, lengths, k_m, freeze)
@@ -294,6 +316,7 @@ def fit(
     checkpoint_path=None,
     checkpoint_every: int | None = None,
     resume: bool = False,
+    groups=None,
 ) -> HMM:
     """Fits a model of the kind ``config`` names to demos by EM.
 
@@ -309,8 +332,12 @@ def fit(
     resume: continue from the EM state saved at ``checkpoint_path`` if there is one (it must
         come from the same config and data; ``key``/``init_model`` are then not used) and
         otherwise start afresh. A finished checkpoint returns its model at once.
+    groups: (R,) demonstration id of every sequence, used by ``capacity="auto"`` (flow
+        configs) to hold out whole demonstrations; default: every sequence its own demo.
     Returns the fitted HMM; ``model.info`` holds iterations, the log-likelihood trace and
-    whether the criterion (not the cap) stopped it.
+    whether the criterion (not the cap) stopped it. With ``capacity="auto"`` the model's
+    config is the chosen level (capacity="fixed") and ``model.info.capacity`` tells how it
+    was chosen (``cflow_jax.capacity``); with ``init_model`` the capacity it carries is kept.
     """
     if not isinstance(config, HMMConfig):
         raise ValueError(f"config must be a model config such as GaussianHMMConfig; got {type(config).__name__}")
@@ -322,10 +349,25 @@ def fit(
     check_num_states(config.num_states, demos)
     freeze = _validate_freeze(freeze)
     key = jax.random.PRNGKey(0) if key is None else key
+    selection = None
+    if getattr(config, "capacity", "fixed") == "auto":
+        if init_model is not None:
+            config = config.replace(capacity="fixed")
+        else:
+            # The capacity search sits a layer above EM; imported here so that fit stays the one entry point.
+            from cflow_jax.capacity import fit_auto_capacity
+
+            chosen = fit_auto_capacity(config, demos, key, groups=groups)
+            if checkpoint_path is None and not freeze and not progress:
+                return chosen
+            config, selection = chosen.config, chosen.info.capacity
+    elif groups is not None:
+        raise ValueError("groups is used only by capacity='auto' flow configs")
     if checkpoint_path is None:
         model, z = _starting_model(config, demos, key, init_model)
         with progress_bar(config.max_iters, enabled=progress, desc=type(config).__name__):
-            return _run_em_jit(model, z, demos.lengths, jax.random.split(key)[1], freeze=freeze, progress=progress)
+            fitted = _run_em_jit(model, z, demos.lengths, jax.random.split(key)[1], freeze=freeze, progress=progress)
+        return fitted if selection is None else fitted.replace(info=fitted.info.replace(capacity=selection))
 
     from cflow_jax import checkpoint
 
@@ -345,7 +387,8 @@ def fit(
             stop_at = jnp.asarray(min(int(state.iteration) + every, config.max_iters), jnp.int32)
             state = _em_continue_jit(state, z, demos.lengths, stop_at, freeze=freeze, progress=progress)
             checkpoint.save_fit_state(state, checkpoint_path, fingerprint)
-    return em_result(state)
+    fitted = em_result(state)
+    return fitted if selection is None else fitted.replace(info=fitted.info.replace(capacity=selection))
 
 
 # One compiled program instead of op-by-op dispatch: about 1 s less of a cold fit.

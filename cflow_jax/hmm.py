@@ -31,11 +31,13 @@ class FitInfo:
     trace: (max_iters,) mean per-demo forward log-likelihood of the training demos at each
         iteration (in the data's units), NaN after the last iteration.
     converged: () bool, True if the fit stopped on the convergence criterion, False if on the cap.
+    capacity: how ``capacity="auto"`` chose the flow's capacity (``capacity.CapacitySelection``), or None.
     """
 
     iterations: Array
     trace: Array
     converged: Array
+    capacity: Any = None
 
 
 @struct.dataclass

@@ -35,6 +35,7 @@ from cflow_jax.data.demos import Demos
 from cflow_jax.em import _standardized, em_continue, em_done, em_init, em_result, fit_standardizer, initial_model
 from cflow_jax.emissions import family_of
 from cflow_jax.emissions.base import HMMConfig
+from cflow_jax.emissions.flow_capacity import level_config
 from cflow_jax.hmm import HMM, emission_log_likes
 
 Array = jax.Array
@@ -92,9 +93,10 @@ class SweepResult:
         """One member as an ordinary model with exactly ``num_states`` states (config.num_states = K).
 
         It scores, samples and saves like the model ``cj.fit`` returns for that K and
-        ``key=jax.random.PRNGKey(seed)``.
+        ``key=jax.random.PRNGKey(seed)``; a flow member's config names its own capacity
+        (capacity="fixed" at the level its emission carries, as ``cj.fit`` returns it).
         """
-        return select_states(self.padded_model(num_states, seed), num_states)
+        return _with_own_capacity(select_states(self.padded_model(num_states, seed), num_states))
 
     def best(self, by: str = "held_out") -> tuple[int, int]:
         """(num_states, seed) of the member with the highest mean log-likelihood.
@@ -245,6 +247,14 @@ def select_states(model: HMM, num_states: int) -> HMM:
     return model
 
 
+def _with_own_capacity(model: HMM) -> HMM:
+    capacity = getattr(model.emission, "capacity", None)
+    if capacity is None or not hasattr(model.config, "capacity"):
+        return model
+    config = model.config.replace(capacity="fixed", **level_config(model.config, capacity.as_level()))
+    return model.replace(config=config)
+
+
 # ----------------------------------------------------------------------------------------
 # The compiled program.
 
@@ -347,6 +357,7 @@ def sweep(
     held_out=None,
     devices: Sequence[Any] | None = None,
     progress: bool = False,
+    groups=None,
 ) -> SweepResult:
     """Fits one model per (K, seed) pair by one compiled, vmapped program.
 
@@ -359,6 +370,9 @@ def sweep(
     devices: e.g. ``jax.devices()``: the members are split over these devices (a 1-D mesh,
         member count padded to a multiple of the device count). None: the default device.
     progress: a progress bar (EM runs in chunks between which the bar advances).
+    groups: (R,) demonstration ids for flow configs with capacity="auto": every member then
+        chooses its capacity as ``cj.fit`` does (``cflow_jax.capacity``; one compiled member
+        program looped over members on CPU, members batched on accelerators; devices unused).
     Returns a SweepResult; ``res.model(num_states=K, seed=s)`` is one member as an ordinary model.
     """
     if not isinstance(cfg, HMMConfig):
@@ -370,6 +384,10 @@ def sweep(
         check_num_states(k, demos)
     k_max = max(num_states)
     config = cfg.replace(num_states=k_max)
+    if getattr(cfg, "capacity", "fixed") == "auto":
+        return _auto_capacity_sweep(config, demos, num_states, seeds, held_out, groups, progress)
+    if groups is not None:
+        raise ValueError("groups is used only by capacity='auto' flow configs")
 
     shift, scale = fit_standardizer(demos)
     x = jnp.asarray(demos.x)
@@ -439,6 +457,39 @@ def sweep(
         models=jax.tree_util.tree_map(grid, model),
         train_log_likelihood=grid(train),
         held_out_log_likelihood=None if held is None else grid(held),
+        num_states=num_states,
+        seeds=seeds,
+    )
+
+
+def _auto_capacity_sweep(config: HMMConfig, demos: Demos, num_states, seeds, held_out, groups, progress: bool) -> SweepResult:
+    """Every (K, seed) member chooses its capacity on held-out demos (``capacity.search``)."""
+    from cflow_jax import capacity
+
+    shared = capacity.shared_data(demos)
+    folds = capacity.demo_folds(len(demos), groups, config.capacity_folds)
+    if held_out is not None:
+        held_out = as_demos(held_out)
+        check_feature_dim(demos.num_features, held_out)
+        held_x = jnp.asarray(held_out.x, shared["x"].dtype)
+    members, train, held = [], [], []
+    with progress_bar(len(num_states) * len(seeds), enabled=progress, desc=f"sweep {type(config).__name__} (capacity auto)") as bar:
+        for k in num_states:
+            for seed in seeds:
+                model, _ = capacity.search(config, shared, jax.random.PRNGKey(int(seed)), np.arange(config.num_states) < k, folds)
+                model = model.replace(config=config)
+                members.append(model)
+                train.append(_mean_log_likelihood(model, shared["x"], shared["lengths"]))
+                if held_out is not None:
+                    held.append(_mean_log_likelihood(model, held_x, held_out.lengths))
+                if bar is not None:
+                    bar.update(1)
+    shape = (len(num_states), len(seeds))
+    stack = lambda *leaves: jnp.stack(leaves).reshape(shape + jnp.shape(leaves[0]))
+    return SweepResult(
+        models=jax.tree_util.tree_map(stack, *members),
+        train_log_likelihood=jnp.stack(train).reshape(shape),
+        held_out_log_likelihood=None if held_out is None else jnp.stack(held).reshape(shape),
         num_states=num_states,
         seeds=seeds,
     )

@@ -28,7 +28,8 @@ def random_hmm_arrays(rng, num_states, num_steps):
 
 
 # One small flow config for most fits: every distinct config (and data shape) compiles its own EM program.
-SMALL_FLOW = dict(num_layers=2, hidden_width=16, hidden_layers=1, m_step_steps=10, max_iters=40)
+# capacity="fixed": the tests of fitting mechanics fit one model, not a capacity search.
+SMALL_FLOW = dict(num_layers=2, hidden_width=16, hidden_layers=1, m_step_steps=10, max_iters=40, capacity="fixed")
 
 
 def shapes_hmm(rng, num_sequences, noise=0.15):

@@ -47,15 +47,16 @@ def test_one_component_identity_flow_is_a_unit_covariance_gaussian_hmm(x64, rng)
     means = rng.normal(scale=2.0, size=(k, d))
     gauss = cj.gaussian_hmm(init, trans, means, np.broadcast_to(np.eye(d), (k, d, d)))
     cfg = cj.GenHMMConfig(num_states=k, num_components=1, num_layers=3)
-    flows = genhmm.make_flows(cfg, jax.random.PRNGKey(0), d, jnp.asarray(means)[:, None], jnp.zeros((k, 1, d)))
-    model = gauss.replace(config=cfg, emission=genhmm.GenHMMParams(flows, jnp.zeros((k, 1))))
+    flows = genhmm.make_flows(cfg, jax.random.PRNGKey(0), d, k)
+    raw = lambda log_prec: genhmm._raw_log_precision(cfg, jnp.asarray(log_prec))
+    params = genhmm.GenHMMParams(flows, jnp.zeros((k, 1)), shifts=jnp.asarray(means)[:, None], log_precisions=raw(jnp.zeros((k, 1, d))))
+    model = gauss.replace(config=cfg, emission=params)
     seqs = [rng.normal(scale=2, size=(n, d)) for n in (6, 1, 4)]
     for fn in (cj.log_likelihood, cj.posteriors, cj.terminal_probability):
         np.testing.assert_allclose(fn(model, seqs), fn(gauss, seqs), rtol=1e-9, atol=1e-12)
     # With a per-dimension scale the start is a diagonal Gaussian.
     std = np.array([[0.5, 2.0], [1.0, 0.8], [1.5, 0.6]])
-    flows = genhmm.make_flows(cfg, jax.random.PRNGKey(0), d, jnp.asarray(means)[:, None], -jnp.log(jnp.asarray(std))[:, None])
-    model = gauss.replace(config=cfg, emission=genhmm.GenHMMParams(flows, jnp.zeros((k, 1))))
+    model = gauss.replace(config=cfg, emission=params.replace(log_precisions=raw(-jnp.log(jnp.asarray(std))[:, None])))
     diag = cj.gaussian_hmm(init, trans, means, np.stack([np.diag(s**2) for s in std]))
     np.testing.assert_allclose(cj.log_likelihood(model, seqs), cj.log_likelihood(diag, seqs), rtol=1e-9)
 
@@ -67,7 +68,7 @@ def test_m_step_mixture_weights_are_the_closed_form_update(x64):
     w = jax.nn.softmax(jax.random.normal(jax.random.PRNGKey(1), (40, 3)), axis=-1)
     opt = genhmm.init_optimizer(cfg, params)
     new, _ = jax.jit(lambda p, o: genhmm.m_step(cfg, p, o, x, w, jax.random.PRNGKey(2)))(params, opt)
-    comp = np.asarray(jax.jit(lambda f: genhmm.component_log_probs(cfg, f, x))(params.flows)) + np.asarray(params.log_weights)
+    comp = np.asarray(jax.jit(lambda p: genhmm.component_log_probs(cfg, p, x))(params)) + np.asarray(params.log_weights)
     resp = np.asarray(w)[..., None] * np.asarray(jax.nn.softmax(comp, axis=-1))
     want = resp.sum(0) / np.asarray(w).sum(0)[:, None]
     np.testing.assert_allclose(np.exp(np.asarray(new.log_weights)), want, rtol=1e-8)

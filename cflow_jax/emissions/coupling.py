@@ -46,6 +46,7 @@ from jax import lax
 from jax.flatten_util import ravel_pytree
 
 from cflow_jax.emissions.base import HMMConfig
+from cflow_jax.emissions.flow_capacity import DEFAULT_LEVELS, check_levels
 
 Array = jax.Array
 
@@ -87,19 +88,26 @@ def init_couplings(key, dim: int, cond_dim: int, num_layers: int, hidden_width: 
     """Identity coupling stack: LeCun-normal hidden weights, zero output layers.
 
     batch_shape: extra leading axes (independent flows, e.g. (K, M) for GenHMM).
+    The weights of code entry j (c_in[..., j, :]) are drawn from fold_in(key, j), and the
+    fan-in counts a one-hot code as one input, so the first K code rows do not depend on
+    the code size: a model padded to K_max states starts like one with K states.
     """
     if hidden_layers < 1:
         raise ValueError(f"hidden_layers must be >= 1; got {hidden_layers}")
     dtype = dtype or jnp.zeros(()).dtype
     kept, other = split_sizes(dim)
     h, L, b = hidden_width, num_layers, tuple(batch_shape)
-    shapes = [b + (L, kept, h), b + (L, cond_dim, h), b + (L, hidden_layers - 1, h, h)]
-    scales = [1.0 / math.sqrt(max(kept + cond_dim, 1))] * 2 + [1.0 / math.sqrt(h)]
+    shapes = [b + (L, kept, h), b + (L, hidden_layers - 1, h, h)]
+    fan_in = 1.0 / math.sqrt(max(kept + min(cond_dim, 1), 1))
+    scales = [fan_in, 1.0 / math.sqrt(h)]
     sizes = [math.prod(s) for s in shapes]
-    # One draw for all weights: each random-number kernel costs compile time.
+    # One draw for the x-side weights: each random-number kernel costs compile time.
     flat = jax.random.normal(key, (sum(sizes),), dtype)
-    pieces = jnp.split(flat, list(itertools.accumulate(sizes))[:-1]) if len(sizes) > 1 else [flat]
-    w_in, c_in, w_hid = (p.reshape(s) * c for p, s, c in zip(pieces, shapes, scales))
+    pieces = jnp.split(flat, list(itertools.accumulate(sizes))[:-1])
+    w_in, w_hid = (p.reshape(s) * c for p, s, c in zip(pieces, shapes, scales))
+    k_code = jax.random.fold_in(key, 1_000_003)
+    rows = jax.vmap(lambda j: jax.random.normal(jax.random.fold_in(k_code, j), b + (L, h), dtype))(jnp.arange(cond_dim))
+    c_in = jnp.moveaxis(rows, 0, -2) * fan_in  # (cond_dim, *b, L, H) -> (*b, L, cond_dim, H)
     return CouplingParams(
         w_in=w_in,
         c_in=c_in,
@@ -115,41 +123,45 @@ def _layer(params: CouplingParams, l: int) -> CouplingParams:
     return CouplingParams(*(a[l] for a in params))
 
 
-def _log_scale_shift(p: CouplingParams, kept: Array, c: Array, scale_bound: float, activation: Callable):
-    """(s, t) of one layer: shapes (..., d_o) each, broadcasting kept (..., d_k) against c (..., C)."""
+def _log_scale_shift(p: CouplingParams, kept: Array, c: Array, scale_bound, activation: Callable, gate=1.0):
+    """(s, t) of one layer: shapes (..., d_o) each, broadcasting kept (..., d_k) against c (..., C).
+
+    scale_bound and gate may be traced scalars; gate multiplies (s, t), so gate = 0 is the
+    identity layer whatever the weights."""
     h = activation(kept @ p.w_in + c @ p.c_in + p.b_in)
     for j in range(p.w_hid.shape[0]):
         h = activation(h @ p.w_hid[j] + p.b_hid[j])
     out = h @ p.w_out + p.b_out
     d_o = out.shape[-1] // 2
-    return scale_bound * jnp.tanh(out[..., :d_o]), out[..., d_o:]
+    return gate * scale_bound * jnp.tanh(out[..., :d_o]), gate * out[..., d_o:]
 
 
-def _inverse_layer(p, y, c, kept_size, scale_bound, act):
-    s, t = _log_scale_shift(p, y[..., :kept_size], c, scale_bound, act)
+def _inverse_layer(p, y, c, kept_size, scale_bound, act, gate):
+    s, t = _log_scale_shift(p, y[..., :kept_size], c, scale_bound, act, gate)
     y = jnp.concatenate([jnp.broadcast_to(y[..., :kept_size], s.shape[:-1] + (kept_size,)), y[..., kept_size:] * jnp.exp(s) + t], axis=-1)
     return jnp.flip(y, -1), jnp.sum(s, axis=-1)
 
 
-def inverse(params: CouplingParams, x: Array, c: Array, scale_bound: float = 1.0, activation: str = "tanh") -> tuple[Array, Array]:
+def inverse(params: CouplingParams, x: Array, c: Array, scale_bound=1.0, activation: str = "tanh", gate=1.0) -> tuple[Array, Array]:
     """x -> z. Written for one sample, x: (D,), c: (C,) -> (z (D,), log|det dz/dx| ()), but
     leading axes broadcast: x (N, 1, D) with codes c (K, K) gives (N, K, D), (N, K), and the
-    first layer's x-only product is then computed once for all codes."""
+    first layer's x-only product is then computed once for all codes. scale_bound and gate
+    (the factor on every layer's (s, t), see ``FlowCapacity``) may be traced scalars."""
     act = ACTIVATIONS[activation]
     num_layers = params.num_layers
     kept_size = params.w_in.shape[-2]
     if num_layers == 0:
         return x, jnp.zeros(jnp.broadcast_shapes(x.shape[:-1], c.shape[:-1]), x.dtype)
     # The first layer outside the scan: its output takes the broadcast shape of x and c.
-    y, log_det = _inverse_layer(_layer(params, 0), x, c, kept_size, scale_bound, act)
+    y, log_det = _inverse_layer(_layer(params, 0), x, c, kept_size, scale_bound, act, gate)
     if num_layers > 1:
         rest = CouplingParams(*(a[1:] for a in params))
-        y, log_dets = lax.scan(lambda y, p: _inverse_layer(p, y, c, kept_size, scale_bound, act), y, rest)
+        y, log_dets = lax.scan(lambda y, p: _inverse_layer(p, y, c, kept_size, scale_bound, act, gate), y, rest)
         log_det = log_det + jnp.sum(log_dets, axis=0)
     return (jnp.flip(y, -1) if num_layers % 2 else y), log_det
 
 
-def forward(params: CouplingParams, z: Array, c: Array, scale_bound: float = 1.0, activation: str = "tanh") -> tuple[Array, Array]:
+def forward(params: CouplingParams, z: Array, c: Array, scale_bound=1.0, activation: str = "tanh", gate=1.0) -> tuple[Array, Array]:
     """z -> x (the generative direction); shapes as in ``inverse``. Returns (x, log|det dx/dz|)."""
     act = ACTIVATIONS[activation]
     num_layers = params.num_layers
@@ -160,7 +172,7 @@ def forward(params: CouplingParams, z: Array, c: Array, scale_bound: float = 1.0
 
     def layer(y, p):
         y = jnp.flip(y, -1)
-        s, t = _log_scale_shift(p, y[..., :kept_size], c, scale_bound, act)
+        s, t = _log_scale_shift(p, y[..., :kept_size], c, scale_bound, act, gate)
         return jnp.concatenate([y[..., :kept_size], (y[..., kept_size:] - t) * jnp.exp(-s)], axis=-1), -jnp.sum(s, axis=-1)
 
     y, log_dets = lax.scan(layer, jnp.flip(z, -1) if num_layers % 2 else z, params, reverse=True)
@@ -170,40 +182,6 @@ def forward(params: CouplingParams, z: Array, c: Array, scale_bound: float = 1.0
 def standard_normal_log_prob(z: Array) -> Array:
     """log N(z; 0, I) over the last axis."""
     return -0.5 * jnp.sum(z * z, axis=-1) - 0.5 * z.shape[-1] * LOG_2PI
-
-
-def set_diagonal_affine(params: CouplingParams, shift: Array, log_scale: Array, scale_bound: float) -> CouplingParams:
-    """Output biases so that the stack maps z = (x - shift) * exp(log_scale) (per dimension).
-
-    Needs zero output weights (a fresh stack). Each dimension's log-scale is spread over
-    the layers that transform it, each share clipped to 0.95 scale_bound; the shift is
-    applied in the first such layer. shift, log_scale: (D,). Used to start GenHMM's
-    components at data-driven diagonal Gaussians.
-    """
-    dim = shift.shape[-1]
-    kept, other = split_sizes(dim)
-    num_layers = params.num_layers
-    # positions[l][j]: the original dimension at position j of the vector entering layer l.
-    order = list(range(dim))
-    transformed = []
-    for _ in range(num_layers):
-        transformed.append(order[kept:])
-        order = order[::-1]
-    counts = [sum(d in layer for layer in transformed) for d in range(dim)]
-    bound = 0.95 * scale_bound
-    b_out = params.b_out
-    seen = set()
-    for l, dims in enumerate(transformed):
-        idx = jnp.array(dims)
-        n = jnp.array([max(counts[d], 1) for d in dims], log_scale.dtype)
-        s = jnp.clip(log_scale[idx] / n, -bound, bound)
-        first = jnp.array([d not in seen for d in dims])
-        seen.update(dims)
-        # Before its first transforming layer a dimension is untouched: z = (x - shift) e^s there.
-        t = jnp.where(first, -shift[idx] * jnp.exp(s), 0.0)
-        raw = jnp.arctanh(s / scale_bound)
-        b_out = b_out.at[l].set(jnp.concatenate([raw, t]).astype(b_out.dtype))
-    return params._replace(b_out=b_out)
 
 
 # ----------------------------------------------------------------------------------------
@@ -235,6 +213,17 @@ class FlowTrainingConfig(HMMConfig):
     input_noise: std of Gaussian noise added to the standardised keyframes at every
         gradient step (0.1; 0 turns it off). It keeps states whose keyframes coincide
         from collapsing and smooths the density between the few demonstrations.
+    flow_gate: factor on every coupling layer's (s, t) (``flow_capacity``): 1 the flow, 0
+        the couplings held at the identity (the family's Gaussian end).
+    capacity: "auto" (default): ``cj.fit`` chooses (flow_gate, input_noise, scale_bound,
+        weight_decay) among ``capacity_levels`` by the held-out log-likelihood of whole
+        demonstrations (``cflow_jax.capacity``), then refits the chosen level on all demos;
+        "fixed": use this config's own values.
+    capacity_levels: the candidate levels, tuples (gate, input_noise, scale_bound,
+        weight_decay); default ``flow_capacity.DEFAULT_LEVELS``, from the Gaussian end to a
+        sharp flow.
+    capacity_folds: at most this many folds over the demonstrations (leave-one-demo-out
+        when there are fewer demos).
     EM (overrides HMMConfig): max_iters=100, tol=0.05 nats per demo per iteration,
         window=5, patience=3: the change is averaged over 5 iterations and must stay
         below tol 3 times in a row, which tolerates the noise of the M-step.
@@ -256,6 +245,10 @@ class FlowTrainingConfig(HMMConfig):
     grad_clip: float = 10.0
     weight_decay: float = 1e-2
     input_noise: float = 0.1
+    flow_gate: float = 1.0
+    capacity: str = "auto"
+    capacity_levels: tuple = DEFAULT_LEVELS
+    capacity_folds: int = 5
 
     def __post_init__(self):
         super().__post_init__()
@@ -275,12 +268,20 @@ class FlowTrainingConfig(HMMConfig):
             raise ValueError("lr_half_life must be >= 0 and lr_floor in (0, 1]")
         if self.weight_decay < 0 or self.input_noise < 0:
             raise ValueError("weight_decay and input_noise must be >= 0")
+        if not 0.0 <= self.flow_gate <= 1.0:
+            raise ValueError(f"flow_gate must lie in [0, 1]; got {self.flow_gate}")
+        if self.capacity not in ("auto", "fixed"):
+            raise ValueError(f"capacity must be 'auto' or 'fixed'; got {self.capacity!r}")
+        object.__setattr__(self, "capacity_levels", check_levels(self.capacity_levels))
+        if not isinstance(self.capacity_folds, int) or isinstance(self.capacity_folds, bool) or self.capacity_folds < 2:
+            raise ValueError(f"capacity_folds must be an integer >= 2; got {self.capacity_folds!r}")
 
 
-def optimizer(config: FlowTrainingConfig, decay_mask: Array | None = None) -> optax.GradientTransformation:
+def optimizer(config: FlowTrainingConfig, decay_mask: Array | None = None, weight_decay=None) -> optax.GradientTransformation:
     """Global-norm clipping, then AdamW, on a FLAT parameter vector (see ``gradient_steps``).
 
-    decay_mask: (P,) 1.0 where weight decay applies (default everywhere). The same chain as
+    decay_mask: (P,) 1.0 where weight decay applies (default everywhere). weight_decay: the
+    decay factor, may be traced (default config.weight_decay). The same chain as
     ``optax.adamw`` (scale_by_adam, decoupled decay, step size); one vector instead of a
     pytree of small leaves keeps the optimiser at a handful of kernels per step.
     """
@@ -292,7 +293,7 @@ def optimizer(config: FlowTrainingConfig, decay_mask: Array | None = None) -> op
             decay_rate=0.5,
             end_value=config.lr_floor * config.learning_rate,
         )
-    wd = config.weight_decay
+    wd = config.weight_decay if weight_decay is None else weight_decay
 
     def decay_update(updates, state, params):
         mask = 1.0 if decay_mask is None else decay_mask
@@ -311,9 +312,10 @@ def init_optimizer(tx, params):
     return tx.init(ravel_pytree(params)[0])
 
 
-def gradient_steps(config: FlowTrainingConfig, tx, loss_fn, params, opt_state, x: Array, key):
+def gradient_steps(config: FlowTrainingConfig, tx, loss_fn, params, opt_state, x: Array, key, input_noise=None):
     """config.m_step_steps optimiser steps on loss_fn(params, noisy_x); fresh input noise each step.
 
+    input_noise: the noise std, may be traced (default config.input_noise).
     The optimiser works on the flattened parameters (``opt_state`` from ``init_optimizer``).
     A step whose result is not finite is skipped (parameters and optimiser state kept),
     so no data can turn a model into NaN.
@@ -323,7 +325,10 @@ def gradient_steps(config: FlowTrainingConfig, tx, loss_fn, params, opt_state, x
 
     def step(carry, k):
         v, s = carry
-        xb = x + config.input_noise * jax.random.normal(k, x.shape, x.dtype) if config.input_noise > 0 else x
+        if input_noise is None:
+            xb = x + config.input_noise * jax.random.normal(k, x.shape, x.dtype) if config.input_noise > 0 else x
+        else:
+            xb = x + input_noise * jax.random.normal(k, x.shape, x.dtype)
         grads = jax.grad(flat_loss)(v, xb)
         updates, s_new = tx.update(grads, s, v)
         v_new = v + updates

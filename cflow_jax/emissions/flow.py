@@ -68,6 +68,7 @@ from jax.scipy.linalg import solve_triangular
 from cflow_jax.emissions import coupling
 from cflow_jax.emissions.base import EmissionFamily
 from cflow_jax.emissions.coupling import CouplingParams, FlowTrainingConfig
+from cflow_jax.emissions.flow_capacity import FlowCapacity, capacity_from_config
 from cflow_jax.emissions.gaussian import GaussianParams, weighted_moments
 
 Array = jax.Array
@@ -89,6 +90,10 @@ class CFlowHMMConfig(FlowTrainingConfig):
         start the affine layer (as in GaussianHMMConfig).
     min_scale: the smallest std (standardised units) the affine layer can express; must
         be below sqrt(min_covar) so that every Gaussian start is representable exactly.
+    Capacity (flow_gate, capacity, capacity_levels, capacity_folds): see
+    ``FlowTrainingConfig``; here flow_gate = 0 holds the couplings at the identity and fits
+    the affine layer in closed form, i.e. exactly a Gaussian HMM (needs base="gaussian_init");
+    with base="standard" levels whose gate is below 1 are not searched.
     """
 
     base: str = "gaussian_init"
@@ -107,6 +112,8 @@ class CFlowHMMConfig(FlowTrainingConfig):
             raise ValueError("min_covar and covariance_prior must be >= 0")
         if not self.min_scale > 0 or (self.min_covar > 0 and self.min_scale >= math.sqrt(self.min_covar)):
             raise ValueError(f"min_scale must lie in (0, sqrt(min_covar)); got {self.min_scale}")
+        if self.base == "standard" and self.flow_gate < 1.0:
+            raise ValueError("flow_gate below 1 needs base='gaussian_init' (the standard base has no affine layer to fall back to)")
 
 
 @struct.dataclass
@@ -140,11 +147,13 @@ class MixtureParams:
 @struct.dataclass
 class CFlowParams:
     """couplings: CouplingParams (leading layer axis, code size K); affine: AffineParams or None;
-    mixture: MixtureParams (base_components > 1) or None (the unimodal base)."""
+    mixture: MixtureParams (base_components > 1) or None (the unimodal base);
+    capacity: FlowCapacity (scalar leaves, not trained) or None (the config's values)."""
 
     couplings: CouplingParams
     affine: AffineParams | None = None
     mixture: MixtureParams | None = None
+    capacity: FlowCapacity | None = None
 
     @property
     def dim(self) -> int:
@@ -174,6 +183,11 @@ def affine_from_gaussian(config: CFlowHMMConfig, means: Array, scale_trils: Arra
     return AffineParams(means=means, tril=jnp.tril(prec, -1), log_diag=cap - _softplus_inverse(cap - target))
 
 
+def _bound_and_gate(config: CFlowHMMConfig, params: CFlowParams):
+    cap = params.capacity
+    return (config.scale_bound, config.flow_gate) if cap is None else (cap.scale_bound, cap.gate)
+
+
 def state_inverse(config: CFlowHMMConfig, params: CFlowParams, x: Array, c: Array) -> tuple[Array, Array]:
     """g: x -> z for one sample x (D,) and state code c (K,). Returns (z (D,), log|det dz/dx| ()).
 
@@ -183,13 +197,15 @@ def state_inverse(config: CFlowHMMConfig, params: CFlowParams, x: Array, c: Arra
         prec, log_diag = precision_factors(config, params.affine)
         x = jnp.einsum("...de,...e->...d", jnp.tensordot(c, prec, 1), x - c @ params.affine.means)
         log_det = c @ jnp.sum(log_diag, axis=-1)
-    z, ld = coupling.inverse(params.couplings, x, c, config.scale_bound, config.activation)
+    bound, gate = _bound_and_gate(config, params)
+    z, ld = coupling.inverse(params.couplings, x, c, bound, config.activation, gate)
     return z, ld + log_det
 
 
 def state_forward(config: CFlowHMMConfig, params: CFlowParams, z: Array, c: Array) -> Array:
     """f = g^-1: z -> x (the generative direction) for one base point z (D,) and code c (K,)."""
-    x, _ = coupling.forward(params.couplings, z, c, config.scale_bound, config.activation)
+    bound, gate = _bound_and_gate(config, params)
+    x, _ = coupling.forward(params.couplings, z, c, bound, config.activation, gate)
     if params.affine is not None:
         prec, _ = precision_factors(config, params.affine)
         x = c @ params.affine.means + solve_triangular(jnp.tensordot(c, prec, 1), x, lower=True)
@@ -286,7 +302,7 @@ def init_mixture(config: CFlowHMMConfig, key, z: Array, weights: Array) -> Mixtu
         raw = floor + _softplus_inverse(jnp.log(std) - floor)
         return MixtureParams(logits=logits, means=centers, log_scales=raw)
 
-    keys = jax.random.split(key, k)
+    keys = jax.vmap(lambda j: jax.random.fold_in(key, j))(jnp.arange(k))  # per state: independent of K
     return jax.vmap(one_state, in_axes=(0, 1, 1))(keys, z, w)
 
 
@@ -298,12 +314,13 @@ def init_params(config: CFlowHMMConfig, key, x: Array, weights: Array) -> CFlowP
         # Split off the mixture's key: base_components = 1 draws exactly the couplings it always did.
         key, k_mix = jax.random.split(key)
     couplings = coupling.init_couplings(key, d, k, config.num_layers, config.hidden_width, config.hidden_layers, x.dtype)
+    capacity = capacity_from_config(config, x.dtype)
     if config.base == "standard":
-        params = CFlowParams(couplings=couplings)
+        params = CFlowParams(couplings=couplings, capacity=capacity)
     else:
         start = GaussianParams(jnp.zeros((k, d), x.dtype), jnp.broadcast_to(jnp.eye(d, dtype=x.dtype), (k, d, d)))
         g = weighted_moments(x, weights, config.min_covar, config.covariance_prior, start)
-        params = CFlowParams(couplings=couplings, affine=affine_from_gaussian(config, g.means, g.scale_trils))
+        params = CFlowParams(couplings=couplings, affine=affine_from_gaussian(config, g.means, g.scale_trils), capacity=capacity)
     if config.base_components > 1:
         z, _ = state_inverse(config, params, x[:, None, :], jnp.eye(k, dtype=x.dtype))  # (N, K, D)
         params = params.replace(mixture=init_mixture(config, k_mix, z, weights))
@@ -321,7 +338,9 @@ def log_prob(config: CFlowHMMConfig, params: CFlowParams, x: Array) -> Array:
 
 
 def _decay_mask(params: CFlowParams) -> Array:
-    """Weight decay on the coupling networks (toward the identity flow), not on the affine layer or the mixture base."""
+    """Weight decay on the coupling networks (toward the identity flow), not on the affine layer or the mixture base.
+
+    params: the trainable parameters (capacity None)."""
     return coupling.flat_mask(
         CFlowParams(
             couplings=jax.tree_util.tree_map(lambda a: jnp.ones(a.shape, bool), params.couplings),
@@ -331,23 +350,51 @@ def _decay_mask(params: CFlowParams) -> Array:
     )
 
 
-def _optimizer(config: CFlowHMMConfig, params: CFlowParams):
-    return coupling.optimizer(config, decay_mask=_decay_mask(params))
+def _optimizer(config: CFlowHMMConfig, trainable: CFlowParams, weight_decay=None):
+    return coupling.optimizer(config, decay_mask=_decay_mask(trainable), weight_decay=weight_decay)
 
 
 def init_optimizer(config: CFlowHMMConfig, params: CFlowParams):
-    return coupling.init_optimizer(_optimizer(config, params), params)
+    trainable = params.replace(capacity=None)
+    return coupling.init_optimizer(_optimizer(config, trainable), trainable)
+
+
+def _closed_form_affine(config: CFlowHMMConfig, affine: AffineParams, x: Array, weights: Array) -> AffineParams:
+    """The Gaussian M-step written into the affine layer (weighted moments, floor and prior)."""
+    prec, _ = precision_factors(config, affine)
+    eye = jnp.broadcast_to(jnp.eye(x.shape[-1], dtype=x.dtype), prec.shape)
+    previous = GaussianParams(affine.means, jax.vmap(lambda p, e: solve_triangular(p, e, lower=True))(prec, eye))
+    g = weighted_moments(x, weights, config.min_covar, config.covariance_prior, previous)
+    return affine_from_gaussian(config, g.means, g.scale_trils)
 
 
 def m_step(config: CFlowHMMConfig, params: CFlowParams, opt_state, x: Array, weights: Array, key):
-    """m_step_steps AdamW steps on the posterior-weighted log-likelihood. x (N, D), weights (N, K)."""
+    """m_step_steps AdamW steps on the posterior-weighted log-likelihood. x (N, D), weights (N, K).
+
+    The capacity (``params.capacity``) sets the input noise and the decay and is not trained.
+    With gate 0 the couplings are the identity, so instead the affine layer takes the
+    closed-form Gaussian M-step and nothing else changes (a Gaussian HMM's EM step).
+    """
+    capacity = params.capacity if params.capacity is not None else capacity_from_config(config, x.dtype)
+    trainable = params.replace(capacity=None)
     total = jnp.maximum(jnp.sum(weights), 1e-12)
 
     def loss(p, xb):
-        lp = log_prob(config, p, xb)
+        lp = log_prob(config, p.replace(capacity=capacity), xb)
         return -jnp.sum(jnp.where(weights > 0, weights * lp, 0.0)) / total
 
-    return coupling.gradient_steps(config, _optimizer(config, params), loss, params, opt_state, x, key)
+    tx = _optimizer(config, trainable, capacity.weight_decay)
+
+    def gradient(_):
+        return coupling.gradient_steps(config, tx, loss, trainable, opt_state, x, key, input_noise=capacity.input_noise)
+
+    if trainable.affine is None:
+        new, opt_new = gradient(None)
+    else:
+        # lax.cond skips the gradient steps of a Gaussian member (under vmap both branches run).
+        closed = lambda _: (trainable.replace(affine=_closed_form_affine(config, trainable.affine, x, weights)), opt_state)
+        new, opt_new = lax.cond(capacity.gate == 0, closed, gradient, None)
+    return new.replace(capacity=params.capacity), opt_new
 
 
 def sample(config: CFlowHMMConfig, params: CFlowParams, key, states: Array) -> Array:
@@ -392,7 +439,11 @@ def from_gaussian_hmm(config: CFlowHMMConfig, gaussian_model, key=None):
     g = gaussian_model.emission
     k, d = g.means.shape
     couplings = coupling.init_couplings(key, d, k, config.num_layers, config.hidden_width, config.hidden_layers, g.means.dtype)
-    emission = CFlowParams(couplings=couplings, affine=affine_from_gaussian(config, g.means, g.scale_trils))
+    emission = CFlowParams(
+        couplings=couplings,
+        affine=affine_from_gaussian(config, g.means, g.scale_trils),
+        capacity=capacity_from_config(config, g.means.dtype),
+    )
     return HMM(
         config=config,
         log_initial=gaussian_model.log_initial,

@@ -18,19 +18,29 @@ change the weight of the emissions against the transitions in the E-step), and t
 mixture-weight statistics are summed over ALL keyframes, not taken from the last
 mini-batch of an epoch.
 
-Initialisation (``init_params``): component m of state k starts as a diagonal Gaussian,
-written into the coupling biases (``coupling.set_diagonal_affine``): the state's weighted
-variance (with one identity pseudo-observation and a floor) and a mean halfway between
-the state's weighted mean and a keyframe drawn from the state's responsibilities (for
-M = 1: the weighted mean). The draw breaks the symmetry between components, which would
-otherwise receive identical gradients forever. The networks' output weights start at
-zero, as in the C-FlowHMM.
+Each component first applies its own diagonal affine map z_0 = (x - shift_km) * p_km
+(p_km > 0 per dimension, with the std floor ``min_scale``), then its couplings; like the
+C-FlowHMM's Gaussian-initialised affine layer, this map is trained but neither bounded by
+``scale_bound`` nor decayed, so GenHMM stands on the same footing as the C-FlowHMM.
+
+Initialisation (``init_params``): component m of state k starts as a diagonal Gaussian in
+its affine map: the state's weighted variance (with one identity pseudo-observation and a
+floor, not clipped) and a mean halfway between the state's weighted mean and a keyframe
+drawn from the state's responsibilities (for M = 1: the weighted mean). The draw breaks
+the symmetry between components, which would otherwise receive identical gradients
+forever. The couplings start at the identity (zero output layers), as in the C-FlowHMM.
+
+Capacity (``flow_capacity``): ``params.capacity`` holds the input noise, scale bound,
+coupling gate and decay as traced values; gate 0 makes every component its diagonal
+Gaussian (a diagonal Gaussian-mixture HMM, trained by the same gradient steps), and
+``capacity="auto"`` chooses among levels on held-out demonstrations as for the C-FlowHMM.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +49,7 @@ from flax import struct
 from cflow_jax.emissions import coupling
 from cflow_jax.emissions.base import EmissionFamily
 from cflow_jax.emissions.coupling import CouplingParams, FlowTrainingConfig
+from cflow_jax.emissions.flow_capacity import FlowCapacity, capacity_from_config
 
 Array = jax.Array
 
@@ -53,23 +64,32 @@ class GenHMMConfig(FlowTrainingConfig):
 
     num_components: M flows per state (the thesis uses 2 and 5).
     init_scale: start each component at its state's diagonal std (True) or unit std.
+    min_scale: the smallest std (standardised units) a component's affine map can express.
     """
 
     num_components: int = 2
     init_scale: bool = True
+    min_scale: float = 1e-2
 
     def __post_init__(self):
         super().__post_init__()
         if not isinstance(self.num_components, int) or self.num_components < 1:
             raise ValueError(f"num_components must be an integer >= 1; got {self.num_components!r}")
+        if not self.min_scale > 0:
+            raise ValueError(f"min_scale must be > 0; got {self.min_scale}")
 
 
 @struct.dataclass
 class GenHMMParams:
-    """flows: CouplingParams with leading (K, M) axes; log_weights: (K, M) log w_km."""
+    """flows: CouplingParams with leading (K, M) axes; log_weights: (K, M) log w_km;
+    shifts: (K, M, D) and log_precisions: (K, M, D) unconstrained, each component's affine map
+    (None: the identity); capacity: FlowCapacity (not trained) or None (the config's values)."""
 
     flows: CouplingParams
     log_weights: Array
+    shifts: Array | None = None
+    log_precisions: Array | None = None
+    capacity: FlowCapacity | None = None
 
     @property
     def dim(self) -> int:
@@ -80,24 +100,50 @@ def _no_code(dtype) -> Array:
     return jnp.zeros((0,), dtype)
 
 
-def component_log_probs(config: GenHMMConfig, flows: CouplingParams, x: Array) -> Array:
-    """log p_km(x_n) for every flow. x (N, D) -> (N, K, M)."""
+def _bound_and_gate(config: GenHMMConfig, params: GenHMMParams):
+    cap = params.capacity
+    return (config.scale_bound, 1.0) if cap is None else (cap.scale_bound, cap.gate)
+
+
+def _log_precision(config: GenHMMConfig, raw: Array) -> Array:
+    """log p = cap - softplus(cap - raw) with cap = -log(min_scale): a smooth std floor."""
+    cap = -math.log(config.min_scale)
+    return cap - jax.nn.softplus(cap - raw)
+
+
+def _raw_log_precision(config: GenHMMConfig, log_precision: Array) -> Array:
+    cap = -math.log(config.min_scale)
+    y = jnp.maximum(cap - jnp.minimum(log_precision, cap - 1e-3), 1e-6)
+    return cap - jnp.where(y > 20.0, y, jnp.log(jnp.expm1(jnp.minimum(y, 20.0))))
+
+
+def component_log_probs(config: GenHMMConfig, params: GenHMMParams, x: Array) -> Array:
+    """log p_km(x_n) for every component. x (N, D) -> (N, K, M)."""
     code = _no_code(x.dtype)
+    bound, gate = _bound_and_gate(config, params)
+    k, m = params.log_weights.shape
+    d = x.shape[-1]
+    shifts = jnp.zeros((k, m, d), x.dtype) if params.shifts is None else params.shifts
+    log_prec = jnp.zeros((k, m, d), x.dtype) if params.log_precisions is None else _log_precision(config, params.log_precisions)
 
-    def one_flow(p):  # all N points at once (the coupling functions broadcast leading axes)
-        z, log_det = coupling.inverse(p, x, code, config.scale_bound, config.activation)
-        return coupling.standard_normal_log_prob(z) + log_det  # (N,)
+    def one_flow(p, shift, lp):  # all N points at once (the coupling functions broadcast leading axes)
+        z, log_det = coupling.inverse(p, (x - shift) * jnp.exp(lp), code, bound, config.activation, gate)
+        return coupling.standard_normal_log_prob(z) + log_det + jnp.sum(lp)  # (N,)
 
-    out = jax.vmap(jax.vmap(one_flow))(flows)  # (K, M, N)
+    out = jax.vmap(jax.vmap(one_flow))(params.flows, shifts, log_prec)  # (K, M, N)
     return jnp.moveaxis(out, -1, 0)
 
 
-def make_flows(config: GenHMMConfig, key, dim: int, shifts: Array, log_scales: Array, dtype=None) -> CouplingParams:
-    """K*M coupling stacks mapping z = (x - shift_km) exp(log_scale_km); shapes (K, M, D) each."""
-    k, m = shifts.shape[:2]
-    flows = coupling.init_couplings(key, dim, 0, config.num_layers, config.hidden_width, config.hidden_layers, dtype, batch_shape=(k, m))
-    one = lambda p, shift, log_scale: coupling.set_diagonal_affine(p, shift, log_scale, config.scale_bound)
-    return jax.vmap(jax.vmap(one))(flows, shifts, log_scales)
+def make_flows(config: GenHMMConfig, key, dim: int, num_states: int, dtype=None) -> CouplingParams:
+    """K*M identity coupling stacks (leading (K, M) axes)."""
+    k, m = num_states, config.num_components
+    # State j's flows come from fold_in(key, j): a model padded to K_max states starts like one with K.
+    flows = jax.vmap(
+        lambda j: coupling.init_couplings(
+            jax.random.fold_in(key, j), dim, 0, config.num_layers, config.hidden_width, config.hidden_layers, dtype, batch_shape=(m,)
+        )
+    )(jnp.arange(k))
+    return flows
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -115,34 +161,52 @@ def init_params(config: GenHMMConfig, key, x: Array, weights: Array) -> GenHMMPa
     if m > 1:
         logits = jnp.where(weights > 0, jnp.log(jnp.where(weights > 0, weights, 1.0)), -jnp.inf).T  # (K, N)
         logits = jnp.where(reached[:, None], logits, 0.0)
-        picks = jax.random.categorical(k_pick, logits[:, None, :], axis=-1, shape=(k, m))  # (K, M)
+        pick = lambda j, lg: jax.random.categorical(jax.random.fold_in(k_pick, j), lg[None, :], axis=-1, shape=(m,))
+        picks = jax.vmap(pick)(jnp.arange(k), logits)  # (K, M)
         shifts = 0.5 * (means[:, None, :] + x[picks])
     else:
         shifts = means[:, None, :]
-    log_scales = jnp.broadcast_to(-0.5 * jnp.log(var)[:, None, :], (k, m, d)) if config.init_scale else jnp.zeros((k, m, d), x.dtype)
-    flows = make_flows(config, k_flow, d, shifts, log_scales, x.dtype)
-    return GenHMMParams(flows=flows, log_weights=jnp.full((k, m), -jnp.log(m), x.dtype))
+    log_prec = jnp.broadcast_to(-0.5 * jnp.log(var)[:, None, :], (k, m, d)) if config.init_scale else jnp.zeros((k, m, d), x.dtype)
+    return GenHMMParams(
+        flows=make_flows(config, k_flow, d, k, x.dtype),
+        log_weights=jnp.full((k, m), -jnp.log(m), x.dtype),
+        shifts=shifts,
+        log_precisions=_raw_log_precision(config, log_prec),
+        capacity=capacity_from_config(config, x.dtype),
+    )
 
 
 def log_prob(config: GenHMMConfig, params: GenHMMParams, x: Array) -> Array:
     """log sum_m w_km p_km(x) for all states. (..., D) -> (..., K)."""
     batch_shape, dim = x.shape[:-1], x.shape[-1]
-    comp = component_log_probs(config, params.flows, x.reshape(-1, dim))
+    comp = component_log_probs(config, params, x.reshape(-1, dim))
     out = jax.nn.logsumexp(comp + params.log_weights, axis=-1)
     return out.reshape(*batch_shape, params.log_weights.shape[0])
 
 
-def _optimizer(config: GenHMMConfig):
-    return coupling.optimizer(config)
+def _trainable(params: GenHMMParams) -> GenHMMParams:
+    """What the gradient steps update: flows and affine maps (weights are closed form, capacity fixed)."""
+    return params.replace(log_weights=jnp.zeros((0,), params.log_weights.dtype), capacity=None)
+
+
+def _optimizer(config: GenHMMConfig, trainable: GenHMMParams, weight_decay=None):
+    mask = trainable.replace(
+        flows=jax.tree_util.tree_map(lambda a: jnp.ones(a.shape, bool), trainable.flows),
+        log_weights=jnp.zeros((0,), bool),
+        shifts=jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, bool), trainable.shifts),
+        log_precisions=jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, bool), trainable.log_precisions),
+    )
+    return coupling.optimizer(config, decay_mask=coupling.flat_mask(mask), weight_decay=weight_decay)
 
 
 def init_optimizer(config: GenHMMConfig, params: GenHMMParams):
-    return coupling.init_optimizer(_optimizer(config), params.flows)
+    trainable = _trainable(params)
+    return coupling.init_optimizer(_optimizer(config, trainable), trainable)
 
 
 def m_step(config: GenHMMConfig, params: GenHMMParams, opt_state, x: Array, weights: Array, key):
     """Closed-form mixture weights, then gradient steps on the flows. x (N, D), weights (N, K)."""
-    comp = component_log_probs(config, params.flows, x)  # (N, K, M)
+    comp = component_log_probs(config, params, x)  # (N, K, M)
     resp = jax.lax.stop_gradient(weights[..., None] * jax.nn.softmax(comp + params.log_weights, axis=-1))
     m = config.num_components
     c = config.pseudo_count
@@ -151,13 +215,16 @@ def m_step(config: GenHMMConfig, params: GenHMMParams, opt_state, x: Array, weig
     log_weights = jnp.where(state_counts[:, None] > 1e-8, jnp.log(jnp.maximum(new_weights, 1e-30)), params.log_weights)
     log_weights = log_weights - jax.nn.logsumexp(log_weights, axis=-1, keepdims=True)
     total = jnp.maximum(jnp.sum(resp), 1e-12)
+    capacity = params.capacity if params.capacity is not None else capacity_from_config(config, x.dtype)
+    trainable = _trainable(params)
 
-    def loss(flows, xb):
-        lp = component_log_probs(config, flows, xb)
+    def loss(p, xb):
+        lp = component_log_probs(config, p.replace(log_weights=params.log_weights, capacity=capacity), xb)
         return -jnp.sum(jnp.where(resp > 0, resp * lp, 0.0)) / total
 
-    flows, opt_state = coupling.gradient_steps(config, _optimizer(config), loss, params.flows, opt_state, x, key)
-    return GenHMMParams(flows=flows, log_weights=log_weights), opt_state
+    tx = _optimizer(config, trainable, capacity.weight_decay)
+    new, opt_state = coupling.gradient_steps(config, tx, loss, trainable, opt_state, x, key, input_noise=capacity.input_noise)
+    return new.replace(log_weights=log_weights, capacity=params.capacity), opt_state
 
 
 def sample(config: GenHMMConfig, params: GenHMMParams, key, states: Array) -> Array:
@@ -167,12 +234,13 @@ def sample(config: GenHMMConfig, params: GenHMMParams, key, states: Array) -> Ar
     comps = jax.random.categorical(k_comp, params.log_weights[states], axis=-1)  # (N,)
     z = jax.random.normal(k_z, (n, params.dim), params.log_weights.dtype)
     code = _no_code(z.dtype)
-
-    def one_flow(p):
-        return coupling.forward(p, z, code, config.scale_bound, config.activation)[0]
-
-    every = jax.vmap(jax.vmap(one_flow))(params.flows)  # (K, M, N, D)
-    return every[states, comps, jnp.arange(n)]
+    bound, gate = _bound_and_gate(config, params)
+    y = jax.vmap(jax.vmap(lambda p: coupling.forward(p, z, code, bound, config.activation, gate)[0]))(params.flows)  # (K, M, N, D)
+    y = y[states, comps, jnp.arange(n)]
+    if params.shifts is None:
+        return y
+    log_prec = _log_precision(config, params.log_precisions)[states, comps]
+    return params.shifts[states, comps] + y * jnp.exp(-log_prec)
 
 
 FAMILY = EmissionFamily(init_params, log_prob, init_optimizer, m_step, sample)

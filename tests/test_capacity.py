@@ -1,0 +1,143 @@
+"""Capacity as traced values, the zero-capacity (Gaussian) end, and capacity chosen on held-out demos."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import cflow_jax as cj
+from conftest import SMALL_FLOW, shapes_hmm
+from cflow_jax import capacity, em
+from cflow_jax.emissions import flow
+from cflow_jax.emissions.flow_capacity import DEFAULT_LEVELS, capacity_from_level
+from cflow_jax.emissions.gaussian import gaussian_log_prob
+
+AUTO = {**SMALL_FLOW, "capacity": "auto", "max_iters": 15}
+LEVELS = ((0.0, 0.0, 1.0, 1e-2), (1.0, 0.2, 1.0, 1e-2))
+
+
+def _random_couplings(params, seed):
+    rng = np.random.default_rng(seed)
+    return params.replace(couplings=jax.tree_util.tree_map(lambda a: jnp.asarray(0.5 * rng.normal(size=a.shape), a.dtype), params.couplings))
+
+
+def test_gate_zero_is_the_affine_gaussian_whatever_the_coupling_weights(x64, rng):
+    cfg = cj.CFlowHMMConfig(num_states=3, num_layers=3, hidden_width=8)
+    x = jnp.asarray(rng.normal(size=(30, 2)))
+    w = jax.nn.one_hot(jnp.arange(30) % 3, 3, dtype=x.dtype)
+    params = _random_couplings(flow.init_params(cfg, jax.random.PRNGKey(0), x, w), 1)
+    gated = params.replace(capacity=capacity_from_level((0.0, 0.1, 1.0, 0.01), x.dtype))
+    prec, _ = flow.precision_factors(cfg, params.affine)
+    trils = jnp.linalg.inv(prec)
+    want = gaussian_log_prob(params.affine.means, trils, x)
+    np.testing.assert_allclose(flow.log_prob(cfg, gated, x), want, rtol=1e-12, atol=1e-12)
+    # ...while the same weights with gate 1 give another density (the control arm).
+    assert np.max(np.abs(np.asarray(flow.log_prob(cfg, params, x)) - np.asarray(want))) > 1e-2
+
+
+def test_a_gate_zero_fit_is_the_gaussian_hmm_fit(x64, rng):
+    seqs = shapes_hmm(rng, 10)
+    em_settings = dict(max_iters=25, tol=1e-6, window=1, patience=1)
+    gauss = cj.fit(cj.GaussianHMMConfig(num_states=3, **em_settings), seqs, key=jax.random.PRNGKey(0))
+    cfg = cj.CFlowHMMConfig(num_states=3, flow_gate=0.0, **{**SMALL_FLOW, **em_settings})
+    zero = cj.fit(cfg, seqs, key=jax.random.PRNGKey(0))
+    np.testing.assert_allclose(cj.log_likelihood(zero, seqs), cj.log_likelihood(gauss, seqs), rtol=1e-8)
+    np.testing.assert_allclose(np.asarray(zero.info.trace), np.asarray(gauss.info.trace), rtol=1e-8)
+    assert int(zero.info.iterations) == int(gauss.info.iterations)
+
+
+def test_zero_sequence_weights_equal_leaving_the_sequences_out(x64, rng):
+    seqs = shapes_hmm(rng, 6)
+    demos = cj.Demos.from_sequences(seqs)
+    model = cj.fit(cj.GaussianHMMConfig(num_states=3, max_iters=3), demos)
+    z = em._standardized(demos.x, model.shift, model.scale, demos.mask)
+    keep = np.array([1, 0, 1, 1, 0, 1], bool)
+    full = em.e_step(model, z, demos.lengths, jnp.asarray(keep, z.dtype))
+    sub = em.e_step(model, z[keep], demos.lengths[keep])
+    np.testing.assert_allclose(full.mean_log_likelihood, sub.mean_log_likelihood, rtol=1e-12)
+    np.testing.assert_allclose(full.transition_counts, sub.transition_counts, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(full.smoothed[keep], sub.smoothed, atol=1e-14)
+    assert np.all(np.asarray(full.smoothed[~keep]) == 0)
+
+
+def test_auto_capacity_chooses_by_held_out_demos_and_refits_the_choice(x64, rng):
+    seqs = shapes_hmm(rng, 6)
+    groups = np.repeat([0, 1, 2], 2)
+    cfg = cj.CFlowHMMConfig(num_states=3, capacity_levels=LEVELS, **AUTO)
+    model = cj.fit(cfg, seqs, key=jax.random.PRNGKey(3), groups=groups)
+    sel = model.info.capacity
+    assert sel.num_folds == 3 and np.asarray(sel.held_out).shape == (2,)
+    assert int(sel.chosen) == int(np.argmax(np.asarray(sel.held_out)))
+    assert model.config.capacity == "fixed"
+    level = LEVELS[int(sel.chosen)]
+    assert (model.config.flow_gate, model.config.input_noise, model.config.scale_bound) == level[:3]
+    # The returned model is cj.fit of the chosen level.
+    again = cj.fit(model.config, seqs, key=jax.random.PRNGKey(3))
+    np.testing.assert_allclose(cj.log_likelihood(model, seqs), cj.log_likelihood(again, seqs), rtol=1e-6)
+    # Reproducible under the key, and the held-out scores are those of refits without each fold.
+    twice = cj.fit(cfg, seqs, key=jax.random.PRNGKey(3), groups=groups)
+    np.testing.assert_array_equal(np.asarray(twice.info.capacity.held_out), np.asarray(sel.held_out))
+    demos = cj.Demos.from_sequences(seqs)
+    shared = capacity.shared_data(demos)
+    total = 0.0
+    for fold in range(3):
+        w = jnp.asarray(groups != fold, jnp.float64)
+        _, ll = capacity._member_jit(cfg.replace(capacity="fixed"), jax.random.PRNGKey(3), jnp.ones(3, bool), w, jnp.asarray(LEVELS[1]), shared)
+        total += float(np.sum(np.asarray(ll)[groups == fold]))
+    np.testing.assert_allclose(sel.held_out[1], total / np.sum(np.asarray(demos.lengths)), rtol=1e-10)
+
+
+def test_vmap_and_loop_strategies_agree(rng):
+    seqs = cj.Demos.from_sequences(shapes_hmm(rng, 4))
+    cfg = cj.CFlowHMMConfig(num_states=3, capacity_levels=LEVELS, **AUTO)
+    a = capacity.fit_auto_capacity(cfg, seqs, jax.random.PRNGKey(0), strategy="loop")
+    b = capacity.fit_auto_capacity(cfg, seqs, jax.random.PRNGKey(0), strategy="vmap")
+    np.testing.assert_allclose(np.asarray(a.info.capacity.held_out), np.asarray(b.info.capacity.held_out), rtol=1e-4)
+    with pytest.raises(ValueError, match="strategy"):
+        capacity.fit_auto_capacity(cfg, seqs, jax.random.PRNGKey(0), strategy="threads")
+
+
+def test_sweep_members_choose_their_capacity_as_fit_does(x64, rng):
+    seqs = shapes_hmm(rng, 4)
+    cfg = cj.CFlowHMMConfig(num_states=4, capacity_levels=LEVELS, **AUTO)
+    res = cj.sweep(cfg, seqs, num_states=(3, 4), seeds=(0,))
+    for k in (3, 4):
+        member = res.model(num_states=k, seed=0)
+        alone = cj.fit(cfg.replace(num_states=k), seqs, key=jax.random.PRNGKey(0))
+        assert member.config == alone.config
+        np.testing.assert_allclose(cj.log_likelihood(member, seqs), cj.log_likelihood(alone, seqs), rtol=1e-6)
+
+
+def test_one_demonstration_warns_and_uses_the_config_level(rng):
+    seqs = shapes_hmm(rng, 3)
+    cfg = cj.CFlowHMMConfig(num_states=3, input_noise=0.2, **{**AUTO, "max_iters": 5})
+    with pytest.warns(UserWarning, match="at least 2 demonstrations"):
+        model = cj.fit(cfg, seqs, groups=[7, 7, 7])
+    assert model.config.input_noise == 0.2 and model.info.capacity.num_folds == 1
+
+
+def test_bad_capacity_input_says_what_to_pass(rng):
+    seqs = shapes_hmm(rng, 3)
+    cfg = cj.CFlowHMMConfig(num_states=3, **AUTO)
+    with pytest.raises(ValueError, match="one demonstration id per sequence"):
+        cj.fit(cfg, seqs, groups=[0, 1])
+    with pytest.raises(ValueError, match="capacity must be"):
+        cj.CFlowHMMConfig(num_states=3, capacity="large")
+    with pytest.raises(ValueError, match="capacity level"):
+        cj.CFlowHMMConfig(num_states=3, capacity_levels=((2.0, 0.1, 1.0, 0.0),))
+    with pytest.raises(ValueError, match="flow_gate"):
+        cj.CFlowHMMConfig(num_states=3, base="standard", flow_gate=0.0)
+    with pytest.raises(ValueError, match="groups is used only"):
+        cj.fit(cj.GaussianHMMConfig(num_states=2), seqs, groups=[0, 1, 2])
+    assert cj.CFlowHMMConfig(num_states=3).capacity_levels == DEFAULT_LEVELS
+
+
+def test_auto_model_saves_and_loads_with_its_selection(tmp_path, rng):
+    seqs = shapes_hmm(rng, 4)
+    cfg = cj.CFlowHMMConfig(num_states=3, capacity_levels=LEVELS, **AUTO)
+    model = cj.fit(cfg, seqs, groups=[0, 0, 1, 1])
+    cj.save(model, tmp_path / "m")
+    back = cj.load(tmp_path / "m")
+    assert back.config == model.config
+    np.testing.assert_array_equal(np.asarray(back.info.capacity.held_out), np.asarray(model.info.capacity.held_out))
+    np.testing.assert_allclose(cj.log_likelihood(back, seqs), cj.log_likelihood(model, seqs), rtol=1e-6)
