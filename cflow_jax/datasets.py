@@ -1,4 +1,4 @@
 """Datasets shipped with the library (``cj.datasets.lasa_keyframes``, ``cj.datasets.toy_clusters``)."""
 
-from cflow_jax.data.lasa import LASA_SHAPES, LasaKeyframes, lasa_keyframes, load_lasa_trajectories, split_by_demo, train_test_split
+from cflow_jax.data.lasa import LASA_SHAPES, NEAR_MISS_FAMILIES, LasaKeyframes, lasa_keyframes, lasa_time_steps, load_lasa_trajectories, split_by_demo, train_test_split
 from cflow_jax.data.toy import TOY_GAP_REGION, gap_fraction, toy_clusters
