@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["confusion", "f1", "macro_f1", "accuracy"]
+__all__ = ["confusion", "f1", "macro_f1", "accuracy", "roc_auc", "best_threshold_macro_f1"]
 
 
 def _labels(y_true, y_pred) -> tuple[np.ndarray, np.ndarray]:
@@ -67,3 +67,43 @@ def accuracy(y_true, y_pred) -> float:
     """Fraction of correct predictions."""
     y_true, y_pred = _labels(y_true, y_pred)
     return float(np.mean(y_true == y_pred))
+
+
+def _scores(y_true, scores) -> tuple[np.ndarray, np.ndarray]:
+    scores = np.asarray(scores, np.float64)
+    y_true, _ = _labels(y_true, y_true)
+    if scores.shape != y_true.shape:
+        raise ValueError(f"scores must have one value per label, shape {y_true.shape}; got {scores.shape}")
+    if not np.all(np.isfinite(scores)):
+        raise ValueError("scores must be finite (no NaN or inf)")
+    return y_true, scores
+
+
+def roc_auc(y_true, scores) -> float:
+    """Area under the ROC curve of ``scores`` for the class True (success): the probability
+    that a random success scores above a random failure, ties counting one half
+    (the Mann-Whitney statistic; equals scikit-learn's ``roc_auc_score``). (R,), (R,) -> float.
+    """
+    y_true, scores = _scores(y_true, scores)
+    num_pos = int(y_true.sum())
+    num_neg = y_true.size - num_pos
+    if num_pos == 0 or num_neg == 0:
+        raise ValueError("roc_auc needs both classes in y_true (at least one success and one failure)")
+    order = np.argsort(scores, kind="stable")
+    sorted_scores = scores[order]
+    ranks = np.empty(scores.size, np.float64)
+    # average 1-based rank over each run of tied scores
+    starts = np.r_[0, np.flatnonzero(np.diff(sorted_scores)) + 1]
+    ends = np.r_[starts[1:], scores.size]
+    for a, b in zip(starts, ends):
+        ranks[order[a:b]] = 0.5 * (a + b + 1)
+    return float((ranks[y_true].sum() - num_pos * (num_pos + 1) / 2) / (num_pos * num_neg))
+
+
+def best_threshold_macro_f1(y_true, scores) -> float:
+    """The best macro-F1 of ``scores >= c`` over every threshold c (an oracle that looks at
+    the labels: the ceiling a fitted threshold could reach on these scores). (R,), (R,) -> float.
+    """
+    y_true, scores = _scores(y_true, scores)
+    cuts = np.r_[np.unique(scores), np.inf]
+    return float(max(macro_f1(y_true, scores >= c) for c in cuts))

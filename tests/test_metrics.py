@@ -55,3 +55,41 @@ def test_errors():
         cj.metrics.f1([], [])
     with pytest.raises(ValueError, match="1-D"):
         cj.metrics.confusion([[T]], [[T]])
+
+
+def test_roc_auc_matches_sklearn(rng):
+    from sklearn import metrics as sklearn_metrics
+
+    for trial in range(30):
+        n = int(rng.integers(2, 40))
+        y_true = rng.random(n) < 0.5
+        y_true[0], y_true[1] = True, False
+        scores = rng.normal(size=n) + 0.7 * y_true
+        if trial % 3 == 0:
+            scores = np.round(scores)  # many ties
+        assert cj.metrics.roc_auc(y_true, scores) == pytest.approx(sklearn_metrics.roc_auc_score(y_true, scores), abs=1e-12)
+    assert cj.metrics.roc_auc([T, T, F], [3.0, 2.0, 1.0]) == 1.0
+    assert cj.metrics.roc_auc([T, F], [1.0, 1.0]) == 0.5
+    assert cj.metrics.roc_auc([1, 0, 0], [0.0, 1.0, 2.0]) == 0.0
+
+
+def test_best_threshold_macro_f1(rng):
+    # separable scores: some threshold is perfect, whatever the fitted monitor picked
+    assert cj.metrics.best_threshold_macro_f1([T, T, F, F], [5.0, 4.0, -1.0, -2.0]) == 1.0
+    # brute force over a fine grid of thresholds
+    for _ in range(10):
+        y_true = rng.random(20) < 0.5
+        scores = rng.normal(size=20) + y_true
+        grid = np.r_[np.linspace(scores.min() - 1, scores.max() + 1, 4001), scores]
+        brute = max(cj.metrics.macro_f1(y_true, scores >= c) for c in grid)
+        assert cj.metrics.best_threshold_macro_f1(y_true, scores) == pytest.approx(brute)
+        assert cj.metrics.best_threshold_macro_f1(y_true, scores) >= cj.metrics.macro_f1(y_true, scores >= 0)
+
+
+def test_score_metric_errors():
+    with pytest.raises(ValueError, match="both classes"):
+        cj.metrics.roc_auc([T, T], [1.0, 2.0])
+    with pytest.raises(ValueError, match="one value per label"):
+        cj.metrics.roc_auc([T, F], [1.0])
+    with pytest.raises(ValueError, match="finite"):
+        cj.metrics.best_threshold_macro_f1([T, F], [np.nan, 1.0])
