@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cflow_jax.data.near_miss import NEAR_MISS_FAMILIES
+
 
 def _load_demos(path: str):
     """(Demos, labels or None) from a .npz or .csv file."""
@@ -183,6 +185,8 @@ def _experiment(args) -> int:
             changes["repeats"] = args.repeats
         if args.no_cross_fit:
             changes["cross_fit"] = False
+        if args.families:
+            changes["near_miss_families"] = tuple(args.families)
         try:
             protocol = dataclasses.replace(protocol, **changes)
         except ValueError as e:
@@ -206,10 +210,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output folder (default results/NAME)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run, skipping finished work")
     p.add_argument("--shapes", nargs="+", help="LASA shapes; pool several as A+B")
-    p.add_argument("--models", nargs="+", help="model kinds: hmm genhmm-2 genhmm-5 cflow hmmlearn")
+    p.add_argument("--models", nargs="+", help="model kinds: hmm genhmm-2 genhmm-5 cflow cflow-thesis cflow-mix hmmlearn")
     p.add_argument("--num-states", nargs="+", type=int, help="values of K")
     p.add_argument("--repeats", type=int)
     p.add_argument("--no-cross-fit", action="store_true", help="skip the cross-fitted monitors")
+    p.add_argument("--families", nargs="+", choices=NEAR_MISS_FAMILIES, metavar="FAMILY",
+                   help=f"monitoring: near-miss families to report (default all: {' '.join(NEAR_MISS_FAMILIES)})")
     p.add_argument("--pairs", nargs="+", help="transfer: SOURCE:TARGET shape pairs")
     p.add_argument("--traversal-steps", type=int, help="transfer: State Traversal iterations (target demos 1..N)")
     p.set_defaults(func=_experiment)

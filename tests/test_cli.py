@@ -55,21 +55,39 @@ def test_cli_errors_are_clear(demo_files):
 
 
 def test_experiment_monitoring_writes_results_and_resumes(tmp_path, capsys):
+    """A tiny protocol (1 shape, Gaussian HMM, K in {2, 3}, 2 repeats, 2 families) end to end."""
     out = tmp_path / "mon"
-    args = ["experiment", "monitoring", "--shapes", "Angle", "--models", "hmm", "--num-states", "3", "--repeats", "1", "--out", str(out)]
+    args = ["experiment", "monitoring", "--shapes", "Angle", "--models", "hmm", "--num-states", "2", "3",
+            "--repeats", "2", "--families", "truncation", "detour", "--out", str(out)]
     assert main(args) == 0
     printed = capsys.readouterr().out
-    assert "| hmm |" in printed
+    assert "| hmm | cross-fit-folds |" in printed and "## detour" in printed and "K-free ensemble" in printed
     summary = json.loads((out / "results.json").read_text())
-    entry = summary["models"]["hmm"]["3"]
-    for key in ("f1/nm/2d/in-sample", "f1/nm/2d/cross-fit", "f1/reversed/1d/in-sample"):
-        assert 0.0 <= entry[key]["mean"] <= 1.0
-    assert (out / "table.md").exists() and list(out.glob("f1_vs_k_*.png")) and (out / "em_traces.png").exists()
+    assert summary["families"] == ["truncation", "detour"]
+    per_row = summary["models"]["hmm"]
+    assert set(per_row) == {"2", "3", "ensemble", "select", "mean_over_K"}
+    for family in ("truncation", "detour"):
+        for row in ("2", "3", "ensemble", "select", "mean_over_K"):
+            for variant in ("in-sample", "cross-fit", "cross-fit-folds"):
+                for score in ("f1", "auc", "best_f1"):
+                    v = per_row[row][f"{family}/nm/2d/{variant}/{score}"]
+                    assert 0.0 <= v["mean"] <= 1.0 and v["n"] == 2 and v["ci95"] is not None and v["ci95"] >= 0
+                f1 = per_row[row][f"{family}/nm/2d/{variant}/f1"]["mean"]
+                assert per_row[row][f"{family}/nm/2d/{variant}/best_f1"]["mean"] >= f1 - 1e-12
+        assert per_row["select"][f"{family}/nm/2d/cross-fit/chosen_K"]["mean"] in (2.0, 2.5, 3.0)
+        assert per_row["3"][f"{family}/reversed/1d/in-sample/f1"]["n"] == 2
+        for variant in ("in-sample", "cross-fit", "cross-fit-folds"):
+            assert (out / f"f1_vs_k_{family}_{variant}.png").exists()
+    assert "end_offset/nm/2d/in-sample/f1" not in per_row["2"]
+    assert (out / "table.md").exists() and (out / "em_traces.png").exists()
     lines = (out / "results.jsonl").read_text().splitlines()
+    assert len(lines) == 2 * 4  # 2 repeats x (2 K + 2 K-free rows)
     with pytest.raises(FileExistsError):
         main(args)
     assert main(args + ["--resume"]) == 0
     assert (out / "results.jsonl").read_text().splitlines() == lines  # nothing redone
+    with pytest.raises(SystemExit):
+        main(["experiment", "monitoring", "--families", "wobble", "--out", str(tmp_path / "x")])
 
 
 def test_experiment_transfer_tiny(tmp_path, capsys):
@@ -87,15 +105,18 @@ def test_experiment_transfer_tiny(tmp_path, capsys):
 
 
 def test_summary_averages_scalars_and_ignores_traces():
+    from scipy import stats
+
     from cflow_jax.experiments.monitoring import MonitoringProtocol, summarize
 
     protocol = MonitoringProtocol(shapes=("Angle",), models=("hmm",), num_states=(3,), repeats=2)
     records = [
         {"key": {"shape": "Angle", "model": "hmm", "repeat": r, "K": 3}, "failed": False, "converged": True,
-         "f1/nm/2d/in-sample": f1, "train_ll_per_kf": -1.0, "iterations": n, "trace_per_kf": [-2.0] * n}
+         "truncation/nm/2d/in-sample/f1": f1, "train_ll_per_kf": -1.0, "iterations": n, "trace_per_kf": [-2.0] * n}
         for r, (f1, n) in enumerate([(0.5, 3), (1.0, 5)])
     ]
     entry = summarize(records, protocol)["models"]["hmm"]["3"]
-    assert entry["f1/nm/2d/in-sample"] == {"mean": 0.75, "std": 0.25}
+    half = stats.t.ppf(0.975, 1) * np.std([0.5, 1.0], ddof=1) / np.sqrt(2)
+    assert entry["truncation/nm/2d/in-sample/f1"] == pytest.approx({"mean": 0.75, "std": np.std([0.5, 1.0], ddof=1), "ci95": half, "n": 2})
     assert entry["iterations"]["mean"] == 4.0 and entry["stopped_on_criterion"] == 2
     assert "trace_per_kf" not in entry

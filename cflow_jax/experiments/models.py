@@ -19,6 +19,7 @@ MODEL_KINDS: dict[str, Callable[[int], HMMConfig]] = {
     "genhmm-2": lambda k: GenHMMConfig(num_states=k, num_components=2),
     "genhmm-5": lambda k: GenHMMConfig(num_states=k, num_components=5),
     "cflow": lambda k: CFlowHMMConfig(num_states=k),
+    "cflow-thesis": lambda k: CFlowHMMConfig(num_states=k, base="standard"),
     "cflow-mix": lambda k: CFlowHMMConfig(num_states=k, base_components=2),
 }
 

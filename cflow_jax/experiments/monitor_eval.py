@@ -1,0 +1,150 @@
+"""Scoring monitors of one experiment unit: every variant, every K, and the K-free rows.
+
+Given the two monitoring features (``features_core``) of the training and test sequences,
+each monitor is fitted with ``fit_monitor_from_features`` and scored on the test
+successes against the test near-misses by its decision values d (d >= 0: success):
+
+* ``f1``       macro-F1 of d >= 0 (the fitted monitor);
+* ``auc``      ROC AUC of d (success = positive class);
+* ``best_f1``  the best macro-F1 of d >= c over every threshold c: an oracle that reads the
+               test labels, so ``best_f1 - f1`` is what the fitted threshold loses.
+
+Variants (how the classifier's training features and the test decisions are made):
+
+* ``in-sample``        the thesis: trained on the full model's features of its own training
+                       demos, tested with the full model;
+* ``cross-fit``        trained on out-of-fold features (fold models refitted without each
+                       training demo), tested with the full model;
+* ``cross-fit-folds``  the same classifier, every test sequence scored by every fold model
+                       and the decisions averaged, so that training and test features come
+                       from the same kind of model (fitted on the same number of demos).
+
+K-free rows over the K of a sweep: ``ensemble`` averages the K monitors' test decisions,
+each divided by the standard deviation of its own training decisions (no centring, so
+every member's boundary stays at 0), and thresholds the mean at 0; ``select`` takes the K
+whose monitor scores best on its own training features (macro-F1, then ROC AUC, then the
+smaller K): out-of-fold for the cross-fitted variants, in-sample for the thesis'.
+
+A model that failed to fit (features None or not finite) is a monitor that calls every
+sequence a success (constant decisions 1).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from cflow_jax import metrics
+from cflow_jax.monitor import fit_monitor_from_features
+
+VARIANTS = ("in-sample", "cross-fit", "cross-fit-folds")
+NEGATIVES = ("nm", "reversed")
+FEATURES = ("2d", "1d")
+SCORES = ("f1", "auc", "best_f1")
+K_FREE = ("ensemble", "select")
+
+
+class Decisions(NamedTuple):
+    """One fitted monitor's decision values. test: (R_test,); train: (R_train,) on the
+    features it was fitted on; train_labels: (R_train,) bool; failed: a fit failed."""
+
+    test: np.ndarray
+    train: np.ndarray
+    train_labels: np.ndarray
+    failed: bool
+
+
+def _usable(*arrays) -> bool:
+    return all(a is not None and np.all(np.isfinite(a)) for a in arrays)
+
+
+def monitor_decisions(train_pos, train_neg, test_features: Sequence, kind: str, num_test: int) -> Decisions:
+    """Fits a ``kind`` ("1d" / "2d") monitor on (R_pos, 2) and (R_neg, 2) training features and
+    returns its decisions on the test features, averaged over ``test_features`` (a list of
+    (num_test, 2) arrays, e.g. one per fold model; one array for the full model)."""
+    if not _usable(train_pos, train_neg, *test_features):
+        return Decisions(np.ones(num_test), np.zeros(0), np.zeros(0, bool), True)
+    mon = fit_monitor_from_features(train_pos, train_neg, features=kind)
+    test = np.mean([np.asarray(mon.decide(f), np.float64) for f in test_features], axis=0)
+    train = np.asarray(mon.decide(np.concatenate([train_pos, train_neg])), np.float64)
+    labels = np.r_[np.ones(len(train_pos), bool), np.zeros(len(train_neg), bool)]
+    return Decisions(test, train, labels, False)
+
+
+def score(y_true: np.ndarray, decisions: np.ndarray) -> dict:
+    """{"f1", "auc", "best_f1"} of test decision values (R,) against labels (R,) bool."""
+    return {
+        "f1": metrics.macro_f1(y_true, decisions >= 0),
+        "auc": metrics.roc_auc(y_true, decisions),
+        "best_f1": metrics.best_threshold_macro_f1(y_true, decisions),
+    }
+
+
+def _train_quality(d: Decisions) -> tuple[float, float]:
+    if d.failed or d.train_labels.all() or not d.train_labels.any():
+        return (-np.inf, -np.inf)
+    return (metrics.macro_f1(d.train_labels, d.train >= 0), metrics.roc_auc(d.train_labels, d.train))
+
+
+def k_free(by_k: dict, y_true: np.ndarray) -> dict:
+    """The K-free rows of one (variant, negatives, features) over {K: Decisions}.
+
+    -> {"ensemble": scores, "select": scores + {"chosen_K": K}}.
+    """
+    usable = {k: d for k, d in by_k.items() if not d.failed}
+    if usable:
+        scaled = []
+        for d in usable.values():
+            spread = float(np.std(d.train))
+            scaled.append(d.test / (spread if spread > 1e-12 else 1.0))
+        ensemble = np.mean(scaled, axis=0)
+    else:
+        ensemble = np.ones(len(y_true))
+    ks = sorted(by_k)
+    chosen = max(ks, key=lambda k: (*_train_quality(by_k[k]), -k))
+    return {
+        "ensemble": score(y_true, ensemble),
+        "select": {**score(y_true, by_k[chosen].test), "chosen_K": int(chosen)},
+    }
+
+
+def evaluate_family(family: str, full: dict, oof: dict | None, folds: list, num_states: Sequence[int], num_test: tuple[int, int]) -> dict:
+    """Every monitor of one near-miss family: {row: {metric name: value}}, rows = each K and K_FREE.
+
+    full / oof: {name: {K: (R, 2) features or None}} with names "pos", "reversed",
+    "nm/<family>" (training sets; oof = out-of-fold, None without cross-fitting) and, in
+    ``full`` and in each of ``folds`` (the fold models' features), "test/pos" and
+    "test/nm/<family>". num_test: (test successes, test near-misses).
+    Metric names: "<family>/<negatives>/<features>/<variant>/<score>".
+    """
+    y_true = np.r_[np.ones(num_test[0], bool), np.zeros(num_test[1], bool)]
+    n = int(y_true.size)
+    rows: dict = {k: {} for k in (*num_states, *K_FREE)}
+
+    def test_set(source, k):
+        a, b = source["test/pos"][k], source[f"test/nm/{family}"][k]
+        return None if a is None or b is None else np.concatenate([a, b])
+
+    for neg in NEGATIVES:
+        neg_name = f"nm/{family}" if neg == "nm" else "reversed"
+        for feat in FEATURES:
+            by_variant: dict = {v: {} for v in VARIANTS}
+            for k in num_states:
+                full_test = [test_set(full, k)]
+                by_variant["in-sample"][k] = monitor_decisions(full["pos"][k], full[neg_name][k], full_test, feat, n)
+                if oof is not None:
+                    by_variant["cross-fit"][k] = monitor_decisions(oof["pos"][k], oof[neg_name][k], full_test, feat, n)
+                    fold_tests = [test_set(f, k) for f in folds]
+                    by_variant["cross-fit-folds"][k] = monitor_decisions(oof["pos"][k], oof[neg_name][k], fold_tests, feat, n)
+            for variant, by_k in by_variant.items():
+                if not by_k:
+                    continue
+                prefix = f"{family}/{neg}/{feat}/{variant}"
+                for k, d in by_k.items():
+                    for name, value in score(y_true, d.test).items():
+                        rows[k][f"{prefix}/{name}"] = value
+                for row, values in k_free(by_k, y_true).items():
+                    for name, value in values.items():
+                        rows[row][f"{prefix}/{name}"] = value
+    return rows

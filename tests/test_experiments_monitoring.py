@@ -1,0 +1,126 @@
+"""Monitor variants, K-free rows and summaries of the monitoring experiment, on synthetic features."""
+
+import numpy as np
+import pytest
+
+import cflow_jax as cj
+from cflow_jax.experiments.monitor_eval import Decisions, evaluate_family, k_free, monitor_decisions, score
+from cflow_jax.experiments.monitoring import MonitoringProtocol
+from cflow_jax.experiments.monitoring_report import interval, summarize
+from cflow_jax.monitor import fit_monitor_from_features
+
+
+def _features(rng, n, shift):
+    return rng.normal(size=(n, 2)) + np.asarray(shift, float)
+
+
+def test_fold_decisions_are_the_mean_of_each_fold_models_decisions(rng):
+    pos, neg = _features(rng, 12, (0, 0)), _features(rng, 12, (-2, -1))
+    tests = [_features(rng, 10, (-1, 0)), _features(rng, 10, (0.5, -0.5))]
+    mon = fit_monitor_from_features(pos, neg, features="2d")
+    got = monitor_decisions(pos, neg, tests, "2d", 10)
+    want = np.mean([np.asarray(mon.decide(t)) for t in tests], axis=0)
+    np.testing.assert_allclose(got.test, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got.train, np.asarray(mon.decide(np.concatenate([pos, neg]))), rtol=1e-5, atol=1e-6)
+    assert not got.failed and got.train_labels.sum() == 12
+
+
+def test_a_failed_fit_calls_everything_a_success(rng):
+    pos = _features(rng, 4, (0, 0))
+    for bad in (None, np.full((4, 2), np.nan)):
+        d = monitor_decisions(pos, bad, [_features(rng, 6, (0, 0))], "2d", 6)
+        assert d.failed and np.all(d.test == 1)
+    y = np.r_[np.ones(3, bool), np.zeros(3, bool)]
+    s = score(y, np.ones(6))
+    assert s["f1"] == cj.metrics.macro_f1(y, np.ones(6, bool)) and s["auc"] == 0.5
+
+
+def test_k_free_ensemble_and_selection():
+    y = np.r_[np.ones(3, bool), np.zeros(3, bool)]
+    labels = np.r_[np.ones(2, bool), np.zeros(2, bool)]
+    good = Decisions(np.array([1.0, 2.0, 3.0, -1.0, -2.0, 0.5]), np.array([2.0, 2.0, -2.0, -2.0]), labels, False)  # train perfect
+    poor = Decisions(np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0]), np.array([1.0, -1.0, 1.0, -1.0]), labels, False)
+    failed = Decisions(np.ones(6), np.zeros(0), np.zeros(0, bool), True)
+    rows = k_free({5: poor, 3: good, 7: failed}, y)
+    assert rows["select"]["chosen_K"] == 3
+    assert rows["select"]["f1"] == score(y, good.test)["f1"]
+    ensemble = 0.5 * (good.test / np.std(good.train) + poor.test / np.std(poor.train))  # the failed K is left out
+    assert rows["ensemble"] == score(y, ensemble)
+    # ties on the training score: the higher training AUC, then the smaller K
+    assert k_free({4: good, 3: good}, y)["select"]["chosen_K"] == 3
+
+
+def _feature_dicts(rng, ks, families, n_train=6, n_test=10, shift=0.0):
+    out = {"pos": {}, "reversed": {}, "test/pos": {}}
+    for k in ks:
+        out["pos"][k] = _features(rng, n_train, (shift, 0))
+        out["reversed"][k] = _features(rng, n_train, (-3, -3))
+        out["test/pos"][k] = _features(rng, n_test, (0, 0))
+    for f in families:
+        out[f"nm/{f}"] = {k: _features(rng, n_train, (-2, -1)) for k in ks}
+        out[f"test/nm/{f}"] = {k: _features(rng, n_test, (-2, -1)) for k in ks}
+    return out
+
+
+def test_evaluate_family_reports_every_variant_row_and_score(rng):
+    ks = (2, 3)
+    full = _feature_dicts(rng, ks, ["detour"], shift=1.0)
+    oof = {n: v for n, v in _feature_dicts(rng, ks, ["detour"]).items() if not n.startswith("test/")}
+    folds = [_feature_dicts(rng, ks, ["detour"]), _feature_dicts(rng, ks, ["detour"])]
+    rows = evaluate_family("detour", full, oof, folds, ks, (10, 10))
+    assert set(rows) == {2, 3, "ensemble", "select"}
+    for row in rows.values():
+        for neg in ("nm", "reversed"):
+            for feat in ("2d", "1d"):
+                for variant in ("in-sample", "cross-fit", "cross-fit-folds"):
+                    for s in ("f1", "auc", "best_f1"):
+                        assert 0.0 <= row[f"detour/{neg}/{feat}/{variant}/{s}"] <= 1.0
+    # in-sample at K=2 is the monitor fitted on the full model's training features
+    mon = fit_monitor_from_features(full["pos"][2], full["nm/detour"][2], features="2d")
+    d = np.asarray(mon.decide(np.concatenate([full["test/pos"][2], full["test/nm/detour"][2]])))
+    y = np.r_[np.ones(10, bool), np.zeros(10, bool)]
+    assert rows[2]["detour/nm/2d/in-sample/auc"] == pytest.approx(cj.metrics.roc_auc(y, d))
+    assert rows[2]["detour/nm/2d/in-sample/f1"] == pytest.approx(cj.metrics.macro_f1(y, d >= 0))
+    without_cross_fit = evaluate_family("detour", full, None, [], ks, (10, 10))
+    assert not any("cross-fit" in m for m in without_cross_fit[2])
+
+
+def test_interval_is_a_student_t_interval():
+    from scipy import stats
+
+    v = np.array([0.2, 0.5, 0.9, 0.4])
+    got = interval(v)
+    lo, hi = stats.t.interval(0.95, len(v) - 1, loc=v.mean(), scale=stats.sem(v))
+    assert got["mean"] == pytest.approx(v.mean()) and got["ci95"] == pytest.approx((hi - lo) / 2) and got["n"] == 4
+    assert interval([0.3]) == {"mean": 0.3, "std": None, "ci95": None, "n": 1}
+
+
+def test_mean_over_k_is_summarised_over_units():
+    protocol = MonitoringProtocol(shapes=("Angle", "Sine"), models=("hmm",), num_states=(3, 5), repeats=1)
+    values = {("Angle", 3): 0.4, ("Angle", 5): 0.8, ("Sine", 3): 1.0, ("Sine", 5): 0.6}
+    records = [{"key": {"shape": s, "model": "hmm", "repeat": 0, "K": k}, "failed": False, "detour/nm/2d/in-sample/f1": v}
+               for (s, k), v in values.items()]
+    records.append({"key": {"shape": "Angle", "model": "hmm", "repeat": 0, "K": "ensemble"}, "failed": False, "detour/nm/2d/in-sample/f1": 0.9})
+    per_row = summarize(records, protocol)["models"]["hmm"]
+    assert per_row["mean_over_K"]["detour/nm/2d/in-sample/f1"] == pytest.approx(interval([0.6, 0.8]))
+    assert per_row["ensemble"]["detour/nm/2d/in-sample/f1"]["mean"] == 0.9 and per_row["ensemble"]["n"] == 1
+    assert per_row["3"]["detour/nm/2d/in-sample/f1"]["mean"] == pytest.approx(0.7)
+
+
+def test_protocol_checks_families_and_kinds():
+    assert MonitoringProtocol().near_miss_families == cj.datasets.NEAR_MISS_FAMILIES
+    assert "cflow-thesis" in MonitoringProtocol().models
+    with pytest.raises(ValueError, match="end_offset"):
+        MonitoringProtocol(near_miss_families=("truncation", "wobble"))
+    with pytest.raises(ValueError, match="distinct"):
+        MonitoringProtocol(near_miss_families=("detour", "detour"))
+    with pytest.raises(ValueError, match="stored"):
+        MonitoringProtocol(velocity="measured")
+
+
+def test_cflow_thesis_kind_is_the_standard_base():
+    from cflow_jax.experiments.models import model_config
+
+    cfg = model_config("cflow-thesis", 4)
+    assert isinstance(cfg, cj.CFlowHMMConfig) and cfg.base == "standard" and cfg.num_states == 4
+    assert model_config("cflow", 4).base == "gaussian_init"
