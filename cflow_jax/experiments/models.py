@@ -19,7 +19,8 @@ MODEL_KINDS: dict[str, Callable[[int], HMMConfig]] = {
     "genhmm-2": lambda k: GenHMMConfig(num_states=k, num_components=2),
     "genhmm-5": lambda k: GenHMMConfig(num_states=k, num_components=5),
     "cflow": lambda k: CFlowHMMConfig(num_states=k),
-    "cflow-thesis": lambda k: CFlowHMMConfig(num_states=k, base="standard"),
+    "cflow-fixed": lambda k: CFlowHMMConfig(num_states=k, capacity="fixed"),
+    "cflow-thesis": lambda k: CFlowHMMConfig(num_states=k, base="standard", capacity="fixed"),
     "cflow-mix": lambda k: CFlowHMMConfig(num_states=k, base_components=2),
 }
 
@@ -32,6 +33,11 @@ def model_config(kind: str, num_states: int) -> HMMConfig:
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}; choose from {sorted(MODEL_KINDS)}")
     return MODEL_KINDS[kind](num_states)
+
+
+def chooses_capacity(kind: str) -> bool:
+    """Whether the kind's config chooses its capacity on held-out demos (capacity="auto")."""
+    return kind in MODEL_KINDS and getattr(model_config(kind, 2), "capacity", "fixed") == "auto"
 
 
 def check_kinds(kinds) -> tuple[str, ...]:
@@ -112,13 +118,22 @@ def cj_demos(demos, dtype):
     return Demos(x=jax.numpy.asarray(demos.x, dtype), lengths=demos.lengths)
 
 
-def fit_over_k(kind: str, demos, num_states, seed: int, progress: bool = False) -> FittedOverK:
-    """One model per K: our kinds by one ``cj.sweep`` program, hmmlearn by its own loop."""
+def fit_over_k(kind: str, demos, num_states, seed: int, progress: bool = False, groups=None, like=None) -> FittedOverK:
+    """One model per K: our kinds by one ``cj.sweep`` program, hmmlearn by its own loop.
+
+    groups: the demo id of every sequence (flow kinds choose their capacity on held-out demos).
+    like: {K: model}: refit each K with that model's config (e.g. the capacity level a model
+        fitted on all training demos chose), so that cross-fitting folds refit the same model.
+    """
     import cflow_jax as cj
 
     num_states = tuple(int(k) for k in num_states)
     if kind == "hmmlearn":
         return FittedOverK({k: fit_hmmlearn(demos, k, seed) for k in num_states})
+    if like is not None:
+        key = jax.random.PRNGKey(seed)
+        return FittedOverK({k: None if like[k] is None else cj.fit(like[k].config, demos, key=key) for k in num_states})
     cfg = model_config(kind, max(num_states))
-    res = cj.sweep(cfg, demos, num_states=num_states, seeds=(seed,), progress=progress)
+    groups = groups if getattr(cfg, "capacity", "fixed") == "auto" else None
+    res = cj.sweep(cfg, demos, num_states=num_states, seeds=(seed,), progress=progress, groups=groups)
     return FittedOverK({k: res.model(num_states=k, seed=seed) for k in num_states}, res)

@@ -25,7 +25,7 @@ import numpy as np
 
 from cflow_jax.data.lasa import lasa_keyframes, train_test_split
 from cflow_jax.data.near_miss import NEAR_MISS_FAMILIES, check_family, check_velocity
-from cflow_jax.experiments.models import check_kinds, fit_over_k
+from cflow_jax.experiments.models import check_kinds, chooses_capacity, fit_over_k
 from cflow_jax.experiments.monitor_eval import K_FREE, evaluate_family
 from cflow_jax.experiments.monitoring_report import shape_name, summarize, write_outputs
 from cflow_jax.experiments.store import ResultStore
@@ -125,7 +125,7 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
     num_states = tuple(protocol.num_states)
 
     t0 = time.perf_counter()
-    fitted = fit_over_k(kind, train.success, num_states, seed=repeat, progress=progress)
+    fitted = fit_over_k(kind, train.success, num_states, seed=repeat, progress=progress, groups=train.success_ids)
     fit_seconds = time.perf_counter() - t0
     test_nm = {f: splits[f][1].near_miss for f in families}
     full = _feature_sets(fitted, train.success, {f: splits[f][0].near_miss for f in families}, test.success, test_nm)
@@ -134,7 +134,9 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
     if protocol.cross_fit:
         for fold in np.unique(train.success_ids):
             keep = train.success_ids != fold
-            fold_fitted = fit_over_k(kind, train.success[keep], num_states, seed=repeat)
+            # Flow folds refit the capacity level the full model chose (one demo cannot choose one).
+            like = fitted.models if chooses_capacity(kind) else None
+            fold_fitted = fit_over_k(kind, train.success[keep], num_states, seed=repeat, like=like)
             held_nm = {f: splits[f][0].near_miss[splits[f][0].near_miss_ids == fold] for f in families}
             folds.append(_feature_sets(fold_fitted, train.success[~keep], held_nm, test.success, test_nm))
         oof = _out_of_fold(folds, num_states)

@@ -73,8 +73,8 @@ def fine_tune_unit(source: str, target: str, repeat: int, protocol: TransferProt
     k_src, k_tgt, k_ssplit, k_tsplit = jax.random.split(key, 4)
     src_train, _ = train_test_split(lasa_keyframes(source, k_src), k_ssplit, protocol.source_fraction)
     tgt_train, tgt_test = train_test_split(lasa_keyframes(target, k_tgt), k_tsplit, protocol.target_fraction)
-    source_flows = fit_over_k("cflow", src_train.success, protocol.num_states, seed=repeat).models
-    target_flows = fit_over_k("cflow", tgt_train.success, protocol.num_states, seed=repeat).models
+    source_flows = fit_over_k("cflow", src_train.success, protocol.num_states, seed=repeat, groups=src_train.success_ids).models
+    target_flows = fit_over_k("cflow", tgt_train.success, protocol.num_states, seed=repeat, groups=tgt_train.success_ids).models
     target_hmms = fit_over_k("hmm", tgt_train.success, protocol.num_states, seed=repeat).models
     out = {}
     for k in protocol.num_states:
