@@ -1,16 +1,38 @@
-"""Checks of user input at the public boundary. Inside jit, data are trusted."""
+"""Checks of user input at the public boundary (data, integers, keys) and of fit results.
+
+Inside jit, data are trusted.
+"""
 
 from __future__ import annotations
 
+import numbers
+import warnings
 from typing import Sequence
 
 import numpy as np
 
 
+def _is_array(obj) -> bool:
+    """An array object (numpy, jax, ...) rather than a list or tuple of sequences."""
+    return not isinstance(obj, (list, tuple)) and hasattr(obj, "ndim") and hasattr(obj, "shape")
+
+
 def check_sequences(sequences: Sequence) -> list[np.ndarray]:
-    """Converts a list of (T_i, D) array-likes to float64 arrays, or raises ValueError."""
-    if isinstance(sequences, np.ndarray) and sequences.ndim == 3:
+    """Converts sequences to a list of float64 (T_i, D) arrays, or raises ValueError.
+
+    sequences: a list of (T_i, D) array-likes, an (R, T, D) array (R sequences of equal
+    length), or one (T, D) array (one sequence).
+    """
+    if _is_array(sequences) and sequences.ndim == 2:
+        sequences = [sequences]
+    elif _is_array(sequences) and sequences.ndim == 3:
         sequences = list(sequences)
+    elif _is_array(sequences):
+        hint = " (for a single feature use x[:, None])" if sequences.ndim == 1 else ""
+        raise ValueError(
+            f"demonstrations must be one (T, D) array, an (R, T, D) array or a list of (T_i, D) arrays; "
+            f"got an array of shape {tuple(sequences.shape)}{hint}"
+        )
     if sequences is None or len(sequences) == 0:
         raise ValueError("no sequences given: pass a non-empty list of (T_i, D) arrays")
     arrays = []
@@ -20,7 +42,12 @@ def check_sequences(sequences: Sequence) -> list[np.ndarray]:
         except (TypeError, ValueError) as e:
             raise ValueError(f"sequence {i} is not numeric: {e}") from None
         if a.ndim != 2:
-            hint = " (for a single feature use x[:, None])" if a.ndim == 1 else ""
+            hint = (
+                " (for a single feature use x[:, None]; if the list is one sequence of keyframes, "
+                "pass np.asarray(list) or [np.asarray(list)])"
+                if a.ndim == 1
+                else ""
+            )
             raise ValueError(f"sequence {i} must have shape (T, D); got rank {a.ndim}, shape {a.shape}{hint}")
         if a.shape[0] == 0:
             raise ValueError(f"sequence {i} has length 0: every sequence needs at least one keyframe")
@@ -40,7 +67,7 @@ def check_sequences(sequences: Sequence) -> list[np.ndarray]:
 
 
 def as_demos(demos):
-    """Accepts Demos or a list of (T_i, D) arrays; checks values are finite."""
+    """Demos from Demos, a list of (T_i, D) arrays or one (T, D) array; checks values are finite."""
     from cflow_jax.data.demos import Demos
 
     if isinstance(demos, Demos):
@@ -61,8 +88,48 @@ def as_demos(demos):
     return Demos.from_sequences(demos)
 
 
+def is_integer(value) -> bool:
+    """Python or numpy integer (not bool)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
+def check_int(value, name: str, minimum: int | None = None) -> int:
+    """value as a Python int (numpy integers accepted), or a ValueError naming ``name``."""
+    if not is_integer(value):
+        raise ValueError(f"{name} must be an integer; got {value!r} ({type(value).__name__})")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}; got {value}")
+    return value
+
+
+def as_key(key, name: str = "key"):
+    """A PRNGKey from an int seed (PRNGKey(seed)), a PRNGKey / typed key array, or None (PRNGKey(0))."""
+    import jax
+    import jax.numpy as jnp
+
+    if key is None:
+        return jax.random.PRNGKey(0)
+    if is_integer(key):
+        return jax.random.PRNGKey(int(key))
+    if _is_array(key):
+        dtype = getattr(key, "dtype", None)
+        if jnp.issubdtype(dtype, jax.dtypes.prng_key):
+            if key.shape == ():
+                return key
+        elif np.dtype(dtype) == np.uint32 and key.ndim == 1 and key.shape[0] in (2, 4):
+            return jnp.asarray(key)
+        elif np.issubdtype(np.dtype(dtype), np.integer) and key.shape == ():
+            return jax.random.PRNGKey(int(key))
+    shape = getattr(key, "shape", None)
+    raise ValueError(
+        f"{name} must be an int seed (e.g. {name}=0) or one jax.random.PRNGKey(seed); "
+        f"got {type(key).__name__}" + (f" of shape {tuple(shape)}" if shape is not None else f" {key!r}")
+    )
+
+
 def check_num_states(num_states: int, demos=None) -> None:
-    if not isinstance(num_states, (int, np.integer)) or num_states < 1:
+    if not is_integer(num_states) or num_states < 1:
         raise ValueError(f"num_states must be an integer >= 1; got {num_states!r}")
     if demos is not None:
         total = int(np.sum(np.asarray(demos.lengths)))
@@ -78,4 +145,59 @@ def check_feature_dim(model_dim: int, demos) -> None:
         raise ValueError(
             f"the demos have {demos.num_features} features but the model was fitted on {model_dim}: "
             "apply the same feature extraction / PCA as for training"
+        )
+
+
+class FitError(ValueError):
+    """EM produced a non-finite log-likelihood. ``iteration``: the first such EM iteration (0-based)."""
+
+    def __init__(self, message: str, iteration: int):
+        super().__init__(message)
+        self.iteration = iteration
+
+
+class FewDemonstrationsWarning(UserWarning):
+    """A model fitted on fewer than two demonstrations."""
+
+
+def warn_few_demos(num_sequences: int) -> None:
+    if num_sequences < 2:
+        warnings.warn(
+            f"fitting on {num_sequences} demonstration: the model sees one execution and cannot learn what varies "
+            "between executions (its likelihoods of new ones are unreliable); fit on two or more",
+            FewDemonstrationsWarning,
+            stacklevel=3,
+        )
+
+
+def check_fit_trace(model):
+    """Raises FitError if the fit's log-likelihood trace (``model.info``) is not finite. Returns model."""
+    info = getattr(model, "info", None)
+    if info is None:
+        return model
+    iterations = int(info.iterations)
+    trace = np.asarray(info.trace)[:iterations]
+    bad = np.flatnonzero(~np.isfinite(trace))
+    if bad.size:
+        i = int(bad[0])
+        raise FitError(
+            f"EM failed: the training log-likelihood is {trace[i]} at iteration {i} (of {iterations} run). "
+            "Check the data for near-duplicate or constant keyframes; try init='kmeans', fewer states, a larger "
+            "min_covar / covariance_prior, a smaller learning_rate (flows), or float64 "
+            "(jax.config.update('jax_enable_x64', True))",
+            iteration=i,
+        )
+    return model
+
+
+def warn_identical_seeds(config, seeds) -> None:
+    """Warns when several seeds cannot give different members (a Gaussian HMM's segments start uses no key)."""
+    from cflow_jax.emissions.gaussian import GaussianHMMConfig
+
+    if isinstance(config, GaussianHMMConfig) and config.init == "segments" and len(seeds) > 1:
+        warnings.warn(
+            f"the {len(seeds)} seeds give identical Gaussian HMMs: init='segments' does not use the key and the "
+            "Gaussian M-step is deterministic. Use init='kmeans' for members that differ, or seeds=[0]",
+            UserWarning,
+            stacklevel=3,
         )

@@ -18,7 +18,7 @@ from jax import lax
 
 from cflow_jax import inference
 from cflow_jax._progress import progress_callback, progress_bar
-from cflow_jax._validation import as_demos, check_feature_dim, check_num_states
+from cflow_jax._validation import as_demos, as_key, check_feature_dim, check_fit_trace, check_num_states, is_integer, warn_few_demos
 from cflow_jax.data.demos import Demos
 from cflow_jax.emissions import family_of
 from cflow_jax.emissions.base import HMMConfig
@@ -297,7 +297,8 @@ def fit(
 ) -> HMM:
     """Fits a model of the kind ``config`` names to demos by EM.
 
-    demos: Demos or a list of (T_i, D) arrays. key: PRNGKey (initialisation, noise).
+    demos: Demos, a list of (T_i, D) arrays or one (T, D) array. key: an int seed or a
+        PRNGKey (initialisation, noise; default 0).
     init_model: continue EM from this model (its standardisation is kept) instead of
         initialising from the data; its config must have the same number of states.
     freeze: names among "initial", "transition", "end", "emission" kept fixed.
@@ -310,22 +311,27 @@ def fit(
         come from the same config and data; ``key``/``init_model`` are then not used) and
         otherwise start afresh. A finished checkpoint returns its model at once.
     Returns the fitted HMM; ``model.info`` holds iterations, the log-likelihood trace and
-    whether the criterion (not the cap) stopped it.
+    whether the criterion (not the cap) stopped it. Raises ``FitError`` (a ValueError) naming
+    the iteration when the training log-likelihood became NaN or infinite. A fit from scratch
+    on fewer than two demonstrations warns (``FewDemonstrationsWarning``).
     """
     if not isinstance(config, HMMConfig):
         raise ValueError(f"config must be a model config such as GaussianHMMConfig; got {type(config).__name__}")
     if checkpoint_path is None and (checkpoint_every is not None or resume):
         raise ValueError("checkpoint_every and resume need a checkpoint_path")
-    if checkpoint_every is not None and (not isinstance(checkpoint_every, (int, np.integer)) or checkpoint_every < 1):
+    if checkpoint_every is not None and (not is_integer(checkpoint_every) or checkpoint_every < 1):
         raise ValueError(f"checkpoint_every must be an integer >= 1; got {checkpoint_every!r}")
     demos = as_demos(demos)
     check_num_states(config.num_states, demos)
     freeze = _validate_freeze(freeze)
-    key = jax.random.PRNGKey(0) if key is None else key
+    key = as_key(key)
+    if init_model is None:
+        warn_few_demos(len(demos))
     if checkpoint_path is None:
         model, z = _starting_model(config, demos, key, init_model)
         with progress_bar(config.max_iters, enabled=progress, desc=type(config).__name__):
-            return _run_em_jit(model, z, demos.lengths, jax.random.split(key)[1], freeze=freeze, progress=progress)
+            fitted = _run_em_jit(model, z, demos.lengths, jax.random.split(key)[1], freeze=freeze, progress=progress)
+        return check_fit_trace(fitted)
 
     from cflow_jax import checkpoint
 
@@ -345,7 +351,7 @@ def fit(
             stop_at = jnp.asarray(min(int(state.iteration) + every, config.max_iters), jnp.int32)
             state = _em_continue_jit(state, z, demos.lengths, stop_at, freeze=freeze, progress=progress)
             checkpoint.save_fit_state(state, checkpoint_path, fingerprint)
-    return em_result(state)
+    return check_fit_trace(em_result(state))
 
 
 # One compiled program instead of op-by-op dispatch: about 1 s less of a cold fit.

@@ -15,7 +15,7 @@ import numpy as np
 from flax import struct
 
 from cflow_jax import inference
-from cflow_jax._validation import as_demos, check_feature_dim
+from cflow_jax._validation import as_demos, as_key, check_feature_dim, check_int
 from cflow_jax.data.demos import Demos, default_float_dtype
 from cflow_jax.emissions import family_of
 from cflow_jax.emissions.base import HMMConfig
@@ -173,9 +173,11 @@ def viterbi(model: HMM, demos) -> Array:
 
 
 def sample_states(model: HMM, demos, key) -> Array:
-    """One state path per demo drawn from p(s | x). -> (R, T_max) int32, -1 past each length."""
+    """One state path per demo drawn from p(s | x). -> (R, T_max) int32, -1 past each length.
+
+    key: an int seed or a PRNGKey."""
     demos = _checked(model, demos)
-    return _sample_posterior(model, demos, jax.random.split(key, len(demos)))
+    return _sample_posterior(model, demos, jax.random.split(as_key(key), len(demos)))
 
 
 def _sample_chain(model: HMM, key, num_sequences: int, length: int) -> Array:
@@ -194,10 +196,12 @@ def _sample_chain(model: HMM, key, num_sequences: int, length: int) -> Array:
 
 
 def sample(model: HMM, key, num_sequences: int, length: int) -> tuple[Demos, Array]:
-    """Draws sequences from the model. -> (Demos with x (N, length, D), states (N, length) int32)."""
-    if num_sequences < 1 or length < 1:
-        raise ValueError(f"num_sequences and length must be >= 1; got {num_sequences}, {length}")
-    return _sample(model, key, int(num_sequences), int(length))
+    """Draws sequences from the model. -> (Demos with x (N, length, D), states (N, length) int32).
+
+    key: an int seed or a PRNGKey; num_sequences, length: integers >= 1."""
+    num_sequences = check_int(num_sequences, "num_sequences", 1)
+    length = check_int(length, "length", 1)
+    return _sample(model, as_key(key), num_sequences, length)
 
 
 _sample_chain_jit = jax.jit(_sample_chain, static_argnums=(2, 3))

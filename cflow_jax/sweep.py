@@ -30,7 +30,7 @@ from jax.sharding import PartitionSpec as P
 
 from cflow_jax import inference
 from cflow_jax._progress import progress_bar
-from cflow_jax._validation import as_demos, check_feature_dim, check_num_states
+from cflow_jax._validation import as_demos, check_feature_dim, check_num_states, warn_identical_seeds
 from cflow_jax.data.demos import Demos
 from cflow_jax.em import _standardized, em_continue, em_done, em_init, em_result, fit_standardizer, initial_model
 from cflow_jax.emissions import family_of
@@ -366,6 +366,7 @@ def sweep(
     demos = as_demos(demos)
     num_states = _grid(num_states, "num_states")
     seeds = _grid(seeds, "seeds")
+    warn_identical_seeds(cfg, seeds)
     for k in num_states:
         check_num_states(k, demos)
     k_max = max(num_states)

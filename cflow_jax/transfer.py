@@ -16,10 +16,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.stats import chi2
 
 from cflow_jax import em
-from cflow_jax._validation import as_demos, check_feature_dim
+from cflow_jax._validation import as_demos, as_key, check_feature_dim, check_fit_trace, check_int
 from cflow_jax.data.demos import Demos
 from cflow_jax.emissions.gaussian import GaussianHMMConfig, GaussianParams
 from cflow_jax.hmm import HMM
@@ -64,6 +63,8 @@ def default_log_prob_threshold(means, covariances, coverage: float = DEFAULT_COV
     means = np.asarray(means, np.float64)
     covs = np.asarray(covariances, np.float64)
     d = means.shape[1]
+    from scipy.stats import chi2  # scipy.stats costs ~0.5 s to import: only when needed
+
     r2 = chi2.ppf(coverage, d)
     _, logdet = np.linalg.slogdet(covs)
     return float(np.min(-0.5 * r2 - 0.5 * (logdet + d * np.log(2 * np.pi))))
@@ -159,7 +160,7 @@ def state_traversal_transfer(
     log_prob_threshold: a keyframe whose best state log-density (data units) is below it
         opens a new state. Default: ``default_log_prob_threshold`` of the source states
         (the log-density of the broadest source state on its 99 % contour).
-    key: PRNGKey of the Baum-Welch run; max_iters: its cap (default the source config's).
+    key: an int seed or a PRNGKey of the Baum-Welch run; max_iters: its cap (default the source config's).
     assign: "keyframe" (default) or "demo", see ``traverse_states``.
     Returns a Gaussian HMM with K' >= K states (source states first, then the new ones) in
     the source's standardisation; its emissions are the traversed ones and its initial,
@@ -202,7 +203,7 @@ def state_traversal_transfer(
     dtype = source_model.shift.dtype
     config = source_model.config.replace(num_states=k_new)
     if max_iters is not None:
-        config = config.replace(max_iters=int(max_iters))
+        config = config.replace(max_iters=check_int(max_iters, "max_iters", 1))
     model = HMM(
         config=config,
         log_initial=jnp.asarray(_mixed_log_probs(initial, k_new), dtype),
@@ -213,13 +214,13 @@ def state_traversal_transfer(
         scale=source_model.scale,
         state_mask=jnp.ones(k_new, bool),
     )
-    key = jax.random.PRNGKey(0) if key is None else key
+    key = as_key(key)
     if int(np.sum(np.asarray(target.lengths))) >= k_new:
         return em.fit(config, target, key, init_model=model, freeze=("emission",))
     # More states than target keyframes: fit's check guards emission estimation, which is
     # frozen here, so run the same EM directly.
     z = em._standardized(jnp.asarray(target.x, dtype), model.shift, model.scale, target.mask)
-    return em._run_em_jit(model, z, target.lengths, jax.random.split(key)[1], freeze=("emission",))
+    return check_fit_trace(em._run_em_jit(model, z, target.lengths, jax.random.split(key)[1], freeze=("emission",)))
 
 
 def _cholesky(covs: np.ndarray) -> np.ndarray:
@@ -250,7 +251,7 @@ def fine_tune(
 
     Works for every model kind (Gaussian, GenHMM, C-FlowHMM). The source's standardisation
     (shift, scale) and config are kept; the flow optimiser state starts afresh.
-    key: PRNGKey of the EM run (default PRNGKey(0)).
+    key: an int seed or a PRNGKey of the EM run (default 0).
     freeze_transitions: keep the source's initial and transition probabilities fixed and
         adapt only the emissions and end probabilities.
     max_iters: cap on EM iterations (default the source config's).
@@ -262,6 +263,6 @@ def fine_tune(
     check_feature_dim(source_model.num_features, target)
     config = source_model.config
     if max_iters is not None:
-        config = config.replace(max_iters=int(max_iters))
+        config = config.replace(max_iters=check_int(max_iters, "max_iters", 1))
     freeze = ("initial", "transition") if freeze_transitions else ()
     return em.fit(config, target, key, init_model=source_model, freeze=freeze)

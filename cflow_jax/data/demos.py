@@ -30,7 +30,9 @@ class Demos:
 
     @classmethod
     def from_sequences(cls, sequences: Sequence, dtype=None) -> "Demos":
-        """Pads a list of (T_i, D) array-likes. Raises ValueError on bad input."""
+        """Pads a list of (T_i, D) array-likes (or takes one (T, D) array as one sequence).
+
+        Raises ValueError on bad input."""
         from cflow_jax._validation import check_sequences
 
         arrays = check_sequences(sequences)
@@ -52,6 +54,36 @@ class Demos:
         if lengths.shape != (x.shape[0],):
             raise ValueError(f"lengths must have shape ({x.shape[0]},); got {lengths.shape}")
         return cls.from_sequences([x[r, : int(n)] for r, n in enumerate(lengths)])
+
+    @classmethod
+    def from_concatenated(cls, x, lengths, dtype=None) -> "Demos":
+        """hmmlearn's layout: all keyframes stacked in x (N, D), split by lengths (R,) summing to N."""
+        from cflow_jax._validation import is_integer
+
+        x = np.asarray(x)
+        if x.ndim != 2:
+            hint = " (for a single feature use x[:, None])" if x.ndim == 1 else ""
+            raise ValueError(f"x must have shape (N, D), the sequences stacked; got shape {x.shape}{hint}")
+        if is_integer(lengths):
+            lengths = [lengths]
+        lengths = np.asarray(lengths)
+        if lengths.ndim != 1 or lengths.size == 0:
+            raise ValueError(f"lengths must be a non-empty 1-D list of sequence lengths; got shape {lengths.shape}")
+        if lengths.dtype.kind not in "iu":
+            if lengths.dtype.kind == "f" and np.all(lengths == np.round(lengths)):
+                lengths = lengths.astype(np.int64)
+            else:
+                raise ValueError(f"lengths must be integers; got {lengths.tolist()}")
+        if np.any(lengths < 1):
+            bad = int(np.flatnonzero(lengths < 1)[0])
+            raise ValueError(f"lengths must be >= 1; sequence {bad} has length {int(lengths[bad])}")
+        if int(lengths.sum()) != x.shape[0]:
+            raise ValueError(
+                f"lengths sum to {int(lengths.sum())} but x has {x.shape[0]} rows: they must be equal "
+                "(x stacks every sequence's keyframes, lengths gives each sequence's count)"
+            )
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        return cls.from_sequences([x[s : s + n] for s, n in zip(starts, lengths)], dtype=dtype)
 
     @property
     def num_features(self) -> int:

@@ -20,6 +20,7 @@ inference.py and em.py see an emission only through these functions.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from typing import Any, Callable, NamedTuple
 
 
@@ -48,7 +49,12 @@ class HMMConfig:
     init: str = "segments"
 
     def __post_init__(self):
-        if not isinstance(self.num_states, int) or self.num_states < 1:
+        # numpy integers (np.int64(5)) become Python ints: configs stay hashable and JSON-able.
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, numbers.Integral) and not isinstance(value, bool) and type(value) is not int:
+                object.__setattr__(self, field.name, int(value))
+        if not isinstance(self.num_states, int) or isinstance(self.num_states, bool) or self.num_states < 1:
             raise ValueError(f"num_states must be an integer >= 1; got {self.num_states!r}")
         if self.max_iters < 1:
             raise ValueError(f"max_iters must be >= 1; got {self.max_iters}")
