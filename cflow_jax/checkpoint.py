@@ -15,6 +15,11 @@ the stored leaves into that structure.
 Saving is atomic: everything is written to a temporary directory beside ``path`` and
 renamed into place, so a crash during a save leaves the previous checkpoint intact (a
 crash between the two renames of an overwrite leaves it as ``.NAME.old-*`` beside ``path``).
+A killed save leaves its temporary ``.NAME.tmp-PID-*`` directory behind; the next save of
+``path`` removes those whose process is gone.
+
+A checkpoint keeps the float dtype it was saved in; loading a float64 checkpoint while
+``jax_enable_x64`` is off warns that its arrays are rounded to float32.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import json
 import os
 import shutil
 import uuid
+import warnings
 from pathlib import Path
 
 import jax
@@ -296,7 +302,8 @@ def save(obj, path, overwrite: bool = False, *, _extra: dict | None = None) -> P
     meta = {"format": FORMAT, "version": VERSION, **meta, "leaves": leaves}
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    tag = uuid.uuid4().hex[:12]
+    _remove_stale_temporaries(path)
+    tag = f"{os.getpid()}-{uuid.uuid4().hex[:12]}"
     tmp = path.parent / f".{path.name}.tmp-{tag}"
     try:
         tmp.mkdir()
@@ -323,9 +330,52 @@ def save(obj, path, overwrite: bool = False, *, _extra: dict | None = None) -> P
     return path
 
 
+def _process_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # exists, but belongs to someone else
+    return True
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Removes ``.NAME.tmp-*`` directories beside path left by saves that were killed.
+
+    A temporary directory named with the id of a live process (a save in progress) is kept.
+    ``.NAME.old-*`` (a previous checkpoint moved aside) is removed only when path itself
+    holds a complete checkpoint, so the only copy is never lost.
+    """
+    prefix = f".{path.name}.tmp-"
+    for entry in path.parent.glob(f".{path.name}.tmp-*"):
+        pid = entry.name[len(prefix):].split("-", 1)[0]
+        if pid.isdigit() and "-" in entry.name[len(prefix):] and _process_alive(int(pid)):
+            continue
+        shutil.rmtree(entry, ignore_errors=True)
+    if exists(path):
+        for entry in path.parent.glob(f".{path.name}.old-*"):
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def _warn_if_downcast(path: Path, meta: dict) -> None:
+    stored = np.dtype(meta["dtype"])
+    loaded = jax.dtypes.canonicalize_dtype(stored)
+    if loaded != stored:
+        warnings.warn(
+            f"the checkpoint at {path} was saved in {stored} but jax_enable_x64 is off: its arrays are loaded as "
+            f"{loaded} (rounded). Call jax.config.update('jax_enable_x64', True) before cj.load to keep {stored}.",
+            UserWarning,
+            stacklevel=4,
+        )
+
+
 def _load(path) -> tuple[object, dict]:
     path = Path(os.path.abspath(os.fspath(path)))
     meta = _checkpoint_meta(path)
+    _warn_if_downcast(path, meta)
     template = _template(meta)
     template_leaves, treedef = jax.tree_util.tree_flatten(template)
     leaves = meta["leaves"]

@@ -86,8 +86,26 @@ def test_gaussian_hmm_from_parameters_and_float64_round_trip(x64, tmp_path):
     assert_same_tree(loaded, model)
 
 
+def test_float64_checkpoint_loaded_under_float32_warns(tmp_path):
+    import warnings
+
+    with jax.enable_x64(True):
+        cj.save(two_state_model(), tmp_path / "g64")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert cj.load(tmp_path / "g64").shift.dtype == jnp.float64
+    with pytest.warns(UserWarning, match="saved in float64 but jax_enable_x64 is off") as record:
+        loaded = cj.load(tmp_path / "g64")
+    assert loaded.shift.dtype == jnp.float32
+    assert record[0].filename == __file__  # points at the caller's cj.load
+    cj.save(two_state_model(), tmp_path / "g32")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cj.load(tmp_path / "g32")
+
+
 def test_sweep_round_trip(seqs, tmp_path):
-    cfg = cj.GaussianHMMConfig(num_states=3, max_iters=10)
+    cfg = cj.GaussianHMMConfig(num_states=3, max_iters=10, init="kmeans")
     res = cj.sweep(cfg, seqs, num_states=[2, 3], seeds=[0, 4], held_out=seqs[:3])
     cj.save(res, tmp_path / "s")
     loaded = cj.load(tmp_path / "s")
@@ -142,6 +160,69 @@ def test_save_is_atomic_under_a_crash(gaussian_model, tmp_path, monkeypatch):
     monkeypatch.undo()
     assert sorted(os.listdir(tmp_path)) == ["m"]
     assert_same_tree(cj.load(path), gaussian_model)
+
+
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_save_removes_temporaries_of_killed_saves_but_not_live_ones(tmp_path):
+    path = tmp_path / "m"
+    cj.save(two_state_model(), path)
+    stale = [tmp_path / f".m.tmp-{_dead_pid()}-0123456789ab", tmp_path / ".m.tmp-0123456789ab"]  # old name format too
+    live = tmp_path / f".m.tmp-{os.getpid()}-fedcba987654"  # a save in progress in this process
+    other = tmp_path / f".other.tmp-{_dead_pid()}-0123456789ab"  # another checkpoint's
+    for d in (*stale, live, other):
+        (d / "arrays").mkdir(parents=True)
+        (d / "arrays" / "partial").write_text("x")
+    cj.save(two_state_model(), path, overwrite=True)
+    assert not any(d.exists() for d in stale)
+    assert live.exists() and other.exists()
+    assert_same_tree(cj.load(path), two_state_model())
+
+
+def test_save_after_a_sigkill_mid_save_cleans_up(tmp_path):
+    """A save killed (SIGKILL) while writing keeps the previous checkpoint; the next save removes its leftovers."""
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    path = tmp_path / "m"
+    cj.save(two_state_model(), path)
+    script = textwrap.dedent(
+        f"""
+        import time, numpy as np, cflow_jax as cj
+        from cflow_jax import checkpoint
+        original = checkpoint._write_arrays
+        def slow(directory, arrays):
+            original(directory, arrays)
+            time.sleep(120)
+        checkpoint._write_arrays = slow
+        model = cj.gaussian_hmm([1.0], [[1.0]], [[0.0, 0.0, 0.0]], [np.eye(3)])
+        cj.save(model, {str(path)!r}, overwrite=True)
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script])
+    try:
+        deadline = time.monotonic() + 120
+        while not list(tmp_path.glob(".m.tmp-*/arrays")) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert list(tmp_path.glob(".m.tmp-*/arrays")), "the save never started"
+        time.sleep(0.5)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert cj.load(path).num_states == 2  # the previous checkpoint is intact
+    assert len(list(tmp_path.glob(".m.tmp-*"))) == 1
+    cj.save(two_state_model(), path, overwrite=True)
+    assert sorted(os.listdir(tmp_path)) == ["m"]
 
 
 def test_clear_errors_for_missing_foreign_and_corrupt_directories(gaussian_model, tmp_path):
