@@ -5,41 +5,31 @@
   cflow-jax experiment transfer [--full] [--out DIR] [--resume]
   cflow-jax fit --data demos.npz|.csv --model cflow --num-states 5 --out MODEL_DIR
   cflow-jax score --model MODEL_DIR --data demos.npz|.csv [--csv scores.csv]
+  cflow-jax monitor --model MODEL_DIR --train labelled.csv --test test.csv
   cflow-jax monitor --model MODEL_DIR --positives pos.npz --negatives neg.npz|reversed --test test.npz
   cflow-jax demo      (a Gaussian HMM on an embedded example, in seconds)
+
+Files: .npz (cj.save_npz) or long-format .csv (demo_id, keyframe, features..., and optional
+label and group columns; cj.save_csv). A label is 1 (success) or 0 (failure).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
-
-def _load_demos(path: str):
-    """(Demos, labels or None) from a .npz or .csv file."""
-    from cflow_jax.data import load_csv, load_npz
-
-    p = Path(path)
-    if not p.exists():
-        raise SystemExit(f"error: no such file: {path}")
-    try:
-        if p.suffix == ".npz":
-            return load_npz(p)
-        if p.suffix == ".csv":
-            demos, _, labels = load_csv(p)
-            return demos, labels
-    except ValueError as e:
-        raise SystemExit(f"error: {path}: {e}") from None
-    raise SystemExit(f"error: {path}: demos must be a .npz or .csv file")
+# The model kinds of cflow_jax.experiments.models, written out so that parsing the command
+# line imports nothing heavy (tests check that the two lists agree).
+MODEL_KINDS = ("hmm", "genhmm-2", "genhmm-5", "cflow", "cflow-mix")
+REFERENCE_KINDS = ("hmmlearn",)
 
 
 def _embedded_example():
     """Reach demonstrations through four waypoints (D = 2)."""
+    import numpy as np
+
     rng = np.random.default_rng(0)
     stages = np.array([[0.0, 0.0], [1.0, 2.0], [3.0, 2.5], [4.0, 0.5]])
     seqs = []
@@ -52,19 +42,19 @@ def _embedded_example():
 
 
 def _demo(args) -> int:
-    import jax
-
     import cflow_jax as cj
 
     demos = cj.Demos.from_sequences(_embedded_example())
-    model = cj.fit(cj.GaussianHMMConfig(num_states=4), demos, key=jax.random.PRNGKey(0))
+    model = cj.fit(cj.GaussianHMMConfig(num_states=4), demos, key=0)
     print(f"Gaussian HMM, K=4, fitted on {len(demos)} embedded demonstrations: "
           f"{int(model.info.iterations)} EM iterations, converged={bool(model.info.converged)}")
-    _print_scores(model, demos)
+    _print_scores(model, demos, list(range(len(demos))))
     return 0
 
 
-def _print_scores(model, demos, csv_path=None) -> None:
+def _print_scores(model, demos, demo_ids, csv_path=None) -> None:
+    import numpy as np
+
     import cflow_jax as cj
 
     ll = np.asarray(cj.log_likelihood(model, demos))
@@ -72,39 +62,49 @@ def _print_scores(model, demos, csv_path=None) -> None:
     paths = np.asarray(cj.viterbi(model, demos))
     lengths = np.asarray(demos.lengths)
     rows = []
-    print(f"{'demo':>4} {'T':>3} {'loglik':>10} {'loglik/kf':>10} {'terminal':>9}  viterbi")
-    for r in range(len(demos)):
+    width = max(7, *(len(str(i)) for i in demo_ids))
+    print(f"{'demo_id':>{width}} {'T':>3} {'loglik':>10} {'loglik/kf':>10} {'terminal':>9}  viterbi")
+    for r, demo_id in enumerate(demo_ids):
         path = " ".join(str(s) for s in paths[r, : lengths[r]])
-        print(f"{r:>4} {lengths[r]:>3} {ll[r]:>10.3f} {ll[r] / lengths[r]:>10.3f} {term[r]:>9.3f}  {path}")
-        rows.append((r, lengths[r], ll[r], ll[r] / lengths[r], term[r], path))
+        print(f"{demo_id!s:>{width}} {lengths[r]:>3} {ll[r]:>10.3f} {ll[r] / lengths[r]:>10.3f} {term[r]:>9.3f}  {path}")
+        rows.append((demo_id, lengths[r], ll[r], ll[r] / lengths[r], term[r], path))
     if csv_path:
         import csv
 
         with open(csv_path, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["demo", "length", "log_likelihood", "log_likelihood_per_keyframe", "terminal_probability", "viterbi"])
+            w.writerow(["demo_id", "length", "log_likelihood", "log_likelihood_per_keyframe", "terminal_probability", "viterbi"])
             w.writerows(rows)
         print(f"scores written to {csv_path}")
 
 
 def _fit(args) -> int:
-    import jax
+    import numpy as np
+
+    from cflow_jax._cli_files import check_out, read_table, success_labels
+
+    check_out(args.out, args.overwrite)
+    table = read_table(args.data)
+    demos = table.demos
+    if table.labels is not None:
+        success = success_labels(table.labels, args.data)
+        if not success.any():
+            raise SystemExit(f"error: {args.data} has a label column but no sequence with label 1 (success) to fit on")
+        demos = demos[np.flatnonzero(success)]
+        print(f"{args.data} is labelled: fitting on its {int(success.sum())} successes (label 1); "
+              f"{int((~success).sum())} failures (label 0) left out")
 
     import cflow_jax as cj
     from cflow_jax.experiments.models import model_config
 
-    demos, _ = _load_demos(args.data)
     cfg = model_config(args.model, args.num_states)
     if args.max_iters:
         cfg = cfg.replace(max_iters=args.max_iters)
     try:
-        model = cj.fit(cfg, demos, key=jax.random.PRNGKey(args.seed), progress=True)
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
-    try:
+        model = cj.fit(cfg, demos, key=args.seed, progress=True)
         cj.save(model, args.out, overwrite=args.overwrite)
     except (FileExistsError, ValueError) as e:
-        raise SystemExit(f"error: {e} (pass --overwrite to replace it)") from None
+        raise SystemExit(f"error: {e}") from None
     print(f"{args.model} with K={args.num_states} fitted on {len(demos)} demos in {int(model.info.iterations)} EM iterations "
           f"({'criterion met' if bool(model.info.converged) else 'iteration cap reached'}); saved to {args.out}")
     return 0
@@ -120,35 +120,21 @@ def _load_model(path):
 
 
 def _score(args) -> int:
-    demos, _ = _load_demos(args.data)
+    from cflow_jax._cli_files import read_table
+
+    table = read_table(args.data)
     model = _load_model(args.model)
     try:
-        _print_scores(model, demos, args.csv)
+        _print_scores(model, table.demos, table.demo_ids.tolist(), args.csv)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     return 0
 
 
 def _monitor(args) -> int:
-    import cflow_jax as cj
+    from cflow_jax._cli_monitor import run_monitor
 
-    model = _load_model(args.model)
-    positives, _ = _load_demos(args.positives)
-    negatives = positives.reversed() if args.negatives == "reversed" else _load_demos(args.negatives)[0]
-    try:
-        mon = cj.fit_monitor(model, positives, negatives, features=args.features)
-        test, labels = _load_demos(args.test)
-        pred = np.asarray(mon.predict(model, test))
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
-    features = np.asarray(cj.monitor_features(model, test))
-    print(f"{'demo':>4} {'loglik/kf':>10} {'log terminal':>13} {'prediction':>11}")
-    for r in range(len(test)):
-        print(f"{r:>4} {features[r, 0]:>10.3f} {features[r, 1]:>13.3f} {'success' if pred[r] else 'failure':>11}")
-    if labels is not None:
-        y = np.asarray(labels).astype(bool)
-        print(f"macro-F1 against the file's labels: {cj.metrics.macro_f1(y, pred):.3f}")
-    return 0
+    return run_monitor(args, _load_model(args.model))
 
 
 def _experiment(args) -> int:
@@ -206,7 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output folder (default results/NAME)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run, skipping finished work")
     p.add_argument("--shapes", nargs="+", help="LASA shapes; pool several as A+B")
-    p.add_argument("--models", nargs="+", help="model kinds: hmm genhmm-2 genhmm-5 cflow hmmlearn")
+    p.add_argument("--models", nargs="+", choices=MODEL_KINDS + REFERENCE_KINDS, metavar="KIND",
+                   help=f"model kinds among {', '.join(MODEL_KINDS + REFERENCE_KINDS)}")
     p.add_argument("--num-states", nargs="+", type=int, help="values of K")
     p.add_argument("--repeats", type=int)
     p.add_argument("--no-cross-fit", action="store_true", help="skip the cross-fitted monitors")
@@ -215,13 +202,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_experiment)
 
     p = sub.add_parser("fit", help="fit a model on demos in a .npz or .csv file and save it")
-    p.add_argument("--data", required=True)
-    p.add_argument("--model", default="cflow", help="hmm, cflow, genhmm-2 or genhmm-5")
+    p.add_argument("--data", required=True, help="demos; in a labelled file only the label 1 (success) rows are used")
+    p.add_argument("--model", default="cflow", choices=MODEL_KINDS)
     p.add_argument("--num-states", type=int, default=5)
     p.add_argument("--max-iters", type=int)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="checkpoint directory")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--out", required=True, help="checkpoint directory (checked before fitting)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at --out")
     p.set_defaults(func=_fit)
 
     p = sub.add_parser("score", help="log-likelihood, terminal probability and Viterbi path of each demo")
@@ -230,11 +217,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", help="also write the scores to this CSV file")
     p.set_defaults(func=_score)
 
-    p = sub.add_parser("monitor", help="fit a success monitor and classify test demos")
-    p.add_argument("--model", required=True)
-    p.add_argument("--positives", required=True, help="successful training demos")
-    p.add_argument("--negatives", required=True, help="near-miss demos, or 'reversed' for the reversed positives")
+    p = sub.add_parser(
+        "monitor",
+        help="fit a success monitor (cross-fitted by default) and classify test demos",
+        description="Fits a success / failure monitor on the model's features of training successes and failures, "
+        "cross-fitted by default: each training demonstration (its demo_id, or its group column) is scored by a model "
+        "refitted without it. Then classifies the test demos and, if they are labelled, prints the macro-F1.",
+    )
+    p.add_argument("--model", required=True, help="checkpoint of the goal model (cflow-jax fit)")
+    p.add_argument("--train", help="one labelled file: label 1 = successes (positives), 0 = failures (negatives)")
+    p.add_argument("--positives", help="successful training demos (instead of --train)")
+    p.add_argument("--negatives", help="failed training demos, or 'reversed' for the reversed positives")
     p.add_argument("--features", choices=("2d", "1d"), default="2d")
+    p.add_argument("--no-cross-fit", action="store_true", help="fit the classifier on in-sample features")
+    p.add_argument("--num-folds", type=int, help="cross-fit folds (default: leave one demonstration out)")
+    p.add_argument("--seed", type=int, default=0, help="key of the cross-fit refits: the model's own fit --seed")
     p.add_argument("--test", required=True, help="demos to classify (labels in the file, if any, give the F1)")
     p.set_defaults(func=_monitor)
     return parser

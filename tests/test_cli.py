@@ -1,7 +1,10 @@
 """Every CLI command on a tiny configuration, end to end."""
 
 import json
+import subprocess
+import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -24,7 +27,13 @@ def demo_files(tmp_path, rng):
     cj.save_npz(pos, tmp_path / "pos.npz")
     cj.save_npz(neg, tmp_path / "neg.npz")
     test = pos.concatenate(neg)
-    cj.save_csv(test, tmp_path / "test.csv", labels=np.r_[np.ones(10, int), np.zeros(10, int)])
+    cj.save_csv(test, tmp_path / "test.csv", labels=np.r_[np.ones(10, int), np.zeros(10, int)], demo_ids=np.arange(100, 120))
+    # one labelled training file: 8 successes and 8 failures (near-misses: stopped short), mixed order
+    train_pos, train_neg = seqs(8), [s[: max(2, len(s) - 3)] for s in seqs(8)]
+    order = rng.permutation(16)
+    train = cj.Demos.from_sequences([(train_pos + train_neg)[i] for i in order])
+    labels = np.r_[np.ones(8, int), np.zeros(8, int)][order]
+    cj.save_csv(train, tmp_path / "train.csv", labels=labels, demo_ids=[f"d{i}" for i in range(16)])
     return tmp_path
 
 
@@ -35,7 +44,8 @@ def test_fit_score_monitor(demo_files, capsys):
     assert main(["score", "--model", str(d / "model"), "--data", str(d / "test.csv"), "--csv", str(d / "scores.csv")]) == 0
     out = capsys.readouterr().out
     assert "viterbi" in out and (d / "scores.csv").exists()
-    assert len((d / "scores.csv").read_text().strip().splitlines()) == 21
+    rows = (d / "scores.csv").read_text().strip().splitlines()
+    assert len(rows) == 21 and [r.split(",")[0] for r in rows[1:]] == [str(i) for i in range(100, 120)]
     assert main(["monitor", "--model", str(d / "model"), "--positives", str(d / "pos.npz"), "--negatives", "reversed", "--test", str(d / "test.csv")]) == 0
     out = capsys.readouterr().out
     f1 = float(out.strip().splitlines()[-1].split(":")[-1])
@@ -54,6 +64,131 @@ def test_cli_errors_are_clear(demo_files):
         main(["fit", "--data", str(d / "pos.npz"), "--model", "hmm", "--num-states", "500", "--out", str(d / "m2")])
 
 
+def _fit_cli(d, data, out, *extra):
+    return main(["fit", "--data", str(data), "--model", "hmm", "--num-states", "3", "--out", str(d / out), *extra])
+
+
+def test_fit_on_a_labelled_file_uses_only_its_successes(demo_files, capsys):
+    d = demo_files
+    assert _fit_cli(d, d / "train.csv", "m") == 0
+    assert "fitting on its 8 successes (label 1); 8 failures (label 0) left out" in capsys.readouterr().out
+    demos, _, labels = cj.load_csv(d / "train.csv")
+    expected = cj.fit(cj.GaussianHMMConfig(num_states=3), demos[np.flatnonzero(labels == 1)], key=0)
+    np.testing.assert_array_equal(np.asarray(cj.load(d / "m").emission.means), np.asarray(expected.emission.means))
+
+
+@pytest.mark.parametrize("spelling", ["Label", "labels", "LABEL"])
+def test_label_header_spellings_are_not_features(demo_files, spelling, capsys):
+    d = demo_files
+    text = (d / "train.csv").read_text().splitlines()
+    (d / "spelled.csv").write_text("\n".join([text[0].replace("label", spelling)] + text[1:]) + "\n")
+    assert _fit_cli(d, d / "spelled.csv", "m") == 0
+    assert "8 successes" in capsys.readouterr().out and cj.load(d / "m").num_features == 2
+
+
+def test_out_is_checked_before_fitting(demo_files, monkeypatch):
+    d = demo_files
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("fit ran before the --out check")
+
+    monkeypatch.setattr(cj, "fit", no_fit)
+    (d / "taken").mkdir()
+    with pytest.raises(SystemExit, match="already exists: pass --overwrite"):
+        _fit_cli(d, d / "pos.npz", "taken")
+    (d / "foreign").mkdir()
+    (d / "foreign" / "notes.txt").write_text("mine")
+    with pytest.raises(SystemExit, match="not a cflow_jax checkpoint"):
+        _fit_cli(d, d / "pos.npz", "foreign", "--overwrite")
+    assert (d / "foreign" / "notes.txt").read_text() == "mine"
+
+
+def test_model_choices_are_checked_by_argparse_and_match_the_experiments(demo_files, capsys):
+    from cflow_jax import cli
+    from cflow_jax.experiments import models
+
+    assert set(cli.MODEL_KINDS) == set(models.MODEL_KINDS) and cli.REFERENCE_KINDS == models.REFERENCE_KINDS
+    with pytest.raises(SystemExit) as err:
+        _fit_cli(demo_files, demo_files / "pos.npz", "m", "--model", "gmm")
+    assert err.value.code == 2 and "invalid choice: 'gmm'" in capsys.readouterr().err
+
+
+def test_parsing_imports_no_jax_and_help_is_fast():
+    code = (
+        "import sys, time; t = time.perf_counter(); from cflow_jax import cli; "
+        "cli.build_parser().parse_args(['fit', '--data', 'a.csv', '--out', 'm']); "
+        "print(sorted(m for m in ('jax', 'numpy', 'orbax', 'matplotlib') if m in sys.modules), time.perf_counter() - t)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out[0] == "[]"
+    help_run = subprocess.run([sys.executable, "-m", "cflow_jax.cli", "monitor", "--help"], capture_output=True, text=True, check=True)
+    assert "--train" in help_run.stdout and "cross-fitted by default" in help_run.stdout
+
+
+def _monitor_rows(out: str):
+    lines = out.strip().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.split()[:4] == ["demo_id", "label", "verdict", "margin"])
+    return [line.split() for line in lines[start + 1 : -1]], lines[-1], lines[:start]
+
+
+def test_monitor_cross_fits_one_labelled_file_by_demo_id(demo_files, capsys):
+    d = demo_files
+    assert _fit_cli(d, d / "train.csv", "m") == 0
+    capsys.readouterr()
+    assert main(["monitor", "--model", str(d / "m"), "--train", str(d / "train.csv"), "--test", str(d / "test.csv")]) == 0
+    rows, last, head = _monitor_rows(capsys.readouterr().out)
+    assert "cross-fitted, 8 refits over 8 demonstration groups" in head[-1]
+    assert [r[0] for r in rows] == [str(i) for i in range(100, 120)]
+    assert [r[1] for r in rows] == ["success"] * 10 + ["failure"] * 10
+    # The same monitor through the API: out-of-fold features, one fold per demo_id.
+    demos, ids, labels = cj.load_csv(d / "train.csv")
+    pos, neg = np.flatnonzero(labels == 1), np.flatnonzero(labels == 0)
+    model = cj.load(d / "m")
+    mon = cj.fit_monitor(model, demos[pos], demos[neg], cross_fit=True, groups=(ids[pos], ids[neg]), key=0)
+    test, _, test_labels = cj.load_csv(d / "test.csv")
+    margin = np.asarray(mon.decide(cj.monitor_features(model, test)))
+    np.testing.assert_allclose([float(r[3]) for r in rows], margin, atol=1e-3)
+    assert [r[2] for r in rows] == ["success" if m >= 0 else "failure" for m in margin]
+    f1 = cj.metrics.macro_f1(test_labels == 1, margin >= 0)
+    assert last.endswith(f"macro-F1 against the file's labels: {f1:.3f}")
+    assert mon.info.num_refits == 8
+
+
+def test_monitor_group_column_and_in_sample_option(demo_files, capsys):
+    d = demo_files
+    demos, ids, labels = cj.load_csv(d / "train.csv")
+    groups = np.array([int(i[1:]) % 4 for i in ids])  # 4 demonstrations, each with several sequences
+    cj.save_csv(demos, d / "grouped.csv", labels=labels, demo_ids=ids, groups=groups)
+    assert _fit_cli(d, d / "grouped.csv", "m") == 0
+    capsys.readouterr()
+    args = ["monitor", "--model", str(d / "m"), "--train", str(d / "grouped.csv"), "--test", str(d / "test.csv")]
+    assert main(args) == 0
+    assert "over 4 demonstration groups" in capsys.readouterr().out
+    assert main(args + ["--no-cross-fit"]) == 0
+    rows, _, head = _monitor_rows(capsys.readouterr().out)
+    assert head[-1].endswith("in-sample")
+    model = cj.load(d / "m")
+    pos, neg = np.flatnonzero(labels == 1), np.flatnonzero(labels == 0)
+    mon = cj.fit_monitor(model, demos[pos], demos[neg], cross_fit=False)
+    expected = np.asarray(mon.decide(cj.monitor_features(model, cj.load_csv(d / "test.csv")[0])))
+    np.testing.assert_allclose([float(r[3]) for r in rows], expected, atol=1e-3)
+
+
+def test_monitor_argument_errors(demo_files):
+    d = demo_files
+    base = ["monitor", "--model", str(d / "model"), "--test", str(d / "test.csv")]
+    _fit_cli(d, d / "pos.npz", "model")
+    with pytest.raises(SystemExit, match="either as --train"):
+        main(base)
+    with pytest.raises(SystemExit, match="has no label column"):
+        main(base + ["--train", str(d / "pos.npz")])
+    with pytest.raises(SystemExit, match="needs --negatives"):
+        main(base + ["--positives", str(d / "pos.npz")])
+    (d / "odd.csv").write_text("demo_id,keyframe,a,b,label\n0,0,1,2,maybe\n")
+    with pytest.raises(SystemExit, match="neither success nor failure"):
+        main(base + ["--train", str(d / "odd.csv")])
+
+
 def test_experiment_monitoring_writes_results_and_resumes(tmp_path, capsys):
     out = tmp_path / "mon"
     args = ["experiment", "monitoring", "--shapes", "Angle", "--models", "hmm", "--num-states", "3", "--repeats", "1", "--out", str(out)]
@@ -62,8 +197,22 @@ def test_experiment_monitoring_writes_results_and_resumes(tmp_path, capsys):
     assert "| hmm |" in printed
     summary = json.loads((out / "results.json").read_text())
     entry = summary["models"]["hmm"]["3"]
-    for key in ("f1/nm/2d/in-sample", "f1/nm/2d/cross-fit", "f1/reversed/1d/in-sample"):
-        assert 0.0 <= entry[key]["mean"] <= 1.0
+    # The reported F1s, recomputed through the public API on the experiment's split (repeat 0).
+    k_data, k_split = jax.random.split(jax.random.PRNGKey(0))
+    train, test = cj.datasets.train_test_split(cj.datasets.lasa_keyframes("Angle", k_data), k_split, 0.3)
+    model = cj.fit(cj.GaussianHMMConfig(num_states=3), train.success, key=0)
+    y_true = np.r_[np.ones(len(test.success)), np.zeros(len(test.near_miss))].astype(bool)
+
+    def f1(mon):
+        return cj.metrics.macro_f1(y_true, np.r_[mon.predict(model, test.success), mon.predict(model, test.near_miss)])
+
+    in_sample = cj.fit_monitor(model, train.success, train.near_miss, features="2d", cross_fit=False)
+    crossed = cj.fit_monitor(model, train.success, train.near_miss, features="2d", cross_fit=True,
+                             groups=(train.success_ids, train.near_miss_ids), key=0)
+    reversed_1d = cj.fit_monitor(model, train.success, "reversed", features="1d", cross_fit=False)
+    assert entry["f1/nm/2d/in-sample"]["mean"] == pytest.approx(f1(in_sample), abs=1e-9)
+    assert entry["f1/nm/2d/cross-fit"]["mean"] == pytest.approx(f1(crossed), abs=1e-9)
+    assert entry["f1/reversed/1d/in-sample"]["mean"] == pytest.approx(f1(reversed_1d), abs=1e-9)
     assert (out / "table.md").exists() and list(out.glob("f1_vs_k_*.png")) and (out / "em_traces.png").exists()
     lines = (out / "results.jsonl").read_text().splitlines()
     with pytest.raises(FileExistsError):
@@ -82,7 +231,23 @@ def test_experiment_transfer_tiny(tmp_path, capsys):
     assert set(ft) == {"cflow fine-tuned", "cflow target only", "hmm target only", "cflow source only"}
     assert all(0.0 <= v["mean"] <= 1.0 for v in ft.values())
     assert set(summary["traversal"]) == {"1", "2"}
-    assert summary["traversal"]["1"]["transferred states"]["mean"] >= 5
+    # State Traversal with one target demo (repeat 0), recomputed through the public API.
+    k_src, k_tgt, k_ssplit, k_order = jax.random.split(jax.random.PRNGKey(0), 4)
+    src_train, _ = cj.datasets.train_test_split(cj.datasets.lasa_keyframes("JShape", k_src), k_ssplit, 0.3)
+    target = cj.datasets.lasa_keyframes("JShape_2", k_tgt)
+    order = np.asarray(jax.random.permutation(k_order, 7))
+    source = cj.fit(cj.GaussianHMMConfig(num_states=5), src_train.success, key=0)
+
+    def demos_of(ids):
+        return target.success[np.isin(target.success_ids, ids)], target.near_miss[np.isin(target.near_miss_ids, ids)]
+
+    (train_s, train_nm), (test_s, test_nm) = demos_of(order[:1]), demos_of(order[1:])
+    transferred = cj.state_traversal_transfer(source, train_s, key=0)
+    assert summary["traversal"]["1"]["transferred states"]["mean"] == transferred.num_states
+    mon = cj.fit_monitor(transferred, train_s, train_nm, features="2d", cross_fit=False)
+    y_true = np.r_[np.ones(len(test_s)), np.zeros(len(test_nm))].astype(bool)
+    f1 = cj.metrics.macro_f1(y_true, np.r_[mon.predict(transferred, test_s), mon.predict(transferred, test_nm)])
+    assert summary["traversal"]["1"]["state traversal"]["mean"] == pytest.approx(f1, abs=1e-9)
     assert (out / "table.md").exists() and (out / "transfer_fine-tune.png").exists()
 
 

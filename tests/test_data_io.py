@@ -109,3 +109,46 @@ def test_csv_missing_file_and_bad_save_arguments(tmp_path, demos):
         save_csv(demos, tmp_path / "a.csv", feature_names=["a", "b"])
     with pytest.raises(ValueError, match="distinct"):
         save_csv(demos, tmp_path / "a.csv", demo_ids=[1, 1, 2, 3])
+
+
+@pytest.mark.parametrize("spelling", ["label", "Label", "labels", "LABEL", " Labels "])
+def test_label_header_spellings_are_the_label_column(tmp_path, spelling):
+    path = tmp_path / "d.csv"
+    path.write_text(f"Demo_ID,Keyframe,a,b,{spelling}\n0,0,1,2,1\n0,1,3,4,1\n1,0,5,6,0\n")
+    demos, ids, labels = load_csv(path)
+    assert demos.num_features == 2  # the label is not read as a feature
+    assert ids.tolist() == [0, 1] and labels.tolist() == [1, 0]
+
+
+def test_group_column_round_trip_and_read_demos(tmp_path, demos):
+    from cflow_jax.data.io import read_demos
+
+    save_csv(demos, tmp_path / "g.csv", labels=[1, 0, 1, 0], demo_ids=[10, 11, 12, 13], groups=["a", "a", "b", "b"])
+    assert (tmp_path / "g.csv").read_text().splitlines()[0] == "demo_id,keyframe,f0,f1,f2,label,group"
+    table = read_demos(tmp_path / "g.csv")
+    _same(demos, table.demos)
+    assert table.demo_ids.tolist() == [10, 11, 12, 13] and table.labels.tolist() == [1, 0, 1, 0]
+    assert table.groups.tolist() == ["a", "a", "b", "b"]
+    assert load_csv(tmp_path / "g.csv")[0].num_features == 3
+    save_npz(demos, tmp_path / "g.npz", labels=[1, 0, 1, 0], demo_ids=[10, 11, 12, 13], groups=[0, 0, 1, 1])
+    table = read_demos(tmp_path / "g.npz")
+    _same(demos, table.demos)
+    assert table.demo_ids.tolist() == [10, 11, 12, 13] and table.groups.tolist() == [0, 0, 1, 1]
+    save_npz(demos, tmp_path / "plain.npz")
+    table = read_demos(tmp_path / "plain.npz")
+    assert table.demo_ids.tolist() == [0, 1, 2, 3] and table.labels is None and table.groups is None
+    with pytest.raises(ValueError, match=".npz or .csv"):
+        read_demos(tmp_path / "d.txt")
+
+
+def test_a_column_spelled_twice_and_reserved_feature_names_are_errors(tmp_path, demos):
+    path = tmp_path / "twice.csv"
+    path.write_text("demo_id,keyframe,a,label,Labels\n0,0,1,1,1\n")
+    with pytest.raises(ValueError, match="both name the label column"):
+        load_csv(path)
+    with pytest.raises(ValueError, match="feature_names"):
+        save_csv(demos, tmp_path / "x.csv", feature_names=["a", "Label", "c"])
+    path = tmp_path / "groups.csv"
+    path.write_text("demo_id,keyframe,a,group\n0,0,1,x\n0,1,2,y\n")
+    with pytest.raises(ValueError, match="different groups"):
+        load_csv(path)

@@ -1,20 +1,27 @@
 """Saving and loading keyframe demonstrations: ``.npz`` (exact, compact) and CSV (long format).
 
 NPZ layout: ``x`` (R, T_max, D) padded keyframes (padding zero), ``lengths`` (R,) int32 and,
-when given, ``labels`` (R,) one label per sequence (numbers or strings; no pickled objects).
+when given, ``labels``, ``demo_ids`` and ``groups`` (R,) per-sequence values (numbers or
+strings; no pickled objects).
 
 CSV layout: one row per keyframe with the columns ``demo_id, keyframe, <D feature columns>``
-and an optional trailing ``label`` column.  The rows of one ``demo_id`` form one sequence,
-ordered by ``keyframe`` (gaps are allowed, repeats are not); sequences come back in the
-order in which their ``demo_id`` first appears in the file.  Floats are written with
-``repr`` so a round trip preserves every bit of float32 and float64 values.
+and optional ``label`` and ``group`` columns (one value per sequence, repeated on its rows).
+Header names of these columns are recognised whatever their case and with a plural s
+(``Label``, ``labels``, ``LABEL``, ``Demo_ID``, ``groups``...); every other column is a
+feature. The rows of one ``demo_id`` form one sequence, ordered by ``keyframe`` (gaps are
+allowed, repeats are not); sequences come back in the order in which their ``demo_id``
+first appears in the file. Floats are written with ``repr`` so a round trip preserves every
+bit of float32 and float64 values.
+
+``read_demos(path)`` reads either format into a ``DemoTable`` (demos, demo_ids, labels,
+groups).
 """
 
 from __future__ import annotations
 
 import csv
 import os
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import jax.numpy as jnp
 import numpy as np
@@ -22,12 +29,31 @@ import numpy as np
 from cflow_jax._validation import as_demos
 from cflow_jax.data.demos import Demos, default_float_dtype
 
-__all__ = ["save_npz", "load_npz", "save_csv", "load_csv"]
+__all__ = ["save_npz", "load_npz", "save_csv", "load_csv", "read_demos", "DemoTable"]
 
 _ID_COLUMN = "demo_id"
 _KEYFRAME_COLUMN = "keyframe"
 _LABEL_COLUMN = "label"
-_RESERVED = (_ID_COLUMN, _KEYFRAME_COLUMN, _LABEL_COLUMN)
+_GROUP_COLUMN = "group"
+_RESERVED = (_ID_COLUMN, _KEYFRAME_COLUMN, _LABEL_COLUMN, _GROUP_COLUMN)
+
+
+class DemoTable(NamedTuple):
+    """A demonstration file's contents. demos: R sequences; demo_ids: (R,); labels, groups: (R,) or None."""
+
+    demos: Demos
+    demo_ids: np.ndarray
+    labels: np.ndarray | None
+    groups: np.ndarray | None
+
+
+def _role(name: str) -> str | None:
+    """The reserved column a header name spells (case, plural s, '-' or ' ' for '_'), or None."""
+    key = name.strip().lower().replace("-", "_").replace(" ", "_")
+    for role in _RESERVED:
+        if key in (role, role + "s"):
+            return role
+    return None
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -81,19 +107,26 @@ def _parse_column(values: list[str], name: str, kinds=(int, float, str)):
 # ----------------------------------------------------------------------------- NPZ
 
 
-def save_npz(demos: Demos, path, labels=None) -> None:
-    """Writes padded ``x`` (R, T_max, D), ``lengths`` (R,) and optional ``labels`` (R,) to ``path``."""
+def save_npz(demos: Demos, path, labels=None, demo_ids=None, groups=None) -> None:
+    """Writes padded ``x`` (R, T_max, D), ``lengths`` (R,) and optional per-sequence ``labels``,
+    ``demo_ids`` and ``groups`` (R,) to ``path``."""
     x, lengths = _padded_numpy(demos)
     arrays = {"x": x, "lengths": lengths}
-    labels = _per_sequence(labels, x.shape[0], "labels")
-    if labels is not None:
-        arrays["labels"] = labels
+    for name, values in (("labels", labels), ("demo_ids", demo_ids), ("groups", groups)):
+        values = _per_sequence(values, x.shape[0], name)
+        if values is not None:
+            arrays[name] = values
     with open(path, "wb") as f:  # an open file keeps numpy from appending '.npz'
         np.savez(f, **arrays)
 
 
 def load_npz(path) -> tuple[Demos, np.ndarray | None]:
     """Reads a file written by :func:`save_npz`: returns (Demos, labels (R,) or None)."""
+    table = _read_npz(path)
+    return table.demos, table.labels
+
+
+def _read_npz(path) -> DemoTable:
     if not os.path.exists(path):
         raise FileNotFoundError(f"no such demonstration file: {path}")
     try:
@@ -109,21 +142,21 @@ def load_npz(path) -> tuple[Demos, np.ndarray | None]:
         raise ValueError(f"{path}: x must be (R, T_max, D) and lengths (R,); got {x.shape} and {lengths.shape}")
     if x.dtype.kind not in "iuf" or lengths.dtype.kind not in "iu":
         raise ValueError(f"{path}: x must be numeric and lengths integer; got {x.dtype} and {lengths.dtype}")
-    labels = contents.get("labels")
-    if labels is not None:
-        labels = _per_sequence(labels, x.shape[0], f"{path}: labels")
-    return _make_demos(x, lengths), labels
+    extra = {name: _per_sequence(contents.get(name), x.shape[0], f"{path}: {name}") for name in ("labels", "demo_ids", "groups")}
+    ids = extra["demo_ids"] if extra["demo_ids"] is not None else np.arange(x.shape[0])
+    return DemoTable(_make_demos(x, lengths), ids, extra["labels"], extra["groups"])
 
 
 # ----------------------------------------------------------------------------- CSV
 
 
-def save_csv(demos: Demos, path, labels=None, demo_ids=None, feature_names: Sequence[str] | None = None) -> None:
-    """Writes one row per valid keyframe: ``demo_id, keyframe, features... [, label]``.
+def save_csv(demos: Demos, path, labels=None, demo_ids=None, feature_names: Sequence[str] | None = None, groups=None) -> None:
+    """Writes one row per valid keyframe: ``demo_id, keyframe, features... [, label] [, group]``.
 
     demos: R sequences of D features; labels: optional (R,) per-sequence labels;
     demo_ids: optional (R,) distinct ids (default 0..R-1); feature_names: optional D column
-    names (default ``f0..f{D-1}``).
+    names (default ``f0..f{D-1}``); groups: optional (R,) demonstration of each sequence
+    (sequences of one group are held out together when a monitor is cross-fitted).
     """
     x, lengths = _padded_numpy(demos)
     num_sequences, _, num_features = x.shape
@@ -132,7 +165,7 @@ def save_csv(demos: Demos, path, labels=None, demo_ids=None, feature_names: Sequ
     feature_names = [str(n) for n in feature_names]
     if len(feature_names) != num_features:
         raise ValueError(f"feature_names must give {num_features} names; got {len(feature_names)}")
-    clash = [n for n in feature_names if n in _RESERVED]
+    clash = [n for n in feature_names if _role(n) is not None]
     if clash or len(set(feature_names)) != len(feature_names):
         raise ValueError(f"feature_names must be distinct and not in {_RESERVED}; got {feature_names}")
     if demo_ids is None:
@@ -141,26 +174,68 @@ def save_csv(demos: Demos, path, labels=None, demo_ids=None, feature_names: Sequ
     if len(set(demo_ids.tolist())) != num_sequences:
         raise ValueError("demo_ids must be distinct: each sequence needs its own id")
     labels = _per_sequence(labels, num_sequences, "labels")
+    groups = _per_sequence(groups, num_sequences, "groups")
+    extra = [(n, v) for n, v in ((_LABEL_COLUMN, labels), (_GROUP_COLUMN, groups)) if v is not None]
 
-    header = [_ID_COLUMN, _KEYFRAME_COLUMN, *feature_names] + ([_LABEL_COLUMN] if labels is not None else [])
+    header = [_ID_COLUMN, _KEYFRAME_COLUMN, *feature_names, *(n for n, _ in extra)]
     with open(path, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(header)
         for r in range(num_sequences):
             for t in range(int(lengths[r])):
                 row = [str(demo_ids[r].item()), str(t)] + [repr(float(v)) for v in x[r, t]]
-                if labels is not None:
-                    row.append(str(labels[r].item()))
-                writer.writerow(row)
+                writer.writerow(row + [str(v[r].item()) for _, v in extra])
 
 
 def load_csv(path) -> tuple[Demos, np.ndarray, np.ndarray | None]:
     """Reads a long-format CSV: returns (Demos, demo_ids (R,), labels (R,) or None).
 
-    Every column other than ``demo_id``, ``keyframe`` and ``label`` is a feature, in header
-    order. demo_ids and labels are int arrays when all values are integers, else
-    float (labels only) or str.
+    Every column other than ``demo_id``, ``keyframe``, ``label`` and ``group`` (in any of
+    their spellings, see the module docstring) is a feature, in header order. demo_ids and
+    labels are int arrays when all values are integers, else float (labels only) or str.
     """
+    table = _read_csv(path)
+    return table.demos, table.demo_ids, table.labels
+
+
+def read_demos(path) -> DemoTable:
+    """Reads a ``.npz`` or ``.csv`` demonstration file (see the module docstring)."""
+    suffix = os.path.splitext(os.fspath(path))[1].lower()
+    if suffix == ".npz":
+        return _read_npz(path)
+    if suffix == ".csv":
+        return _read_csv(path)
+    raise ValueError(f"{path}: demonstrations must be in a .npz or .csv file")
+
+
+def _header_roles(path, header: list[str]) -> dict:
+    """{role: column index} of the reserved columns; raises on a role given twice."""
+    roles: dict = {}
+    for i, name in enumerate(header):
+        role = _role(name)
+        if role is None:
+            continue
+        if role in roles:
+            raise ValueError(f"{path}: columns {header[roles[role]]!r} and {name!r} both name the {role} column")
+        roles[role] = i
+    missing = [c for c in (_ID_COLUMN, _KEYFRAME_COLUMN) if c not in roles]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {missing}; the header is {header}")
+    return roles
+
+
+def _per_demo_column(path, cells: list[str], row_group: np.ndarray, unique_ids: list, what: str) -> np.ndarray:
+    """One value per demo from a column repeated on its rows (all rows of a demo must agree)."""
+    per_demo = []
+    for g, demo_id in enumerate(unique_ids):
+        seen = {cells[i] for i in np.flatnonzero(row_group == g)}
+        if len(seen) != 1:
+            raise ValueError(f"{path}: demo_id {demo_id!r} has different {what}s {sorted(seen)} on its rows")
+        per_demo.append(seen.pop())
+    return _parse_column(per_demo, what)
+
+
+def _read_csv(path) -> DemoTable:
     if not os.path.exists(path):
         raise FileNotFoundError(f"no such demonstration file: {path}")
     with open(path, newline="") as f:
@@ -171,10 +246,8 @@ def load_csv(path) -> tuple[Demos, np.ndarray, np.ndarray | None]:
     header = [h.strip() for h in rows[0]]
     if len(set(header)) != len(header):
         raise ValueError(f"{path}: the header repeats a column name: {header}")
-    missing = [c for c in (_ID_COLUMN, _KEYFRAME_COLUMN) if c not in header]
-    if missing:
-        raise ValueError(f"{path}: missing column(s) {missing}; the header is {header}")
-    feature_columns = [i for i, h in enumerate(header) if h not in _RESERVED]
+    roles = _header_roles(path, header)
+    feature_columns = [i for i in range(len(header)) if i not in roles.values()]
     if not feature_columns:
         raise ValueError(f"{path}: no feature columns besides {_RESERVED}; the header is {header}")
     body = rows[1:]
@@ -184,9 +257,9 @@ def load_csv(path) -> tuple[Demos, np.ndarray, np.ndarray | None]:
         if len(row) != len(header):
             raise ValueError(f"{path}, line {line}: {len(row)} fields, but the header has {len(header)}")
 
-    ids = [row[header.index(_ID_COLUMN)].strip() for row in body]
+    ids = [row[roles[_ID_COLUMN]].strip() for row in body]
     ids_parsed = _parse_column(ids, _ID_COLUMN, kinds=(int, str))
-    keyframe_col = header.index(_KEYFRAME_COLUMN)
+    keyframe_col = roles[_KEYFRAME_COLUMN]
     keyframes = np.empty(len(body), dtype=np.int64)
     values = np.empty((len(body), len(feature_columns)), dtype=np.float64)
     for k, (line, row) in enumerate(zip(range(2, len(body) + 2), body)):
@@ -206,8 +279,7 @@ def load_csv(path) -> tuple[Demos, np.ndarray, np.ndarray | None]:
 
     # group rows by demo id, in order of first appearance
     unique_ids, first = np.unique(ids_parsed, return_index=True)
-    order = np.argsort(first)
-    unique_ids = unique_ids[order]
+    unique_ids = unique_ids[np.argsort(first)]
     group = {v: g for g, v in enumerate(unique_ids.tolist())}
     row_group = np.array([group[v] for v in ids_parsed.tolist()])
     sequences = []
@@ -219,20 +291,14 @@ def load_csv(path) -> tuple[Demos, np.ndarray, np.ndarray | None]:
             raise ValueError(f"{path}: demo_id {demo_id!r} repeats keyframe index {int(uniq[counts > 1][0])}")
         sequences.append(values[rows_g[np.argsort(kf)]])
 
-    labels = None
-    if _LABEL_COLUMN in header:
-        label_col = header.index(_LABEL_COLUMN)
-        cells = [row[label_col].strip() for row in body]
-        per_demo = []
-        for g, demo_id in enumerate(unique_ids.tolist()):
-            seen = {cells[i] for i in np.flatnonzero(row_group == g)}
-            if len(seen) != 1:
-                raise ValueError(f"{path}: demo_id {demo_id!r} has different labels {sorted(seen)} on its rows")
-            per_demo.append(seen.pop())
-        labels = _parse_column(per_demo, _LABEL_COLUMN)
+    per_demo = {}
+    for role in (_LABEL_COLUMN, _GROUP_COLUMN):
+        if role in roles:
+            cells = [row[roles[role]].strip() for row in body]
+            per_demo[role] = _per_demo_column(path, cells, row_group, unique_ids.tolist(), role)
 
     lengths = np.array([len(s) for s in sequences], dtype=np.int32)
     x = np.zeros((len(sequences), int(lengths.max()), len(feature_columns)), dtype=np.float64)
     for r, s in enumerate(sequences):
         x[r, : len(s)] = s
-    return _make_demos(x, lengths), unique_ids, labels
+    return DemoTable(_make_demos(x, lengths), unique_ids, per_demo.get(_LABEL_COLUMN), per_demo.get(_GROUP_COLUMN))
