@@ -95,26 +95,39 @@ def test_em_recovers_a_known_hmm(x64, rng):
 
 
 def test_fit_agrees_with_hmmlearn_em(x64, rng):
-    """Same start, no priors: our EM and hmmlearn's reach the same log-likelihood."""
+    """Same start, every prior off on both sides: 30 EM iterations reach the same parameters
+    and log-likelihood as hmmlearn's (exact maximum-likelihood M-steps, float64)."""
     from hmmlearn.hmm import GaussianHMM
 
     truth = cj.gaussian_hmm(*random_gaussian_hmm(rng, k=3, d=2, sep=4.0))
     demos, _ = cj.sample(truth, jax.random.PRNGKey(4), 40, 15)
-    cfg = cj.GaussianHMMConfig(num_states=3, max_iters=30, tol=0.0, covariance_prior=0.0, pseudo_count=0.0, min_covar=1e-3, init="kmeans")
+    cfg = cj.GaussianHMMConfig(num_states=3, max_iters=30, tol=0.0, covariance_prior=0.0, pseudo_count=0.0, min_covar=0.0, init="kmeans")
     ours = cj.fit(cfg, demos, key=jax.random.PRNGKey(0))
+    assert int(ours.info.iterations) == 30
     # hmmlearn from our standardised starting point: run both on standardised data.
     z = (np.asarray(demos.x) - np.asarray(ours.shift)) / np.asarray(ours.scale)
     from cflow_jax.em import initial_model
     m0 = initial_model(cfg, jax.random.split(jax.random.PRNGKey(0))[0], jnp.asarray(z), demos.lengths, ours.shift, ours.scale)
-    ref = GaussianHMM(n_components=3, covariance_type="full", n_iter=30, tol=0.0, init_params="", params="stmc", min_covar=1e-3)
+    # hmmlearn's priors off: covars_prior 0 (its default 1e-2 is a prior), start / transition Dirichlet 1 (= none).
+    ref = GaussianHMM(n_components=3, covariance_type="full", n_iter=30, tol=-np.inf, init_params="", params="stmc",
+                      covars_prior=0.0, covars_weight=0.0, startprob_prior=1.0, transmat_prior=1.0, means_weight=0.0)
     ref.startprob_ = np.exp(np.asarray(m0.log_initial))
     ref.transmat_ = np.exp(np.asarray(m0.log_transition))
     ref.means_ = np.asarray(m0.emission.means)
     ref.covars_ = np.asarray(m0.emission.covariances)
-    ref.fit(z.reshape(-1, 2), lengths=np.full(40, 15))
-    ref_ll = ref.score(z.reshape(-1, 2), lengths=np.full(40, 15)) / 40
+    lengths = np.full(40, 15)
+    ref.fit(z.reshape(-1, 2), lengths=lengths)
+    assert ref.monitor_.iter == 30
+    np.testing.assert_allclose(np.asarray(ours.emission.means), ref.means_, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(ours.emission.covariances), ref.covars_, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(ours.transition_matrix), ref.transmat_, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(ours.initial_probs), ref.startprob_, rtol=1e-8, atol=1e-12)
+    ref_ll = ref.score(z.reshape(-1, 2), lengths=lengths) / 40
     our_ll = float(np.mean(cj.log_likelihood(ours, demos))) + 15 * np.sum(np.log(np.asarray(ours.scale)))
-    np.testing.assert_allclose(our_ll, ref_ll, rtol=1e-3)
+    np.testing.assert_allclose(our_ll, ref_ll, rtol=1e-10)
+    # The trace's last entry is the log-likelihood before the last M-step: hmmlearn's last history value.
+    last = float(ours.info.trace[29]) + 15 * np.sum(np.log(np.asarray(ours.scale)))
+    np.testing.assert_allclose(last, ref.monitor_.history[-1] / 40, rtol=1e-10)
 
 
 def test_float32_fit_matches_float64(rng):

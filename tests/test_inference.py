@@ -67,29 +67,55 @@ def test_posterior_samples_follow_the_posterior(x64, rng):
     np.testing.assert_allclose(freq, smoothed, atol=0.04)
 
 
-def test_masked_states_give_no_nan_in_values_or_gradients(x64, rng):
+def _masked_and_reference(rng):
+    """A 4-state model whose states 2, 3 are masked as in a sweep (-inf initial, incoming and
+    emission log-probabilities; probabilities normalised over the active states), and the
+    2-state model of its active states."""
     log_init, log_trans, log_likes = random_hmm_arrays(rng, 4, 7)
-    masked = np.array([True, True, False, False])
-    log_init = np.where(masked, log_init, -np.inf)
-    log_trans = np.where(masked[None, :], log_trans, -np.inf)
-    log_likes = np.where(masked, log_likes, -np.inf)
-    post = inference.smoother(log_init, log_trans, log_likes, 5)
-    assert np.all(np.isfinite(post.smoothed)) and np.all(np.isfinite(post.transition_counts))
+    active = np.array([True, True, False, False])
+    ref_init = log_init[:2] - logsumexp(log_init[:2])
+    ref_trans = log_trans[:2, :2] - logsumexp(log_trans[:2, :2], 1, keepdims=True)
+    masked_init = np.where(active, np.r_[ref_init, 0.0, 0.0], -np.inf)
+    masked_trans = np.full((4, 4), -np.inf)
+    masked_trans[:2, :2] = ref_trans
+    masked_trans[2:, :2] = np.log(0.5)  # rows of inactive states are never used
+    masked_likes = np.where(active, log_likes, -np.inf)
+    return (masked_init, masked_trans, masked_likes), (ref_init, ref_trans, log_likes[:, :2])
+
+
+def test_masked_model_equals_the_model_of_its_active_states(x64, rng):
+    masked, ref = _masked_and_reference(rng)
+    post, ref_post = inference.smoother(*masked, 5), inference.smoother(*ref, 5)
+    np.testing.assert_allclose(post.log_marginal, ref_post.log_marginal, rtol=1e-12)
+    np.testing.assert_allclose(post.smoothed[:, :2], ref_post.smoothed, rtol=1e-10, atol=1e-14)
     np.testing.assert_array_equal(post.smoothed[:, 2:], 0.0)
-    # The masked model equals the 2-state model on its active states.
-    ref = inference.smoother(log_init[:2] - logsumexp(log_init[:2]), log_trans[:2, :2] - logsumexp(log_trans[:2, :2], 1, keepdims=True), log_likes[:, :2], 5)
-    full_ll = inference.log_marginal(np.log(np.exp(log_init[:2]) / np.exp(log_init[:2]).sum()), log_trans[:2, :2], log_likes[:, :2], 5)
-    assert np.isfinite(ref.log_marginal) and np.isfinite(full_ll)
+    np.testing.assert_allclose(post.transition_counts[:2, :2], ref_post.transition_counts, rtol=1e-10, atol=1e-14)
+    np.testing.assert_array_equal(post.transition_counts[2:], 0.0)
+    np.testing.assert_array_equal(post.transition_counts[:, 2:], 0.0)
+    np.testing.assert_allclose(inference.log_marginal(*masked, 5), inference.log_marginal(*ref, 5), rtol=1e-12)
+    path, ref_path = np.asarray(inference.viterbi(*masked, 5)), np.asarray(inference.viterbi(*ref, 5))
+    np.testing.assert_array_equal(path, ref_path)
+    assert np.all(path[:5] < 2) and np.all(path[5:] == -1)
+
+
+def test_masked_states_give_finite_gradients(x64, rng):
+    """-inf entries of masked states must not turn gradients into NaN (the M-step differentiates the
+    smoother's inputs through the flows)."""
+    masked, ref = _masked_and_reference(rng)
 
     def loss(a, b, c):
         p = inference.smoother(a, b, c, 5)
         return p.log_marginal + jnp.sum(p.smoothed ** 2) + jnp.sum(p.transition_counts ** 2)
 
-    grads = jax.grad(loss, argnums=(0, 1, 2))(jnp.asarray(log_init), jnp.asarray(log_trans), jnp.asarray(log_likes))
+    grads = jax.grad(loss, argnums=(0, 1, 2))(*(jnp.asarray(a) for a in masked))
+    ref_grads = jax.grad(loss, argnums=(0, 1, 2))(*(jnp.asarray(a) for a in ref))
     for g in grads:
-        assert not np.any(np.isnan(np.asarray(g)))
-    v = jax.grad(lambda c: inference.viterbi(log_init, log_trans, c, 5).sum().astype(float))(jnp.asarray(log_likes))
-    assert not np.any(np.isnan(v))
+        assert np.all(np.isfinite(np.asarray(g)))
+    # The active block's gradient is the 2-state model's; the emission gradient of masked states is zero.
+    np.testing.assert_allclose(np.asarray(grads[0])[:2], np.asarray(ref_grads[0]), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(grads[1])[:2, :2], np.asarray(ref_grads[1]), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(grads[2])[:, :2], np.asarray(ref_grads[2]), rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(grads[2])[:, 2:], 0.0)
 
 
 def test_long_sequences_and_large_magnitudes_are_stable(rng):
