@@ -25,8 +25,8 @@ def check_sequences(sequences: Sequence) -> list[np.ndarray]:
     """
     if _is_array(sequences) and sequences.ndim == 2:
         sequences = [sequences]
-    elif _is_array(sequences) and sequences.ndim == 3:
-        sequences = list(sequences)
+    elif _is_array(sequences) and (sequences.ndim == 3 or (sequences.ndim == 1 and sequences.dtype == object)):
+        sequences = list(sequences)  # equal-length sequences, or a ragged object array of them
     elif _is_array(sequences):
         hint = " (for a single feature use x[:, None])" if sequences.ndim == 1 else ""
         raise ValueError(

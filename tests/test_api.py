@@ -57,6 +57,14 @@ def test_fit_on_one_array_equals_fit_on_a_list_of_it(seqs):
     np.testing.assert_array_equal(np.asarray(a.emission.means), np.asarray(b.emission.means))
 
 
+def test_arrays_of_several_sequences_are_still_several(seqs):
+    ragged = np.empty(len(seqs), dtype=object)
+    ragged[:] = seqs
+    assert len(cj.Demos.from_sequences(ragged)) == len(seqs)
+    equal = np.stack([s[:5] for s in seqs])
+    assert len(cj.Demos.from_sequences(equal)) == len(seqs)
+
+
 def test_wrong_rank_arrays_say_what_to_pass():
     with pytest.raises(ValueError, match=r"x\[:, None\]"):
         cj.Demos.from_sequences(np.zeros(5))
