@@ -12,11 +12,11 @@ registered emission families, rebuilds the config, builds an abstract model of t
 config with ``jax.eval_shape`` (the family's own ``init_params`` on dummy data), and puts
 the stored leaves into that structure.
 
-Saving is atomic: everything is written to a temporary directory beside ``path`` and
-renamed into place, so a crash during a save leaves the previous checkpoint intact (a
-crash between the two renames of an overwrite leaves it as ``.NAME.old-*`` beside ``path``).
-A killed save leaves its temporary ``.NAME.tmp-PID-*`` directory behind; the next save of
-``path`` removes those whose process is gone.
+Saving is atomic (``_atomic_dir``): everything is written to a temporary directory beside
+``path`` and renamed into place, so a crash during a save leaves the previous checkpoint
+intact (a crash between the two renames of an overwrite leaves it as ``.NAME.old-*`` beside
+``path``). A killed save leaves its temporary ``.NAME.tmp-PID-*`` directory behind; the next
+save of ``path`` removes those whose process is gone.
 
 A checkpoint keeps the float dtype it was saved in; loading a float64 checkpoint while
 ``jax_enable_x64`` is off warns that its arrays are rounded to float32.
@@ -27,8 +27,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
-import uuid
 import warnings
 from pathlib import Path
 
@@ -36,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cflow_jax._atomic_dir import atomic_directory
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.hmm import HMM, FitInfo
 
@@ -301,63 +300,14 @@ def save(obj, path, overwrite: bool = False, *, _extra: dict | None = None) -> P
         )
     meta = {"format": FORMAT, "version": VERSION, **meta, "leaves": leaves}
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_temporaries(path)
-    tag = f"{os.getpid()}-{uuid.uuid4().hex[:12]}"
-    tmp = path.parent / f".{path.name}.tmp-{tag}"
-    try:
-        tmp.mkdir()
+    with atomic_directory(path) as tmp:
         if arrays:
             _write_arrays(tmp / ARRAYS_DIR, arrays)
         with open(tmp / META_FILE, "w") as f:  # written last: its presence marks a complete checkpoint
             json.dump(meta, f, indent=1)
             f.flush()
             os.fsync(f.fileno())
-        if path.exists():
-            old = path.parent / f".{path.name}.old-{tag}"
-            os.rename(path, old)
-            try:
-                os.rename(tmp, path)
-            except BaseException:
-                os.rename(old, path)
-                raise
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return path
-
-
-def _process_alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OSError):
-        return True  # exists, but belongs to someone else
-    return True
-
-
-def _remove_stale_temporaries(path: Path) -> None:
-    """Removes ``.NAME.tmp-*`` directories beside path left by saves that were killed.
-
-    A temporary directory named with the id of a live process (a save in progress) is kept.
-    ``.NAME.old-*`` (a previous checkpoint moved aside) is removed only when path itself
-    holds a complete checkpoint, so the only copy is never lost.
-    """
-    prefix = f".{path.name}.tmp-"
-    for entry in path.parent.glob(f".{path.name}.tmp-*"):
-        pid = entry.name[len(prefix):].split("-", 1)[0]
-        if pid.isdigit() and "-" in entry.name[len(prefix):] and _process_alive(int(pid)):
-            continue
-        shutil.rmtree(entry, ignore_errors=True)
-    if exists(path):
-        for entry in path.parent.glob(f".{path.name}.old-*"):
-            shutil.rmtree(entry, ignore_errors=True)
 
 
 def _warn_if_downcast(path: Path, meta: dict) -> None:
