@@ -101,7 +101,8 @@ def _fit(args) -> int:
     if args.max_iters:
         cfg = cfg.replace(max_iters=args.max_iters)
     try:
-        model = cj.fit(cfg, demos, key=args.seed, progress=True)
+        # A progress bar's host callback keeps jax from caching the EM program across runs.
+        model = cj.fit(cfg, demos, key=args.seed, progress=args.progress)
         cj.save(model, args.out, overwrite=args.overwrite)
     except (FileExistsError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
@@ -209,6 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="checkpoint directory (checked before fitting)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at --out")
+    p.add_argument("--progress", action="store_true",
+                   help="a progress bar of EM iterations (its program is not kept in the compilation cache)")
     p.set_defaults(func=_fit)
 
     p = sub.add_parser("score", help="log-likelihood, terminal probability and Viterbi path of each demo")
