@@ -12,9 +12,14 @@ registered emission families, rebuilds the config, builds an abstract model of t
 config with ``jax.eval_shape`` (the family's own ``init_params`` on dummy data), and puts
 the stored leaves into that structure.
 
-Saving is atomic: everything is written to a temporary directory beside ``path`` and
-renamed into place, so a crash during a save leaves the previous checkpoint intact (a
-crash between the two renames of an overwrite leaves it as ``.NAME.old-*`` beside ``path``).
+Saving is atomic (``_atomic_dir``): everything is written to a temporary directory beside
+``path`` and renamed into place, so a crash during a save leaves the previous checkpoint
+intact (a crash between the two renames of an overwrite leaves it as ``.NAME.old-*`` beside
+``path``). A killed save leaves its temporary ``.NAME.tmp-PID-*`` directory behind; the next
+save of ``path`` removes those whose process is gone.
+
+A checkpoint keeps the float dtype it was saved in; loading a float64 checkpoint while
+``jax_enable_x64`` is off warns that its arrays are rounded to float32.
 """
 
 from __future__ import annotations
@@ -22,14 +27,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
-import uuid
+import warnings
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cflow_jax._atomic_dir import atomic_directory
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.hmm import HMM, FitInfo
 
@@ -314,37 +319,32 @@ def save(obj, path, overwrite: bool = False, *, _extra: dict | None = None) -> P
         )
     meta = {"format": FORMAT, "version": VERSION, **meta, "leaves": leaves}
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tag = uuid.uuid4().hex[:12]
-    tmp = path.parent / f".{path.name}.tmp-{tag}"
-    try:
-        tmp.mkdir()
+    with atomic_directory(path) as tmp:
         if arrays:
             _write_arrays(tmp / ARRAYS_DIR, arrays)
         with open(tmp / META_FILE, "w") as f:  # written last: its presence marks a complete checkpoint
             json.dump(meta, f, indent=1)
             f.flush()
             os.fsync(f.fileno())
-        if path.exists():
-            old = path.parent / f".{path.name}.old-{tag}"
-            os.rename(path, old)
-            try:
-                os.rename(tmp, path)
-            except BaseException:
-                os.rename(old, path)
-                raise
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return path
+
+
+def _warn_if_downcast(path: Path, meta: dict) -> None:
+    stored = np.dtype(meta["dtype"])
+    loaded = jax.dtypes.canonicalize_dtype(stored)
+    if loaded != stored:
+        warnings.warn(
+            f"the checkpoint at {path} was saved in {stored} but jax_enable_x64 is off: its arrays are loaded as "
+            f"{loaded} (rounded). Call jax.config.update('jax_enable_x64', True) before cj.load to keep {stored}.",
+            UserWarning,
+            stacklevel=4,
+        )
 
 
 def _load(path) -> tuple[object, dict]:
     path = Path(os.path.abspath(os.fspath(path)))
     meta = _checkpoint_meta(path)
+    _warn_if_downcast(path, meta)
     template = _template(meta)
     template_leaves, treedef = jax.tree_util.tree_flatten(template)
     leaves = meta["leaves"]
