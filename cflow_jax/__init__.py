@@ -15,6 +15,7 @@ from cflow_jax.hmm import (
     filtered_posteriors,
     gaussian_hmm,
     log_likelihood,
+    log_terminal_probability,
     posteriors,
     sample,
     sample_states,
@@ -22,7 +23,9 @@ from cflow_jax.hmm import (
     viterbi,
 )
 from cflow_jax import metrics
-from cflow_jax.monitor import Monitor, fit_monitor, monitor_features, monitor_online
+from cflow_jax.monitor import Monitor, fit_monitor, monitor_features
+from cflow_jax.online import monitor_online
+from cflow_jax.kfree import KFreeMonitor, fit_kfree_monitor
 from cflow_jax.transfer import fine_tune, state_traversal_transfer
 
 __version__ = "0.1.0"

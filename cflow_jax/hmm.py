@@ -123,9 +123,16 @@ def terminal_from_forward(model: HMM, fwd: inference.ForwardResult, lengths: Arr
     return last @ model.end_probs
 
 
+def log_terminal_from_log_forward(model: HMM, fwd: inference.LogForwardResult, lengths: Array) -> Array:
+    """log sum_k p(s_T = k | x) end_k = logsumexp_k(log filtered_T(k) + log end_k) from a
+    batched log-space forward pass. -> (R,)."""
+    last = jnp.take_along_axis(fwd.log_filtered, (lengths - 1)[:, None, None], axis=1)[:, 0]
+    return jax.nn.logsumexp(last + model.log_end, axis=-1)
+
+
 @jax.jit
-def _terminal_probability(model, demos):
-    return terminal_from_forward(model, _batched(inference.forward, model, demos), demos.lengths)
+def _log_terminal_probability(model, demos):
+    return log_terminal_from_log_forward(model, _batched(inference.log_forward, model, demos), demos.lengths)
 
 
 @jax.jit
@@ -163,8 +170,20 @@ def filtered_posteriors(model: HMM, demos) -> Array:
 
 
 def terminal_probability(model: HMM, demos) -> Array:
-    """sum_k p(s_T = k | x) end_k of each demo. -> (R,)."""
-    return _terminal_probability(model, _checked(model, demos))
+    """sum_k p(s_T = k | x) end_k of each demo. -> (R,).
+
+    The exponential of ``log_terminal_probability``: it underflows to 0 below the dtype's
+    smallest number (float32: about e^-103), where the log form stays exact.
+    """
+    return jnp.exp(log_terminal_probability(model, demos))
+
+
+def log_terminal_probability(model: HMM, demos) -> Array:
+    """log sum_k p(s_T = k | x) end_k of each demo, computed in log space. -> (R,).
+
+    -inf only where every state with positive end probability is impossible at T.
+    """
+    return _log_terminal_probability(model, _checked(model, demos))
 
 
 def viterbi(model: HMM, demos) -> Array:

@@ -89,6 +89,58 @@ def forward(log_initial: Array, log_transition: Array, log_likes: Array, length:
     return ForwardResult(jnp.sum(log_normalizers), filtered, log_normalizers)
 
 
+class LogForwardResult(NamedTuple):
+    """Forward pass of one sequence with every distribution kept in log space.
+
+    log_marginal: () log p(x_{1:length}).
+    log_predicted: (T, K) log p(s_t | x_{1:t-1}) (row 0: log_initial).
+    log_filtered: (T, K) log p(s_t | x_{1:t}).
+    log_normalizers: (T,) log p(x_t | x_{1:t-1}), the predictive log-likelihood; zero past the length.
+    Rows past the length repeat the last valid row.
+    """
+
+    log_marginal: Array
+    log_predicted: Array
+    log_filtered: Array
+    log_normalizers: Array
+
+
+def log_forward(log_initial: Array, log_transition: Array, log_likes: Array, length: Array) -> LogForwardResult:
+    """Forward filter in log space. Shapes: (K,), (K, K), (T, K), () -> LogForwardResult.
+
+    ``forward`` keeps probabilities, so a state's filtered mass below the dtype's smallest
+    number is 0 there (float32: below about e^-103). Here the recursion is a log-sum-exp
+    over the previous state (K^2 exponentials per step), so log p(s_t = k | x_{1:t}) stays
+    exact down to any magnitude: what the log terminal probability of a monitor needs.
+    """
+    log_initial, log_transition, log_likes = _as_arrays(log_initial, log_transition, log_likes)
+    num_steps = log_likes.shape[0]
+    valid = _step_mask(length, num_steps)
+
+    def normalize(log_predicted, log_like_t):
+        v = log_predicted + log_like_t
+        c = jax.nn.logsumexp(v)
+        return v - jnp.where(jnp.isfinite(c), c, 0.0), c
+
+    first, c0 = normalize(log_initial, log_likes[0])
+
+    def step(carry, inputs):
+        log_pred_prev, log_filtered_prev = carry
+        log_like_t, valid_t = inputs
+        log_pred = jax.nn.logsumexp(log_filtered_prev[:, None] + log_transition, axis=0)
+        log_filtered_t, c_t = normalize(log_pred, log_like_t)
+        log_pred = jnp.where(valid_t, log_pred, log_pred_prev)
+        log_filtered_t = jnp.where(valid_t, log_filtered_t, log_filtered_prev)
+        c_t = jnp.where(valid_t, c_t, 0.0)
+        return (log_pred, log_filtered_t), (log_pred, log_filtered_t, c_t)
+
+    _, (preds, rest, cs) = lax.scan(step, (log_initial, first), (log_likes[1:], valid[1:]))
+    log_predicted = jnp.concatenate([log_initial[None], preds], axis=0)
+    log_filtered = jnp.concatenate([first[None], rest], axis=0)
+    log_normalizers = jnp.concatenate([c0[None], cs])
+    return LogForwardResult(jnp.sum(log_normalizers), log_predicted, log_filtered, log_normalizers)
+
+
 def log_marginal(log_initial: Array, log_transition: Array, log_likes: Array, length: Array) -> Array:
     """log p(x_{1:length}). Shapes: (K,), (K, K), (T, K), () -> ()."""
     return forward(log_initial, log_transition, log_likes, length).log_marginal

@@ -98,7 +98,7 @@ def test_features_are_per_keyframe_log_likelihood_and_log_terminal(data):
     f = np.asarray(cj.monitor_features(model, test))
     assert f.shape == (len(test), 2)
     ll = np.asarray(cj.log_likelihood(model, test)) / np.asarray(test.lengths)
-    np.testing.assert_allclose(f[:, 0], ll, rtol=1e-6)
+    np.testing.assert_allclose(f[:, 0], ll, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(f[:, 1], np.log(np.asarray(cj.terminal_probability(model, test))), rtol=1e-5, atol=1e-6)
 
 
@@ -162,8 +162,14 @@ def test_cross_fit_uses_out_of_fold_models(data, monkeypatch):
     assert not np.allclose(oof[: len(train)], in_sample, atol=1e-3)
     assert oof[: len(train), 0].mean() < in_sample[:, 0].mean()
 
-    # the monitor predicts with the original model
-    np.testing.assert_allclose(np.asarray(mon.decision_function(model, data["test"])), np.asarray(mon.decide(cj.monitor_features(model, data["test"]))), rtol=1e-6)
+    # by default the monitor predicts with its fold models: the mean of their decisions
+    test = data["test"]
+    assert mon.predict_with == "folds" and len(mon.fold_models) == 3
+    by_hand = np.mean([np.asarray(mon.decide(cj.monitor_features(m, test))) for m in mon.fold_models], axis=0)
+    np.testing.assert_allclose(np.asarray(mon.decision_function(test)), by_hand, rtol=1e-5, atol=1e-5)
+    # predict_with="full" predicts with the original model
+    full = cj.fit_monitor(model, train, nm, cross_fit=True, groups=(ids, nm_ids), predict_with="full")
+    np.testing.assert_allclose(np.asarray(full.decision_function(model, test)), np.asarray(full.decide(cj.monitor_features(model, test))), rtol=1e-6)
 
 
 def test_cross_fit_num_folds_and_reversed(data, monkeypatch):
@@ -181,12 +187,16 @@ def test_cross_fit_num_folds_and_reversed(data, monkeypatch):
         assert np.unique(folds[: len(train)][ids == d]).size == 1
 
 
-def test_cross_fit_negatives_of_unseen_demos_use_the_original_model(data):
+def test_cross_fit_negatives_of_unseen_demos(data):
     model, train, ids = data["model"], data["train"], data["ids"]
     extra_nm, extra_ids = skill(np.random.default_rng(5), [7], per_demo=2, near_miss=True)
-    mon = cj.fit_monitor(model, train, extra_nm, cross_fit=True, groups=(ids, extra_ids), num_folds=2)
+    mon = cj.fit_monitor(model, train, extra_nm, cross_fit=True, groups=(ids, extra_ids), num_folds=2, predict_with="full")
     np.testing.assert_array_equal(np.asarray(mon.info.folds)[len(train) :], -1)
     np.testing.assert_allclose(np.asarray(mon.info.features)[len(train) :], np.asarray(cj.monitor_features(model, extra_nm)), rtol=1e-5)
+    # a monitor that predicts with its fold models scores them as it will score a new execution
+    folds = cj.fit_monitor(model, train, extra_nm, cross_fit=True, groups=(ids, extra_ids), num_folds=2)
+    mean_of_folds = np.mean([np.asarray(cj.monitor_features(m, extra_nm)) for m in folds.fold_models], axis=0)
+    np.testing.assert_allclose(np.asarray(folds.info.features)[len(train) :], mean_of_folds, rtol=1e-5, atol=1e-6)
 
 
 def test_cross_fit_errors(data):

@@ -1,0 +1,169 @@
+"""A monitor that needs no choice of K: one cross-fitted monitor per number of hidden states.
+
+From a ``cj.sweep`` result (or a {K: model} mapping), every K gets its own monitor
+(``fit_monitor``; with ``groups``, cross-fitted on fold models of that K), and
+
+``combine="ensemble"`` (default)  the decision is the mean of the members' decisions;
+``combine="select"``              the member with the best cross-fitted training macro-F1
+                                  (ties: the smallest K) decides alone.
+
+With a sweep, the fold models of every K come from one sweep per fold (``cj.sweep`` over
+the fold's training positives: one compiled program per fold, not one fit per (fold, K)),
+each member with the seed chosen for that K.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from cflow_jax import monitor_crossfit
+from cflow_jax._validation import as_demos
+from cflow_jax.hmm import HMM
+from cflow_jax.monitor import DEFAULT_L2, Monitor, fit_monitor
+
+Array = jax.Array
+
+__all__ = ["KFreeMonitor", "fit_kfree_monitor", "is_model_collection"]
+
+COMBINE = ("ensemble", "select")
+
+
+@struct.dataclass
+class KFreeMonitor:
+    """Monitors over several K and how their verdicts combine.
+
+    members: tuple of Monitors, one per K (each bound to its model).
+    num_states: tuple of the members' K.
+    combine: "ensemble" (mean decision of all members) or "select" (``chosen`` decides).
+    chosen: the K of the member with the best cross-fitted training macro-F1.
+    train_macro_f1: tuple, each member's training macro-F1 (on out-of-fold features when
+        cross-fitted).
+    """
+
+    members: tuple
+    num_states: tuple = struct.field(pytree_node=False)
+    combine: str = struct.field(pytree_node=False, default="ensemble")
+    chosen: int = struct.field(pytree_node=False, default=-1)
+    train_macro_f1: tuple = struct.field(pytree_node=False, default=())
+
+    def member(self, num_states: int) -> Monitor:
+        """The monitor of one K."""
+        if num_states not in self.num_states:
+            raise ValueError(f"num_states={num_states} is not a member; members have K in {list(self.num_states)}")
+        return self.members[self.num_states.index(num_states)]
+
+    def member_decisions(self, demos) -> Array:
+        """Each member's decision values. -> (len(num_states), R)."""
+        return jnp.stack([m.decision_function(demos) for m in self.members])
+
+    def decision_function(self, demos) -> Array:
+        """-> (R,); >= 0 means success."""
+        if self.combine == "select":
+            return self.member(self.chosen).decision_function(demos)
+        return jnp.mean(self.member_decisions(demos), axis=0)
+
+    def predict(self, demos) -> Array:
+        """-> (R,) bool, True = success."""
+        return self.decision_function(demos) >= 0
+
+
+def is_model_collection(obj) -> bool:
+    from cflow_jax.sweep import SweepResult
+
+    return isinstance(obj, (SweepResult, Mapping)) or (isinstance(obj, (list, tuple)) and len(obj) > 0 and all(isinstance(m, HMM) for m in obj))
+
+
+def _members(models, seeds) -> tuple[dict, dict]:
+    """{K: model} and {K: seed} from a sweep result or a collection of models."""
+    from cflow_jax.sweep import SweepResult
+
+    if isinstance(models, SweepResult):
+        train = np.asarray(models.train_log_likelihood, np.float64)
+        chosen = {}
+        for i, k in enumerate(models.num_states):
+            if seeds is None:
+                scores = np.where(np.isfinite(train[i]), train[i], -np.inf)
+                chosen[k] = models.seeds[int(np.argmax(scores))]
+            else:
+                chosen[k] = seeds[k] if isinstance(seeds, Mapping) else int(seeds)
+        return {k: models.model(k, s) for k, s in chosen.items()}, chosen
+    items = models.items() if isinstance(models, Mapping) else ((m.num_states, m) for m in models)
+    out = {}
+    for k, m in items:
+        if not isinstance(m, HMM):
+            raise ValueError(f"every member must be a fitted HMM; the one for K={k} is {type(m).__name__}")
+        if int(k) in out:
+            raise ValueError(f"two models with K={k}: pass one model per number of states")
+        out[int(k)] = m
+    if seeds is not None:
+        raise ValueError("seeds is only used with a cj.sweep result")
+    return out, {k: 0 for k in out}
+
+
+def fit_kfree_monitor(
+    models,
+    positives,
+    negatives="reversed",
+    features: str = "2d",
+    groups=None,
+    combine: str = "ensemble",
+    seeds=None,
+    num_folds: int | None = None,
+    l2: float = DEFAULT_L2,
+    feature_set: str = "thesis",
+    predict_with: str = "folds",
+    alarm_false_rate: float = 0.05,
+    cross_fit: bool | str = "auto",
+) -> KFreeMonitor:
+    """Fits one monitor per K and combines them (module docstring).
+
+    models: a ``cj.sweep`` result fitted on ``positives``, or a {K: model} dict / a list of
+        models with distinct K.
+    seeds: with a sweep, the seed used for each K: an int, a {K: seed} dict, or None (the
+        seed with the best training log-likelihood for that K). Fold models of K are
+        refitted with PRNGKey(seed of K), as the member itself was.
+    combine: "ensemble" or "select".
+    The other arguments are those of ``fit_monitor``; with ``groups`` every member is
+    cross-fitted on the same folds.
+    """
+    from cflow_jax.sweep import SweepResult, sweep
+
+    if combine not in COMBINE:
+        raise ValueError(f"combine must be one of {COMBINE}; got {combine!r}")
+    if not is_model_collection(models) or len(models.num_states if isinstance(models, SweepResult) else models) == 0:
+        raise ValueError("models must be a cj.sweep result, a non-empty {K: model} dict or a list of models")
+    by_k, seed_of = _members(models, seeds)
+    positives = as_demos(positives)
+    if cross_fit == "auto":
+        cross_fit = groups is not None and len(np.unique(np.asarray(groups[0]))) >= 2
+    fold_models = {}
+    if cross_fit and isinstance(models, SweepResult):
+        reversed_mode = isinstance(negatives, str)
+        num_neg = len(positives) if reversed_mode else len(as_demos(negatives))
+        pos_ids, _ = monitor_crossfit.resolve_groups(groups, len(positives), num_neg, reversed_mode)
+        fold_of_id = monitor_crossfit.fold_assignment(pos_ids, num_folds)
+        pos_fold = np.array([fold_of_id[i.item()] for i in pos_ids])
+        for fold in range(max(fold_of_id.values()) + 1):
+            train = positives[np.flatnonzero(pos_fold != fold)]
+            fold_models[fold] = sweep(models.config, train, num_states=models.num_states, seeds=sorted(set(seed_of.values())))
+
+    members, f1 = [], []
+    for k in sorted(by_k):
+        fitter = None
+        if fold_models:
+            fitter = lambda fold, train, k=k: fold_models[fold].model(k, seed_of[k])  # noqa: E731
+        mon = fit_monitor(
+            by_k[k], positives, negatives, features=features, cross_fit=cross_fit, groups=groups,
+            num_folds=num_folds, key=jax.random.PRNGKey(seed_of[k]), l2=l2, feature_set=feature_set,
+            predict_with=predict_with, alarm_false_rate=alarm_false_rate, fold_fitter=fitter,
+        )
+        members.append(mon)
+        f1.append(float(mon.info.train_macro_f1))
+    ks = tuple(sorted(by_k))
+    chosen = ks[int(np.argmax(np.asarray(f1) >= max(f1) - 1e-12))]
+    return KFreeMonitor(members=tuple(members), num_states=ks, combine=combine, chosen=chosen, train_macro_f1=tuple(f1))
