@@ -1,0 +1,146 @@
+"""Monitoring feature sets: thesis and predictive columns by hand, prefixes, jit, fitting."""
+
+import chex
+import jax
+import numpy as np
+import pytest
+
+import cflow_jax as cj
+from cflow_jax import inference, monitoring_features as mf
+from cflow_jax.monitoring_features import FEATURE_SETS, PRIOR_COUNT
+from test_monitor import CONFIG, skill
+
+
+@pytest.fixture(scope="module")
+def data():
+    rng = np.random.default_rng(3)
+    train, ids = skill(rng, [0, 1, 2])
+    nm, nm_ids = skill(rng, [0, 1, 2], near_miss=True)
+    test, _ = skill(rng, [3, 4])
+    test_nm, _ = skill(rng, [3, 4], near_miss=True)
+    model = cj.fit(CONFIG, train, jax.random.PRNGKey(0))
+    return dict(train=train, ids=ids, nm=nm, nm_ids=nm_ids, test=test, test_nm=test_nm, model=model)
+
+
+_LOG_FORWARD = jax.jit(inference.log_forward)
+
+
+def _forward_numpy(model, demos):
+    """Per-sequence log forward passes, one sequence at a time (no padding involved)."""
+    out = []
+    for seq in demos.to_sequences():
+        ll = np.asarray(cj.hmm.emission_log_likes(model, np.asarray(seq, np.float32)))
+        fwd = _LOG_FORWARD(model.log_initial, model.log_transition, ll, len(seq))
+        out.append((np.asarray(fwd.log_normalizers, np.float64), np.exp(np.asarray(fwd.log_predicted, np.float64))))
+    return out
+
+
+def test_progress_model_by_hand(data):
+    model, train = data["model"], data["train"]
+    passes = _forward_numpy(model, train)
+    c = np.concatenate([p[0] for p in passes])
+    w = np.concatenate([p[1] for p in passes])
+    mu = (w.T @ c + PRIOR_COUNT * c.mean()) / (w.sum(0) + PRIOR_COUNT)
+    var = ((w * (c[:, None] - mu) ** 2).sum(0) + PRIOR_COUNT * c.var()) / (w.sum(0) + PRIOR_COUNT)
+    got = mf.fit_progress(model, train)
+    chex.assert_shape([got.mean, got.spread], (CONFIG.num_states,))
+    np.testing.assert_allclose(np.asarray(got.mean), mu, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(got.spread), np.maximum(np.sqrt(var), mf.MIN_SPREAD), rtol=1e-4, atol=1e-4)
+
+
+def test_predictive_columns_by_hand(data):
+    model, train, test = data["model"], data["train"], data["test_nm"]
+    progress = mf.fit_progress(model, train)
+    f = np.asarray(cj.monitor_features(model, test, "predictive", progress))
+    assert f.shape == (len(test), len(FEATURE_SETS["predictive"])) == (len(test), 5)
+    thesis = np.asarray(cj.monitor_features(model, test))
+    np.testing.assert_allclose(f[:, :2], thesis, rtol=1e-6)
+    mu, sd = np.asarray(progress.mean, np.float64), np.asarray(progress.spread, np.float64)
+    for r, (c, belief) in enumerate(_forward_numpy(model, test)):
+        z = (c - belief @ mu) / np.sqrt(belief @ sd**2)
+        np.testing.assert_allclose(f[r, 2:], [c.min(), c[-1], z.min()], rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(f[r, 0], c.mean(), rtol=1e-5, atol=1e-6)  # the mean predictive term is column 0
+
+
+def test_progress_deviation_flags_a_detour(data):
+    model, train, test = data["model"], data["train"], data["test"]
+    seqs = test.to_sequences()
+    detoured = []
+    for s in seqs:
+        s = s.copy()
+        s[len(s) // 2] += [0.0, 1.0]  # one keyframe leaves the path mid-course
+        detoured.append(s)
+    progress = mf.fit_progress(model, train)
+    ok = np.asarray(cj.monitor_features(model, test, "predictive", progress))[:, 4]
+    bad = np.asarray(cj.monitor_features(model, detoured, "predictive", progress))[:, 4]
+    assert np.all(bad <= ok + 1e-5) and np.mean(bad < ok) >= 0.75 and bad.mean() < ok.mean() - 3.0
+
+
+class FeatureJitTest(chex.TestCase):
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_features_and_prefixes_pure(self):
+        rng = np.random.default_rng(3)
+        train, _ = skill(rng, [0, 1])
+        model = cj.fit(CONFIG, train, jax.random.PRNGKey(0))
+        progress = mf.fit_progress(model, train)
+        demos = mf.prepare(model, train)
+        for fs in FEATURE_SETS:
+            f = self.variant(mf.features_of, static_argnames="feature_set")(model, progress, demos, feature_set=fs)
+            p = self.variant(mf.prefix_features_of, static_argnames="feature_set")(model, progress, demos, feature_set=fs)
+            chex.assert_shape(f, (len(train), len(FEATURE_SETS[fs])))
+            chex.assert_shape(p, (len(train), demos.x.shape[1], len(FEATURE_SETS[fs])))
+            chex.assert_tree_all_finite((f, p))
+            np.testing.assert_allclose(np.asarray(f), np.asarray(mf.features_of(model, progress, demos, fs)), rtol=1e-6)
+            last = np.asarray(p)[np.arange(len(train)), np.asarray(demos.lengths) - 1]
+            np.testing.assert_allclose(last, np.asarray(f), rtol=1e-6)
+
+
+@pytest.mark.parametrize("feature_set", list(FEATURE_SETS))
+@pytest.mark.parametrize("predict_with", ["in-sample", "folds", "full", "calibrated"])
+def test_online_prefix_features_equal_offline_features_of_the_prefix(data, feature_set, predict_with):
+    model = data["model"]
+    kwargs = dict(cross_fit=False) if predict_with == "in-sample" else dict(groups=(data["ids"], data["nm_ids"]), predict_with=predict_with)
+    mon = cj.fit_monitor(model, data["train"], data["nm"], feature_set=feature_set, **kwargs)
+    demos = data["test"].concatenate(data["test_nm"])
+    res = cj.monitor_online(mon, demos)
+    feats, lengths = np.asarray(res.features), np.asarray(demos.lengths)
+    assert feats.shape == (len(demos), demos.max_length, len(FEATURE_SETS[feature_set]))
+    seqs = demos.to_sequences()
+    for t in range(1, demos.max_length + 1):
+        rows = np.flatnonzero(lengths >= t)
+        prefix = cj.Demos.from_sequences([seqs[r][:t] for r in rows])
+        np.testing.assert_allclose(feats[rows, t - 1], np.asarray(mon.scoring_features(prefix)), rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(res.decision)[rows, t - 1], np.asarray(mon.decision_function(prefix)), rtol=1e-4, atol=1e-4)
+    if predict_with in ("in-sample", "full"):  # the model's own features, as monitor_features gives them
+        whole = np.asarray(cj.monitor_features(model, demos, feature_set, mon.progress))
+        np.testing.assert_allclose(feats[np.arange(len(demos)), lengths - 1], whole, rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(res.final_success), np.asarray(mon.predict(demos)))
+    # the two-argument form with its own model is the same monitor
+    np.testing.assert_allclose(np.asarray(cj.monitor_online(model, mon, demos).decision), np.asarray(res.decision), equal_nan=True)
+
+
+def test_predictive_monitor_fits_and_stores_its_expectations(data):
+    model = data["model"]
+    mon = cj.fit_monitor(model, data["train"], data["nm"], feature_set="predictive", groups=(data["ids"], data["nm_ids"]))
+    assert mon.feature_set == "predictive" and mon.weights.shape == (5,) and mon.info.features.shape[1] == 5
+    for m, p in zip(mon.fold_models, mon.fold_progress):  # each fold model's expectations fitted on its own positives
+        chex.assert_shape([p.mean, p.spread], (m.num_states,))
+    np.testing.assert_allclose(np.asarray(mon.progress.mean), np.asarray(mf.fit_progress(model, data["train"]).mean), rtol=1e-6)
+    test, test_nm = data["test"], data["test_nm"]
+    y = np.r_[np.ones(len(test), bool), np.zeros(len(test_nm), bool)]
+    pred = np.r_[np.asarray(mon.predict(test)), np.asarray(mon.predict(test_nm))]
+    assert cj.metrics.macro_f1(y, pred) >= 0.8
+
+
+def test_feature_set_errors(data):
+    model, train = data["model"], data["train"]
+    with pytest.raises(ValueError, match="feature_set must be one of"):
+        cj.monitor_features(model, train, "fancy")
+    with pytest.raises(ValueError, match="feature_set must be one of"):
+        cj.fit_monitor(model, train, "reversed", feature_set="fancy")
+    with pytest.raises(ValueError, match="'1d' monitor thresholds the thesis score"):
+        cj.fit_monitor(model, train, "reversed", features="1d", feature_set="predictive")
+    mon = cj.fit_monitor(model, train, "reversed", feature_set="predictive")
+    other = cj.fit(CONFIG, train, jax.random.PRNGKey(1))
+    with pytest.raises(ValueError, match="bound to the model"):
+        mon.predict(other, train)  # its expectations belong to its own model's states
