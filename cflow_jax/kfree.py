@@ -24,7 +24,7 @@ from flax import struct
 from cflow_jax import monitor_crossfit
 from cflow_jax._validation import as_demos
 from cflow_jax.hmm import HMM
-from cflow_jax.monitor import DEFAULT_L2, Monitor, fit_monitor
+from cflow_jax.monitor import DEFAULT_L2, Monitor, _auto_cross_fit, fit_monitor
 
 Array = jax.Array
 
@@ -140,7 +140,7 @@ def fit_kfree_monitor(
     by_k, seed_of = _members(models, seeds)
     positives = as_demos(positives)
     if cross_fit == "auto":
-        cross_fit = groups is not None and len(np.unique(np.asarray(groups[0]))) >= 2
+        cross_fit = _auto_cross_fit(groups)
     fold_models = {}
     if cross_fit and isinstance(models, SweepResult):
         reversed_mode = isinstance(negatives, str)

@@ -24,27 +24,27 @@ Beyond the thesis:
 
 from __future__ import annotations
 
-from typing import Any
+import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from cflow_jax import metrics as _metrics
 from cflow_jax import monitor_crossfit
 from cflow_jax._validation import as_demos, check_feature_dim
 from cflow_jax.data.demos import Demos
+from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
 from cflow_jax.hmm import HMM
 from cflow_jax.monitor_classifier import DEFAULT_L2, KINDS, fit_rule
 from cflow_jax.monitoring_features import (
     FEATURE_SETS,
     check_feature_set,
-    features_of,
+    features_core,
     fit_progress,
+    monitor_features,
     needs_progress,
     numpy_features,
-    prepare,
 )
 
 Array = jax.Array
@@ -68,159 +68,9 @@ FEATURE_NAMES = FEATURE_SETS["thesis"]
 PREDICT_WITH = ("folds", "full", "calibrated")
 
 
-def monitor_features(model: HMM, demos, feature_set: str = "thesis", progress=None) -> Array:
-    """The monitoring features of each demo. Demos (R, T_max, D) -> (R, F).
-
-    feature_set "thesis" (F = 2): log p(x_{1:T}) / T and the log terminal probability
-    log sum_k p(s_T = k | x) end_k (log space: float32 equals float64 to 1e-3 relative
-    down to -700). "predictive" (F = 5) adds the min and last predictive log-likelihood and
-    the progress-aware deviation, whose per-state expectations ``progress`` (a
-    ProgressModel) default to ``fit_progress(model, demos)``: pass the one fitted on the
-    training positives (a Monitor does) to score new executions.
-    """
-    check_feature_set(feature_set)
-    demos = prepare(model, demos)
-    if needs_progress(feature_set) and progress is None:
-        progress = fit_progress(model, demos)
-    return features_of(model, progress, demos, feature_set)
-
-
-@jax.jit
-def features_core(model: HMM, demos: Demos) -> Array:
-    """The thesis features without input checks: pure and jittable, so it vmaps over stacked
-    models (e.g. every member of a sweep at once). Demos (R, T_max, D) -> (R, 2)."""
-    return features_of(model, None, demos, "thesis")
-
-
 def reversed_negatives(positives) -> Demos:
     """The time-reversed positives, the thesis' stand-in negatives when no NM data exist."""
     return as_demos(positives).reversed()
-
-
-@struct.dataclass
-class MonitorFitInfo:
-    """How a monitor was fitted.
-
-    features: (N, F) the training features the classifier saw (out-of-fold when cross-fitted),
-        positives first, then negatives.
-    labels: (N,) bool, True for positives.
-    folds: (N,) int, the fold that scored each training sequence; -1 = no fold held it out
-        (no cross-fitting, or a negative whose demo id no positive has).
-    num_refits: number of models refitted for cross-fitting (0 without).
-    train_macro_f1: macro-F1 of the monitor on its training features.
-    """
-
-    features: Array
-    labels: Array
-    folds: Array
-    num_refits: int = struct.field(pytree_node=False, default=0)
-    train_macro_f1: float = struct.field(pytree_node=False, default=float("nan"))
-
-
-def _same_model(a: HMM, b: HMM) -> bool:
-    if a is b:
-        return True
-    if type(a.config) is not type(b.config) or a.config != b.config:
-        return False
-    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
-    return len(la) == len(lb) and all(np.shape(x) == np.shape(y) and np.array_equal(x, y) for x, y in zip(la, lb))
-
-
-@struct.dataclass
-class Monitor:
-    """A fitted success / failure classifier on monitoring features.
-
-    kind: "1d" (threshold on f_1 + f_2) or "2d" (logistic regression on standardised features).
-    weights: (F,), bias: (), feature_mean: (F,), feature_scale: (F,):
-        decision = ((f - feature_mean) / feature_scale) @ weights + bias; success iff decision >= 0.
-        For "1d" weights = (1, 1), mean 0, scale 1 and bias = -threshold.
-    info: MonitorFitInfo, or None.
-    feature_set: the features it classifies ("thesis" or "predictive").
-    model: the model it was fitted for (None from ``fit_monitor_from_features``).
-    progress: ProgressModel of ``model`` (None unless the feature set needs it).
-    fold_models, fold_progress: the cross-fitting fold models and their ProgressModels (or None).
-    predict_with: "full" (score with ``model``), "folds" (average the fold models'
-        decisions) or "calibrated" (``model``'s features minus ``calibration``).
-    calibration: (F,) shift for "calibrated", or None.
-    alarm_level: () level of the online deviation alarm (feature_set "predictive"), or None.
-    """
-
-    kind: str = struct.field(pytree_node=False)
-    weights: Array
-    bias: Array
-    feature_mean: Array
-    feature_scale: Array
-    info: Any = None
-    feature_set: str = struct.field(pytree_node=False, default="thesis")
-    model: Any = None
-    progress: Any = None
-    fold_models: Any = None
-    fold_progress: Any = None
-    predict_with: str = struct.field(pytree_node=False, default="full")
-    calibration: Any = None
-    alarm_level: Any = None
-
-    @property
-    def threshold(self) -> float:
-        """The "1d" threshold on f_1 + f_2."""
-        if self.kind != "1d":
-            raise ValueError(f"threshold is defined for a '1d' monitor; this one is {self.kind!r}")
-        return float(-self.bias)
-
-    def decide(self, features) -> Array:
-        """Decision values from features. (..., F) -> (...); >= 0 means success."""
-        f = jnp.asarray(features)
-        z = (f - self.feature_mean) / self.feature_scale
-        return z @ self.weights + self.bias
-
-    def _model_and_demos(self, args):
-        if len(args) == 1:
-            model, demos = None, args[0]
-        elif len(args) == 2:
-            model, demos = args
-        else:
-            raise TypeError(f"pass demos, or (model, demos); got {len(args)} arguments")
-        own = model is None or (self.model is not None and _same_model(model, self.model))
-        if model is None:
-            if self.model is None:
-                raise ValueError("this monitor holds no model (fitted from features): pass (model, demos)")
-            model = self.model
-        elif not isinstance(model, HMM):
-            raise ValueError(f"model must be a fitted HMM; got {type(model).__name__}")
-        if not own and (self.predict_with != "full" or needs_progress(self.feature_set)):
-            raise ValueError(
-                f"this monitor (predict_with={self.predict_with!r}, feature_set={self.feature_set!r}) is "
-                "bound to the model it was fitted for: call it with the demos only"
-            )
-        return model, demos
-
-    def features(self, *args) -> Array:
-        """Features of the model it scores with, uncalibrated: (demos) or (model, demos) -> (R, F)."""
-        model, demos = self._model_and_demos(args)
-        return monitor_features(model, demos, self.feature_set, self.progress)
-
-    def scoring_features(self, *args) -> Array:
-        """The features its decision is made on. -> (R, F).
-
-        "folds": the mean of the fold models' features (decisions are linear in features,
-        so deciding on the mean equals averaging the folds' decisions); "calibrated": the
-        model's features minus ``calibration``; "full": the model's features.
-        """
-        model, demos = self._model_and_demos(args)
-        if self.predict_with == "folds":
-            demos = prepare(model, demos)
-            per_fold = [features_of(m, p, demos, self.feature_set) for m, p in zip(self.fold_models, self.fold_progress)]
-            return jnp.mean(jnp.stack(per_fold), axis=0)
-        f = monitor_features(model, demos, self.feature_set, self.progress)
-        return f - self.calibration if self.predict_with == "calibrated" else f
-
-    def decision_function(self, *args) -> Array:
-        """Signed score of each demo: (demos) or (model, demos) -> (R,); >= 0 means success."""
-        return self.decide(self.scoring_features(*args))
-
-    def predict(self, *args) -> Array:
-        """(demos) or (model, demos) -> (R,) bool, True = success."""
-        return self.decision_function(*args) >= 0
 
 
 def _check_kind(kind, l2):
@@ -266,6 +116,20 @@ def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", 
         train_macro_f1=float(train_f1),
     )
     return mon.replace(info=info)
+
+
+def _auto_cross_fit(groups) -> bool:
+    if groups is None:
+        return False
+    if not isinstance(groups, (tuple, list)) or len(groups) != 2:
+        raise ValueError("groups must be a pair (pos_ids, neg_ids)")
+    if len(np.unique(np.asarray(groups[0]))) >= 2:
+        return True
+    warnings.warn(
+        "groups name a single positive demonstration: cross-fitting needs two, so the monitor is "
+        "fitted on in-sample features (over-confident for flexible models)", stacklevel=3
+    )
+    return False
 
 
 def fit_monitor(
@@ -318,7 +182,9 @@ def fit_monitor(
         from cflow_jax import kfree
 
         if kfree.is_model_collection(model):
-            return kfree.fit_kfree_monitor(model, positives, negatives, features=features, groups=groups, num_folds=num_folds,
+            if key is not None or refit_config is not None or fold_fitter is not None:
+                raise ValueError("key, refit_config and fold_fitter are for one model: a sweep's fold models use each member's own config and seed")
+            return kfree.fit_kfree_monitor(model, positives, negatives, features=features, groups=groups, num_folds=num_folds, cross_fit=cross_fit,
                                            l2=l2, feature_set=feature_set, predict_with=predict_with,
                                            alarm_false_rate=alarm_false_rate, **kfree_kwargs)
         raise ValueError(f"model must be a fitted HMM (cj.fit) or a cj.sweep result; got {type(model).__name__}")
@@ -339,7 +205,7 @@ def fit_monitor(
     check_feature_dim(model.num_features, negatives)
 
     if cross_fit == "auto":
-        cross_fit = groups is not None and len(np.unique(np.asarray(groups[0]))) >= 2
+        cross_fit = _auto_cross_fit(groups)
     elif not isinstance(cross_fit, bool):
         raise ValueError(f"cross_fit must be True, False or 'auto'; got {cross_fit!r}")
     progress = fit_progress(model, positives) if needs_progress(feature_set) else None
@@ -377,7 +243,7 @@ def fit_monitor(
 
 
 def __getattr__(name):
-    # The online monitor lives in its own module, which imports this one.
+    # The online monitor lives in its own module, which builds on this one.
     if name in ("OnlineResult", "monitor_online"):
         from cflow_jax import online
 

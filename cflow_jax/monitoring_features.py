@@ -45,8 +45,10 @@ __all__ = [
     "check_feature_set",
     "feature_names",
     "features_of",
+    "features_core",
     "fit_progress",
     "log_forward_batch",
+    "monitor_features",
     "prefix_features_of",
 ]
 
@@ -184,3 +186,27 @@ def features_of(model: HMM, progress: ProgressModel | None, demos: Demos, featur
 def numpy_features(model: HMM, progress, demos, feature_set: str) -> np.ndarray:
     """features_of on checked input, as float64 numpy. -> (R, F)."""
     return np.asarray(features_of(model, progress, prepare(model, demos), feature_set), np.float64)
+
+
+def monitor_features(model: HMM, demos, feature_set: str = "thesis", progress=None) -> Array:
+    """The monitoring features of each demo. Demos (R, T_max, D) -> (R, F).
+
+    feature_set "thesis" (F = 2): log p(x_{1:T}) / T and the log terminal probability
+    log sum_k p(s_T = k | x) end_k (log space: float32 equals float64 to 1e-3 relative
+    down to -700). "predictive" (F = 5) adds the min and last predictive log-likelihood and
+    the progress-aware deviation, whose per-state expectations ``progress`` (a
+    ProgressModel) default to ``fit_progress(model, demos)``: pass the one fitted on the
+    training positives (a Monitor does) to score new executions.
+    """
+    check_feature_set(feature_set)
+    demos = prepare(model, demos)
+    if needs_progress(feature_set) and progress is None:
+        progress = fit_progress(model, demos)
+    return features_of(model, progress, demos, feature_set)
+
+
+@jax.jit
+def features_core(model: HMM, demos: Demos) -> Array:
+    """The thesis features without input checks: pure and jittable, so it vmaps over stacked
+    models (e.g. every member of a sweep at once). Demos (R, T_max, D) -> (R, 2)."""
+    return features_of(model, None, demos, "thesis")

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cflow_jax.data.demos import Demos
-from cflow_jax.monitor import Monitor
+from cflow_jax.fitted_monitor import Monitor
 from cflow_jax.monitoring_features import FEATURE_SETS, prefix_features_of, prepare
 
 Array = jax.Array

@@ -1,0 +1,147 @@
+"""A fitted monitor: its linear rule on monitoring features and the models it scores with.
+
+``cflow_jax.monitor.fit_monitor`` builds one; this module holds the object and how it turns
+demonstrations into decisions (with its own model, its fold models, or calibrated features).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from cflow_jax.hmm import HMM
+from cflow_jax.monitoring_features import features_of, monitor_features, needs_progress, prepare
+
+Array = jax.Array
+
+__all__ = ["Monitor", "MonitorFitInfo"]
+
+
+@struct.dataclass
+class MonitorFitInfo:
+    """How a monitor was fitted.
+
+    features: (N, F) the training features the classifier saw (out-of-fold when cross-fitted),
+        positives first, then negatives.
+    labels: (N,) bool, True for positives.
+    folds: (N,) int, the fold that scored each training sequence; -1 = no fold held it out
+        (no cross-fitting, or a negative whose demo id no positive has).
+    num_refits: number of models refitted for cross-fitting (0 without).
+    train_macro_f1: macro-F1 of the monitor on its training features.
+    """
+
+    features: Array
+    labels: Array
+    folds: Array
+    num_refits: int = struct.field(pytree_node=False, default=0)
+    train_macro_f1: float = struct.field(pytree_node=False, default=float("nan"))
+
+
+def _same_model(a: HMM, b: HMM) -> bool:
+    if a is b:
+        return True
+    if type(a.config) is not type(b.config) or a.config != b.config:
+        return False
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(la) == len(lb) and all(np.shape(x) == np.shape(y) and np.array_equal(x, y) for x, y in zip(la, lb))
+
+
+@struct.dataclass
+class Monitor:
+    """A fitted success / failure classifier on monitoring features.
+
+    kind: "1d" (threshold on f_1 + f_2) or "2d" (logistic regression on standardised features).
+    weights: (F,), bias: (), feature_mean: (F,), feature_scale: (F,):
+        decision = ((f - feature_mean) / feature_scale) @ weights + bias; success iff decision >= 0.
+        For "1d" weights = (1, 1), mean 0, scale 1 and bias = -threshold.
+    info: MonitorFitInfo, or None.
+    feature_set: the features it classifies ("thesis" or "predictive").
+    model: the model it was fitted for (None from ``fit_monitor_from_features``).
+    progress: ProgressModel of ``model`` (None unless the feature set needs it).
+    fold_models, fold_progress: the cross-fitting fold models and their ProgressModels (or None).
+    predict_with: "full" (score with ``model``), "folds" (average the fold models'
+        decisions) or "calibrated" (``model``'s features minus ``calibration``).
+    calibration: (F,) shift for "calibrated", or None.
+    alarm_level: () level of the online deviation alarm (feature_set "predictive"), or None.
+    """
+
+    kind: str = struct.field(pytree_node=False)
+    weights: Array
+    bias: Array
+    feature_mean: Array
+    feature_scale: Array
+    info: Any = None
+    feature_set: str = struct.field(pytree_node=False, default="thesis")
+    model: Any = None
+    progress: Any = None
+    fold_models: Any = None
+    fold_progress: Any = None
+    predict_with: str = struct.field(pytree_node=False, default="full")
+    calibration: Any = None
+    alarm_level: Any = None
+
+    @property
+    def threshold(self) -> float:
+        """The "1d" threshold on f_1 + f_2."""
+        if self.kind != "1d":
+            raise ValueError(f"threshold is defined for a '1d' monitor; this one is {self.kind!r}")
+        return float(-self.bias)
+
+    def decide(self, features) -> Array:
+        """Decision values from features. (..., F) -> (...); >= 0 means success."""
+        f = jnp.asarray(features)
+        z = (f - self.feature_mean) / self.feature_scale
+        return z @ self.weights + self.bias
+
+    def _model_and_demos(self, args):
+        if len(args) == 1:
+            model, demos = None, args[0]
+        elif len(args) == 2:
+            model, demos = args
+        else:
+            raise TypeError(f"pass demos, or (model, demos); got {len(args)} arguments")
+        own = model is None or (self.model is not None and _same_model(model, self.model))
+        if model is None:
+            if self.model is None:
+                raise ValueError("this monitor holds no model (fitted from features): pass (model, demos)")
+            model = self.model
+        elif not isinstance(model, HMM):
+            raise ValueError(f"model must be a fitted HMM; got {type(model).__name__}")
+        if not own and (self.predict_with != "full" or needs_progress(self.feature_set)):
+            raise ValueError(
+                f"this monitor (predict_with={self.predict_with!r}, feature_set={self.feature_set!r}) is "
+                "bound to the model it was fitted for: call it with the demos only"
+            )
+        return model, demos
+
+    def features(self, *args) -> Array:
+        """Features of the model it scores with, uncalibrated: (demos) or (model, demos) -> (R, F)."""
+        model, demos = self._model_and_demos(args)
+        return monitor_features(model, demos, self.feature_set, self.progress)
+
+    def scoring_features(self, *args) -> Array:
+        """The features its decision is made on. -> (R, F).
+
+        "folds": the mean of the fold models' features (decisions are linear in features,
+        so deciding on the mean equals averaging the folds' decisions); "calibrated": the
+        model's features minus ``calibration``; "full": the model's features.
+        """
+        model, demos = self._model_and_demos(args)
+        if self.predict_with == "folds":
+            demos = prepare(model, demos)
+            per_fold = [features_of(m, p, demos, self.feature_set) for m, p in zip(self.fold_models, self.fold_progress)]
+            return jnp.mean(jnp.stack(per_fold), axis=0)
+        f = monitor_features(model, demos, self.feature_set, self.progress)
+        return f - self.calibration if self.predict_with == "calibrated" else f
+
+    def decision_function(self, *args) -> Array:
+        """Signed score of each demo: (demos) or (model, demos) -> (R,); >= 0 means success."""
+        return self.decide(self.scoring_features(*args))
+
+    def predict(self, *args) -> Array:
+        """(demos) or (model, demos) -> (R,) bool, True = success."""
+        return self.decision_function(*args) >= 0
