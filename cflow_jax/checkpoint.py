@@ -271,12 +271,16 @@ def exists(path) -> bool:
 
 
 def save(obj, path, overwrite: bool = False, *, _extra: dict | None = None) -> Path:
-    """Saves a model (any kind) or a SweepResult to the directory ``path``, atomically.
+    """Saves a model (any kind), a SweepResult or a monitor to the directory ``path``, atomically.
 
     An existing checkpoint at ``path`` is replaced only with ``overwrite=True`` (otherwise
     FileExistsError); a directory that is not a cflow_jax checkpoint is never replaced.
     Returns the path.
     """
+    from cflow_jax import monitor_checkpoint
+
+    if monitor_checkpoint.is_monitor(obj):
+        return monitor_checkpoint.save_monitor(obj, path, overwrite)
     path = Path(os.path.abspath(os.fspath(path)))
     meta = _describe(obj)
     if _extra:
@@ -371,7 +375,12 @@ def load(path):
 
     Raises FileNotFoundError if nothing is at ``path`` and ValueError for a directory that
     is not a cflow_jax checkpoint, is truncated or corrupt, or names an unknown model kind.
+    A monitor (``cj.fit_monitor``) loads with its models.
     """
+    from cflow_jax import monitor_checkpoint
+
+    if monitor_checkpoint.is_monitor_checkpoint(path):
+        return monitor_checkpoint.load_monitor(path)
     return _load(path)[0]
 
 

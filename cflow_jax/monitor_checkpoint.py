@@ -1,0 +1,148 @@
+"""Saving and loading monitors (``cj.save(monitor, path)``, ``cj.load(path)``).
+
+A monitor checkpoint is a directory::
+
+    path/
+      cflow_jax.json   format, kind "monitor" or "kfree_monitor", the monitor's settings
+      rule.npz         the linear rule, calibration, alarm level, progress expectations, fit info
+      model/           its model, a model checkpoint (``cj.save``)
+      fold_0/ ...      its fold models, when it predicts with them
+      member_K/ ...    (K-free monitor) one monitor checkpoint per K
+
+Written to a temporary directory beside ``path`` and renamed into place, like every checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from cflow_jax import checkpoint
+from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
+from cflow_jax.kfree import KFreeMonitor
+from cflow_jax.monitoring_features import ProgressModel
+
+__all__ = ["is_monitor", "is_monitor_checkpoint", "load_monitor", "save_monitor"]
+
+KINDS = ("monitor", "kfree_monitor")
+_RULE = ("weights", "bias", "feature_mean", "feature_scale", "calibration", "alarm_level")
+
+
+def is_monitor(obj) -> bool:
+    return isinstance(obj, (Monitor, KFreeMonitor))
+
+
+def _meta(path: Path) -> dict | None:
+    try:
+        meta = json.loads((path / checkpoint.META_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    return meta if isinstance(meta, dict) and meta.get("kind") in KINDS else None
+
+
+def is_monitor_checkpoint(path) -> bool:
+    return _meta(Path(os.fspath(path))) is not None
+
+
+def _write(mon: Monitor, directory: Path) -> dict:
+    if mon.model is None:
+        raise ValueError("this monitor holds no model (fitted from features): fit it with cj.fit_monitor to save it")
+    arrays = {name: np.asarray(getattr(mon, name)) for name in _RULE if getattr(mon, name) is not None}
+    progress = [mon.progress] + list(mon.fold_progress or ())
+    for i, p in enumerate(progress):
+        if p is not None:
+            arrays[f"progress_{i}_mean"], arrays[f"progress_{i}_spread"] = np.asarray(p.mean), np.asarray(p.spread)
+    meta = {"kind": "monitor", "classifier": mon.kind, "feature_set": mon.feature_set, "predict_with": mon.predict_with,
+            "num_folds": len(mon.fold_models or ()), "info": None}
+    if mon.info is not None:
+        for name in ("features", "labels", "folds"):
+            arrays[f"info_{name}"] = np.asarray(getattr(mon.info, name))
+        meta["info"] = {"num_refits": mon.info.num_refits, "train_macro_f1": mon.info.train_macro_f1}
+    np.savez(directory / "rule.npz", **arrays)
+    checkpoint.save(mon.model, directory / "model")
+    for i, m in enumerate(mon.fold_models or ()):
+        checkpoint.save(m, directory / f"fold_{i}")
+    return meta
+
+
+def _read(directory: Path, meta: dict) -> Monitor:
+    with np.load(directory / "rule.npz") as f:
+        arrays = {k: jnp.asarray(f[k]) for k in f.files}
+
+    def progress(i):
+        if f"progress_{i}_mean" not in arrays:
+            return None
+        return ProgressModel(arrays[f"progress_{i}_mean"], arrays[f"progress_{i}_spread"])
+
+    folds = tuple(checkpoint.load(directory / f"fold_{i}") for i in range(meta["num_folds"])) or None
+    info = None
+    if meta["info"] is not None:
+        info = MonitorFitInfo(arrays["info_features"], arrays["info_labels"], arrays["info_folds"],
+                              num_refits=meta["info"]["num_refits"], train_macro_f1=meta["info"]["train_macro_f1"])
+    return Monitor(
+        kind=meta["classifier"], **{name: arrays.get(name) for name in _RULE}, info=info,
+        feature_set=meta["feature_set"], model=checkpoint.load(directory / "model"), progress=progress(0),
+        fold_models=folds, fold_progress=None if folds is None else tuple(progress(i + 1) for i in range(len(folds))),
+        predict_with=meta["predict_with"],
+    )
+
+
+def _write_any(obj, directory: Path) -> dict:
+    directory.mkdir()
+    if isinstance(obj, Monitor):
+        meta = _write(obj, directory)
+    else:
+        for k, member in zip(obj.num_states, obj.members):
+            _write_any(member, directory / f"member_{k}")
+        meta = {"kind": "kfree_monitor", "num_states": list(obj.num_states), "combine": obj.combine,
+                "chosen": obj.chosen, "train_macro_f1": list(obj.train_macro_f1)}
+    meta = {"format": checkpoint.FORMAT, "version": checkpoint.VERSION, **meta}
+    (directory / checkpoint.META_FILE).write_text(json.dumps(meta, indent=1))  # last: marks it complete
+    return meta
+
+
+def save_monitor(obj, path, overwrite: bool = False) -> Path:
+    """Saves a Monitor or KFreeMonitor with its models to the directory ``path``, atomically."""
+    path = Path(os.path.abspath(os.fspath(path)))
+    if path.exists():
+        if not overwrite:
+            raise FileExistsError(f"{path} already exists: pass overwrite=True to replace it")
+        if not checkpoint.exists(path):
+            raise ValueError(f"{path} exists and is not a cflow_jax checkpoint: refusing to replace it; choose another path")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tag = f"{os.getpid()}-{uuid.uuid4().hex[:12]}"
+    tmp = path.parent / f".{path.name}.tmp-{tag}"
+    try:
+        _write_any(obj, tmp)
+        if path.exists():
+            old = path.parent / f".{path.name}.old-{tag}"
+            os.rename(path, old)
+            os.rename(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return path
+
+
+def load_monitor(path):
+    """Loads what ``save_monitor`` wrote: a Monitor or a KFreeMonitor, models included."""
+    path = Path(os.path.abspath(os.fspath(path)))
+    meta = _meta(path)
+    if meta is None:
+        raise ValueError(f"{path} is not a cflow_jax monitor checkpoint")
+    if meta.get("version", 0) > checkpoint.VERSION:
+        raise ValueError(f"the checkpoint at {path} has format version {meta.get('version')}; upgrade cflow_jax")
+    if meta["kind"] == "monitor":
+        return _read(path, meta)
+    members = tuple(load_monitor(path / f"member_{k}") for k in meta["num_states"])
+    return KFreeMonitor(members=members, num_states=tuple(meta["num_states"]), combine=meta["combine"],
+                        chosen=meta["chosen"], train_macro_f1=tuple(meta["train_macro_f1"]))
