@@ -10,6 +10,12 @@ From a ``cj.sweep`` result (or a {K: model} mapping), every K gets its own monit
 With a sweep, the fold models of every K come from one sweep per fold (``cj.sweep`` over
 the fold's training positives: one compiled program per fold, not one fit per (fold, K)),
 each member with the seed chosen for that K.
+
+Measured (``benchmarks/monitor_heldout.py --part kfree``, held-out LASA near-misses, K = 3..7,
+cross-fitted "2d" thesis monitors): Gaussian HMM (18 units) ensemble 0.668, select 0.641,
+the best single K (K=5, chosen on the test labels) 0.671 macro-F1; C-FlowHMM (6 units)
+ensemble 0.562, select 0.630, best single K 0.623. Neither rule beats the best K
+everywhere; the ensemble is the default because it never depends on one noisy choice.
 """
 
 from __future__ import annotations

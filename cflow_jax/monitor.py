@@ -18,7 +18,11 @@ Beyond the thesis:
   models and scores a new execution with every one of them, averaging their decisions.
   ``"full"`` scores with the full model (the behaviour before), ``"calibrated"`` with the
   full model's features shifted by their mean difference to the fold models' on the
-  positives both were trained on.
+  positives both were trained on. Measured on held-out LASA near-misses
+  (``benchmarks/monitor_heldout.py --part shift``, 3 shapes x 3 families x 2 repeats, K=5,
+  thesis features): the gap between the fitted and the best test threshold's macro-F1 is
+  0.145 / 0.109 / 0.065 (full / calibrated / folds) for the Gaussian HMM, 0.133 / 0.139 /
+  0.136 for the C-FlowHMM; fitted macro-F1 0.59 / 0.63 / 0.67 and 0.57 / 0.57 / 0.58.
 * **Online monitoring** (``cflow_jax.online.monitor_online``): the features of every prefix.
 """
 
