@@ -45,11 +45,15 @@ _NAMES = {
     "sample": "cflow_jax.hmm",
     "sample_states": "cflow_jax.hmm",
     "terminal_probability": "cflow_jax.hmm",
+    "log_terminal_probability": "cflow_jax.hmm",
     "viterbi": "cflow_jax.hmm",
     "Monitor": "cflow_jax.monitor",
     "fit_monitor": "cflow_jax.monitor",
     "monitor_features": "cflow_jax.monitor",
-    "monitor_online": "cflow_jax.monitor",
+    "monitor_online": "cflow_jax.online",
+    "KFreeMonitor": "cflow_jax.kfree",
+    "fit_kfree_monitor": "cflow_jax.kfree",
+    "CapacitySelection": "cflow_jax.capacity",
     "fine_tune": "cflow_jax.transfer",
     "state_traversal_transfer": "cflow_jax.transfer",
     "emission_parameters": "cflow_jax.parameters",
@@ -124,10 +128,14 @@ if TYPE_CHECKING:  # for static analysis and editors; at run time the names load
         posteriors,
         sample,
         sample_states,
+        log_terminal_probability,
         terminal_probability,
         viterbi,
     )
-    from cflow_jax.monitor import Monitor, fit_monitor, monitor_features, monitor_online
+    from cflow_jax.capacity import CapacitySelection
+    from cflow_jax.kfree import KFreeMonitor, fit_kfree_monitor
+    from cflow_jax.monitor import Monitor, fit_monitor, monitor_features
+    from cflow_jax.online import monitor_online
     from cflow_jax.parameters import emission_parameters
     from cflow_jax.sweep import SweepResult, sweep
     from cflow_jax.transfer import fine_tune, state_traversal_transfer

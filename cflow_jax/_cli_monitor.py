@@ -73,9 +73,10 @@ def run_monitor(args, model) -> int:
             key=args.seed,
         )
         features = np.asarray(cj.monitor_features(model, test.demos), np.float64)
+        # What the monitor decides (a cross-fitted one averages its fold models' decisions).
+        margin = np.asarray(mon.decision_function(test.demos), np.float64)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    margin = np.asarray(mon.decide(features), np.float64)
     verdict = margin >= 0
     num_neg = len(positives) if isinstance(negatives, str) else len(negatives)
     mode = f"cross-fitted, {int(mon.info.num_refits)} refits over {num_groups} demonstration groups" if cross_fit else "in-sample"
