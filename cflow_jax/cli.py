@@ -174,6 +174,8 @@ def _experiment(args) -> int:
             changes["cross_fit"] = False
         if args.families:
             changes["near_miss_families"] = tuple(args.families)
+        if args.feature_set:
+            changes["feature_set"] = args.feature_set
         try:
             protocol = dataclasses.replace(protocol, **changes)
         except ValueError as e:
@@ -202,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-states", nargs="+", type=int, help="values of K")
     p.add_argument("--repeats", type=int)
     p.add_argument("--no-cross-fit", action="store_true", help="skip the cross-fitted monitors")
+    p.add_argument("--feature-set", choices=("thesis", "predictive"),
+                   help="monitoring: the thesis' two features (default) or with the predictive ones")
     p.add_argument("--families", nargs="+", choices=NEAR_MISS_FAMILIES, metavar="FAMILY",
                    help=f"monitoring: near-miss families to report (default all: {' '.join(NEAR_MISS_FAMILIES)})")
     p.add_argument("--pairs", nargs="+", help="transfer: SOURCE:TARGET shape pairs")

@@ -124,3 +124,20 @@ def test_cflow_thesis_kind_is_the_standard_base():
     cfg = model_config("cflow-thesis", 4)
     assert isinstance(cfg, cj.CFlowHMMConfig) and cfg.base == "standard" and cfg.num_states == 4
     assert model_config("cflow", 4).base == "gaussian_init"
+    # The thesis kind is the thesis' fixed setting; the default C-FlowHMM chooses its capacity.
+    assert cfg.capacity == "fixed" and model_config("cflow", 4).capacity == "auto"
+
+
+def test_predictive_feature_set_runs_a_unit_and_the_1d_monitor_keeps_the_thesis_score():
+    from cflow_jax.experiments.monitoring import run_unit
+
+    with pytest.raises(ValueError, match="feature_set"):
+        MonitoringProtocol(feature_set="everything")
+    protocol = MonitoringProtocol(shapes=("Angle",), models=("hmm",), num_states=(3,), repeats=1, near_miss_families=("detour",), feature_set="predictive")
+    records = run_unit("Angle", "hmm", 0, protocol)
+    rec = records[3]
+    for variant in ("in-sample", "cross-fit", "cross-fit-folds"):
+        assert 0.0 <= rec[f"detour/nm/2d/{variant}/f1"] <= 1.0 and 0.0 <= rec[f"detour/nm/2d/{variant}/auc"] <= 1.0
+    # "1d" thresholds the sum of the first two features, so it equals the thesis-set run's.
+    thesis = run_unit("Angle", "hmm", 0, MonitoringProtocol(**{**protocol.__dict__, "feature_set": "thesis"}))
+    assert rec["detour/reversed/1d/in-sample/f1"] == pytest.approx(thesis[3]["detour/reversed/1d/in-sample/f1"], abs=1e-9)

@@ -81,16 +81,27 @@ class FittedOverK:
     """One model per K of one kind on one training set, scored in one program per data set.
 
     models: {K: HMM or None (a failed fit)}; sweep: the SweepResult behind them (our kinds).
+    feature_set: "thesis" (2 features) or "predictive" (5; the progress expectations are
+    fitted on ``train``, the demos the models were fitted on).
     """
 
-    def __init__(self, models: dict, sweep=None):
+    def __init__(self, models: dict, sweep=None, feature_set: str = "thesis", train=None):
+        from cflow_jax.monitoring_features import fit_progress, needs_progress
+
         self.models = models
         self.sweep = sweep
+        self.feature_set = feature_set
+        self.progress = None
+        if needs_progress(feature_set):
+            self.progress = {k: None if m is None else fit_progress(m, train) for k, m in models.items()}
 
     def features(self, demos) -> dict:
-        """{K: (R, 2) monitoring features, or None for a failed fit}."""
+        """{K: (R, F) monitoring features, or None for a failed fit}."""
         from cflow_jax.monitor import features_core, monitor_features
+        from cflow_jax.monitoring_features import numpy_features
 
+        if self.progress is not None:
+            return {k: None if m is None else numpy_features(m, self.progress[k], demos, self.feature_set) for k, m in self.models.items()}
         if self.sweep is None:
             return {k: None if m is None else np.asarray(monitor_features(m, demos), np.float64) for k, m in self.models.items()}
         # Every member at once: the padded members share shapes, so one compiled program
@@ -118,7 +129,7 @@ def cj_demos(demos, dtype):
     return Demos(x=jax.numpy.asarray(demos.x, dtype), lengths=demos.lengths)
 
 
-def fit_over_k(kind: str, demos, num_states, seed: int, progress: bool = False, groups=None, like=None) -> FittedOverK:
+def fit_over_k(kind: str, demos, num_states, seed: int, progress: bool = False, groups=None, like=None, feature_set: str = "thesis") -> FittedOverK:
     """One model per K: our kinds by one ``cj.sweep`` program, hmmlearn by its own loop.
 
     groups: the demo id of every sequence (flow kinds choose their capacity on held-out demos).
@@ -129,11 +140,12 @@ def fit_over_k(kind: str, demos, num_states, seed: int, progress: bool = False, 
 
     num_states = tuple(int(k) for k in num_states)
     if kind == "hmmlearn":
-        return FittedOverK({k: fit_hmmlearn(demos, k, seed) for k in num_states})
+        return FittedOverK({k: fit_hmmlearn(demos, k, seed) for k in num_states}, feature_set=feature_set, train=demos)
     if like is not None:
         key = jax.random.PRNGKey(seed)
-        return FittedOverK({k: None if like[k] is None else cj.fit(like[k].config, demos, key=key) for k in num_states})
+        models = {k: None if like[k] is None else cj.fit(like[k].config, demos, key=key) for k in num_states}
+        return FittedOverK(models, feature_set=feature_set, train=demos)
     cfg = model_config(kind, max(num_states))
     groups = groups if getattr(cfg, "capacity", "fixed") == "auto" else None
     res = cj.sweep(cfg, demos, num_states=num_states, seeds=(seed,), progress=progress, groups=groups)
-    return FittedOverK({k: res.model(num_states=k, seed=seed) for k in num_states}, res)
+    return FittedOverK({k: res.model(num_states=k, seed=seed) for k in num_states}, res, feature_set=feature_set, train=demos)

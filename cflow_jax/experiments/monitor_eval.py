@@ -65,6 +65,8 @@ def monitor_decisions(train_pos, train_neg, test_features: Sequence, kind: str, 
     (num_test, 2) arrays, e.g. one per fold model; one array for the full model)."""
     if not _usable(train_pos, train_neg, *test_features):
         return Decisions(np.ones(num_test), np.zeros(0), np.zeros(0, bool), True)
+    if kind == "1d":  # the thesis score: the first two features, whatever the set
+        train_pos, train_neg, test_features = train_pos[:, :2], train_neg[:, :2], [f[:, :2] for f in test_features]
     mon = fit_monitor_from_features(train_pos, train_neg, features=kind)
     test = np.mean([np.asarray(mon.decide(f), np.float64) for f in test_features], axis=0)
     train = np.asarray(mon.decide(np.concatenate([train_pos, train_neg])), np.float64)

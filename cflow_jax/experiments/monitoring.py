@@ -25,6 +25,7 @@ import numpy as np
 
 from cflow_jax.data.lasa import lasa_keyframes, train_test_split
 from cflow_jax.data.near_miss import NEAR_MISS_FAMILIES, check_family, check_velocity
+from cflow_jax.monitoring_features import check_feature_set
 from cflow_jax.experiments.models import check_kinds, chooses_capacity, fit_over_k
 from cflow_jax.experiments.monitor_eval import K_FREE, evaluate_family
 from cflow_jax.experiments.monitoring_report import shape_name, summarize, write_outputs
@@ -62,6 +63,7 @@ class MonitoringProtocol:
     cross_fit: bool = True
     near_miss_families: tuple = NEAR_MISS_FAMILIES
     velocity: str = "finite_difference"
+    feature_set: str = "thesis"
 
     def __post_init__(self):
         check_kinds(self.models)
@@ -75,6 +77,7 @@ class MonitoringProtocol:
         for family in families:
             check_family(family)
         check_velocity(self.velocity)
+        check_feature_set(self.feature_set)
 
 
 FULL_PROTOCOL = MonitoringProtocol(
@@ -125,7 +128,7 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
     num_states = tuple(protocol.num_states)
 
     t0 = time.perf_counter()
-    fitted = fit_over_k(kind, train.success, num_states, seed=repeat, progress=progress, groups=train.success_ids)
+    fitted = fit_over_k(kind, train.success, num_states, seed=repeat, progress=progress, groups=train.success_ids, feature_set=protocol.feature_set)
     fit_seconds = time.perf_counter() - t0
     test_nm = {f: splits[f][1].near_miss for f in families}
     full = _feature_sets(fitted, train.success, {f: splits[f][0].near_miss for f in families}, test.success, test_nm)
@@ -136,7 +139,7 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
             keep = train.success_ids != fold
             # Flow folds refit the capacity level the full model chose (one demo cannot choose one).
             like = fitted.models if chooses_capacity(kind) else None
-            fold_fitted = fit_over_k(kind, train.success[keep], num_states, seed=repeat, like=like)
+            fold_fitted = fit_over_k(kind, train.success[keep], num_states, seed=repeat, like=like, feature_set=protocol.feature_set)
             held_nm = {f: splits[f][0].near_miss[splits[f][0].near_miss_ids == fold] for f in families}
             folds.append(_feature_sets(fold_fitted, train.success[~keep], held_nm, test.success, test_nm))
         oof = _out_of_fold(folds, num_states)
