@@ -147,7 +147,7 @@ def test_monitor_cross_fits_one_labelled_file_by_demo_id(demo_files, capsys):
     model = cj.load(d / "m")
     mon = cj.fit_monitor(model, demos[pos], demos[neg], cross_fit=True, groups=(ids[pos], ids[neg]), key=0)
     test, _, test_labels = cj.load_csv(d / "test.csv")
-    margin = np.asarray(mon.decide(cj.monitor_features(model, test)))
+    margin = np.asarray(mon.decision_function(test))  # what the monitor decides (its fold models, averaged)
     np.testing.assert_allclose([float(r[3]) for r in rows], margin, atol=1e-3)
     assert [r[2] for r in rows] == ["success" if m >= 0 else "failure" for m in margin]
     f1 = cj.metrics.macro_f1(test_labels == 1, margin >= 0)

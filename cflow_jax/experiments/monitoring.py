@@ -47,15 +47,16 @@ class MonitoringProtocol:
     """What to run. shapes: names, or tuples of names pooled as one skill (multi-object).
 
     The default is sized for ``make demo`` (under 10 minutes on 2 cores): two shapes, one
-    of them multi-modal, 2 repeats, K in {3, 5, 7}, the Gaussian HMM, the C-FlowHMM (its
-    Gaussian-initialised default and the thesis' standard-normal base) and GenHMM-2, every
-    near-miss family. FULL_PROTOCOL: 11 shapes, K = 3..9, 5 repeats, every model kind.
+    of them multi-modal, 2 repeats, K in {3, 5, 7}, the Gaussian HMM and the C-FlowHMM (its
+    default, which chooses its capacity on held-out demos, and the thesis' standard-normal
+    base at its fixed setting), every near-miss family. FULL_PROTOCOL: 11 shapes, K = 3..9,
+    5 repeats, every model kind (GenHMM-2 and -5 too).
     velocity: "finite_difference" (default) or "stored" (LASA's stored velocity, 0 at
-    every success's end).
+    every success's end). feature_set: the monitors' features, "thesis" or "predictive".
     """
 
     shapes: tuple = ("Angle", "Multi_Models_1")
-    models: tuple = ("hmm", "cflow", "cflow-thesis", "genhmm-2")
+    models: tuple = ("hmm", "cflow", "cflow-thesis")
     num_states: tuple = (3, 5, 7)
     repeats: int = 2
     train_fraction: float = 0.3
