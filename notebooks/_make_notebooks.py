@@ -548,9 +548,12 @@ MONITORING = [
         which a flexible model scores over-confidently (high f₁), while new successes score lower. With
         `cross_fit=True` the training demonstrations are split into folds **by demonstration id**; each
         fold's successes and near-misses are scored by a model refitted on the other folds' successes, and
-        the classifier is fitted on those out-of-fold features. The monitor then predicts with the
-        original model. `groups=(pos_ids, neg_ids)` gives the demonstration id of every sequence so that a
-        fold never splits a demonstration (here 2 training demos → 2 folds → 2 refits).
+        the classifier is fitted on those out-of-fold features. Because the fold models were fitted on fewer
+        demonstrations than the full model, the monitor keeps them and by default scores a new execution with
+        each fold model and averages their decisions (`predict_with="folds"`; `"full"` scores with the original
+        model). `groups=(pos_ids, neg_ids)` gives the demonstration id of every sequence so that a fold never
+        splits a demonstration (here 2 training demos → 2 folds → 2 refits). The plot shows the classifier's
+        boundary in the feature plane of the training features.
         """
     ),
     code(

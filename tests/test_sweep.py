@@ -160,6 +160,21 @@ def test_sweep_member_extraction_for_every_registered_kind(config_cls, rng, tmp_
     np.testing.assert_allclose(np.asarray(cj.log_likelihood(member, seqs)).mean(), float(res.train_log_likelihood[0, 0]), rtol=1e-4)
 
 
+@pytest.mark.parametrize("config_cls", list(emissions._REGISTRY), ids=lambda c: c.__name__)
+def test_every_member_equals_its_own_fit_for_every_kind(config_cls, x64, rng):
+    """Member (K, s) is cj.fit(cfg.replace(num_states=K), key=PRNGKey(s)): flows draw each state's
+    initial weights from fold_in(key, state), so padding to K_max does not change the start."""
+    seqs = ramp_sequences(rng, count=6)
+    cfg = small_config(config_cls).replace(max_iters=8)
+    res = cj.sweep(cfg, seqs, num_states=[2, 3], seeds=[0, 1])
+    for k in (2, 3):
+        for seed in (0, 1):
+            alone = cj.fit(cfg.replace(num_states=k), seqs, key=jax.random.PRNGKey(seed))
+            member = res.model(num_states=k, seed=seed)
+            np.testing.assert_allclose(cj.log_likelihood(member, seqs), cj.log_likelihood(alone, seqs), rtol=1e-6)
+            assert int(member.info.iterations) == int(alone.info.iterations)
+
+
 SHARDED_SCRIPT = textwrap.dedent(
     """
     import json, jax, numpy as np
