@@ -128,7 +128,7 @@ def scores(decision: np.ndarray, y: np.ndarray) -> dict:
 def configs():
     return {
         "gaussian": cj.GaussianHMMConfig(num_states=5),
-        "cflow": cj.CFlowHMMConfig(num_states=5),
+        "cflow": cj.CFlowHMMConfig(num_states=5, capacity="fixed"),  # the figures in the README were measured so
     }
 
 

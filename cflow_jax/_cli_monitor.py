@@ -55,6 +55,10 @@ def _training_sets(args):
 def run_monitor(args, model) -> int:
     import cflow_jax as cj
 
+    if args.save:
+        from cflow_jax._cli_files import check_out
+
+        check_out(args.save, args.overwrite)  # before any work
     positives, negatives, pos_groups, neg_groups, source = _training_sets(args)
     num_groups = len(np.unique(pos_groups))
     cross_fit = not args.no_cross_fit and num_groups >= 2
@@ -81,6 +85,9 @@ def run_monitor(args, model) -> int:
     num_neg = len(positives) if isinstance(negatives, str) else len(negatives)
     mode = f"cross-fitted, {int(mon.info.num_refits)} refits over {num_groups} demonstration groups" if cross_fit else "in-sample"
     print(f"{args.features} monitor fitted on {len(positives)} successes and {num_neg} failures of {source}: {mode}")
+    if args.save:
+        cj.save(mon, args.save, overwrite=args.overwrite)
+        print(f"monitor saved to {args.save} (cflow-jax score --monitor {args.save} --data FILE)")
 
     truth = None if test.labels is None else success_labels(test.labels, args.test)
     ids = [str(i) for i in test.demo_ids.tolist()]

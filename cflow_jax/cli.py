@@ -54,7 +54,7 @@ def _demo(args) -> int:
     return 0
 
 
-def _print_scores(model, demos, demo_ids, csv_path=None) -> None:
+def _print_scores(model, demos, demo_ids, csv_path=None, monitor=None) -> None:
     import numpy as np
 
     import cflow_jax as cj
@@ -63,19 +63,24 @@ def _print_scores(model, demos, demo_ids, csv_path=None) -> None:
     term = np.asarray(cj.terminal_probability(model, demos))
     paths = np.asarray(cj.viterbi(model, demos))
     lengths = np.asarray(demos.lengths)
+    margin = None if monitor is None else np.asarray(monitor.decision_function(demos), np.float64)
     rows = []
     width = max(7, *(len(str(i)) for i in demo_ids))
-    print(f"{'demo_id':>{width}} {'T':>3} {'loglik':>10} {'loglik/kf':>10} {'terminal':>9}  viterbi")
+    verdict_head = "" if margin is None else f" {'verdict':>8} {'margin':>8}"
+    print(f"{'demo_id':>{width}} {'T':>3} {'loglik':>10} {'loglik/kf':>10} {'terminal':>9}{verdict_head}  viterbi")
     for r, demo_id in enumerate(demo_ids):
         path = " ".join(str(s) for s in paths[r, : lengths[r]])
-        print(f"{demo_id!s:>{width}} {lengths[r]:>3} {ll[r]:>10.3f} {ll[r] / lengths[r]:>10.3f} {term[r]:>9.3f}  {path}")
-        rows.append((demo_id, lengths[r], ll[r], ll[r] / lengths[r], term[r], path))
+        verdict = "" if margin is None else f" {'success' if margin[r] >= 0 else 'failure':>8} {margin[r]:>8.3f}"
+        print(f"{demo_id!s:>{width}} {lengths[r]:>3} {ll[r]:>10.3f} {ll[r] / lengths[r]:>10.3f} {term[r]:>9.3f}{verdict}  {path}")
+        extra = () if margin is None else (bool(margin[r] >= 0), margin[r])
+        rows.append((demo_id, lengths[r], ll[r], ll[r] / lengths[r], term[r], *extra, path))
     if csv_path:
         import csv
 
         with open(csv_path, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["demo_id", "length", "log_likelihood", "log_likelihood_per_keyframe", "terminal_probability", "viterbi"])
+            extra = [] if margin is None else ["success", "margin"]
+            w.writerow(["demo_id", "length", "log_likelihood", "log_likelihood_per_keyframe", "terminal_probability", *extra, "viterbi"])
             w.writerows(rows)
         print(f"scores written to {csv_path}")
 
@@ -88,11 +93,14 @@ def _fit(args) -> int:
     check_out(args.out, args.overwrite)
     table = read_table(args.data)
     demos = table.demos
+    # Flow kinds choose their capacity on held-out demonstrations: the group column, else each demo_id.
+    groups = table.demo_ids if table.groups is None else table.groups
     if table.labels is not None:
         success = success_labels(table.labels, args.data)
         if not success.any():
             raise SystemExit(f"error: {args.data} has a label column but no sequence with label 1 (success) to fit on")
         demos = demos[np.flatnonzero(success)]
+        groups = np.asarray(groups)[np.flatnonzero(success)]
         print(f"{args.data} is labelled: fitting on its {int(success.sum())} successes (label 1); "
               f"{int((~success).sum())} failures (label 0) left out")
 
@@ -104,12 +112,18 @@ def _fit(args) -> int:
         cfg = cfg.replace(max_iters=args.max_iters)
     try:
         # A progress bar's host callback keeps jax from caching the EM program across runs.
-        model = cj.fit(cfg, demos, key=args.seed, progress=args.progress)
+        auto = getattr(cfg, "capacity", "fixed") == "auto"
+        model = cj.fit(cfg, demos, key=args.seed, progress=args.progress, groups=np.asarray(groups) if auto else None)
         cj.save(model, args.out, overwrite=args.overwrite)
     except (FileExistsError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
     print(f"{args.model} with K={args.num_states} fitted on {len(demos)} demos in {int(model.info.iterations)} EM iterations "
           f"({'criterion met' if bool(model.info.converged) else 'iteration cap reached'}); saved to {args.out}")
+    selection = getattr(model.info, "capacity", None)
+    if selection is not None:
+        level = ", ".join(f"{v:g}" for v in np.asarray(selection.levels)[int(selection.chosen)])
+        print(f"capacity chosen on {selection.num_folds} folds of held-out demonstrations: level {int(selection.chosen)} "
+              f"(gate, input noise, scale bound, decay = {level})")
     return 0
 
 
@@ -125,10 +139,21 @@ def _load_model(path):
 def _score(args) -> int:
     from cflow_jax._cli_files import read_table
 
+    if (args.model is None) == (args.monitor is None):
+        raise SystemExit("error: score takes --model (a goal model) or --monitor (a saved monitor), one of them")
     table = read_table(args.data)
-    model = _load_model(args.model)
+    monitor = None
+    if args.monitor:
+        from cflow_jax.fitted_monitor import Monitor
+
+        monitor = _load_model(args.monitor)
+        if not isinstance(monitor, Monitor):
+            raise SystemExit(f"error: {args.monitor} holds a {type(monitor).__name__}, not a monitor saved by cflow-jax monitor --save")
+        model = monitor.model
+    else:
+        model = _load_model(args.model)
     try:
-        _print_scores(model, table.demos, table.demo_ids.tolist(), args.csv)
+        _print_scores(model, table.demos, table.demo_ids.tolist(), args.csv, monitor)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     return 0
@@ -225,7 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_fit)
 
     p = sub.add_parser("score", help="log-likelihood, terminal probability and Viterbi path of each demo")
-    p.add_argument("--model", required=True)
+    p.add_argument("--model", help="checkpoint of the goal model (cflow-jax fit)")
+    p.add_argument("--monitor", help="a saved monitor (cflow-jax monitor --save): scores with its model and adds its verdict")
     p.add_argument("--data", required=True)
     p.add_argument("--csv", help="also write the scores to this CSV file")
     p.set_defaults(func=_score)
@@ -246,6 +272,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-folds", type=int, help="cross-fit folds (default: leave one demonstration out)")
     p.add_argument("--seed", type=int, default=0, help="key of the cross-fit refits: the model's own fit --seed")
     p.add_argument("--test", required=True, help="demos to classify (labels in the file, if any, give the F1)")
+    p.add_argument("--save", help="save the fitted monitor (with its model and fold models) here, for score --monitor")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing monitor checkpoint at --save")
     p.set_defaults(func=_monitor)
     return parser
 

@@ -16,14 +16,13 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import uuid
 from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 
 from cflow_jax import checkpoint
+from cflow_jax._atomic_dir import atomic_directory
 from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
 from cflow_jax.kfree import KFreeMonitor
 from cflow_jax.monitoring_features import ProgressModel
@@ -94,7 +93,7 @@ def _read(directory: Path, meta: dict) -> Monitor:
 
 
 def _write_any(obj, directory: Path) -> dict:
-    directory.mkdir()
+    directory.mkdir(exist_ok=True)
     if isinstance(obj, Monitor):
         meta = _write(obj, directory)
     else:
@@ -115,21 +114,8 @@ def save_monitor(obj, path, overwrite: bool = False) -> Path:
             raise FileExistsError(f"{path} already exists: pass overwrite=True to replace it")
         if not checkpoint.exists(path):
             raise ValueError(f"{path} exists and is not a cflow_jax checkpoint: refusing to replace it; choose another path")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tag = f"{os.getpid()}-{uuid.uuid4().hex[:12]}"
-    tmp = path.parent / f".{path.name}.tmp-{tag}"
-    try:
+    with atomic_directory(path) as tmp:
         _write_any(obj, tmp)
-        if path.exists():
-            old = path.parent / f".{path.name}.old-{tag}"
-            os.rename(path, old)
-            os.rename(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return path
 
 

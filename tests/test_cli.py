@@ -54,6 +54,41 @@ def test_fit_score_monitor(demo_files, capsys):
         main(["fit", "--data", str(d / "pos.npz"), "--model", "hmm", "--num-states", "3", "--out", str(d / "model")])
 
 
+def test_fit_of_a_flow_chooses_its_capacity_over_the_files_demonstrations(demo_files, capsys):
+    d = demo_files
+    args = ["fit", "--data", str(d / "train.csv"), "--model", "cflow", "--num-states", "2", "--max-iters", "3", "--out", str(d / "flow")]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "capacity chosen on 5 folds of held-out demonstrations" in out  # 8 demo ids, at most 5 folds
+    model = cj.load(d / "flow")
+    assert model.config.capacity == "fixed" and model.info.capacity.num_folds == 5
+
+
+def test_a_saved_monitor_scores_new_files(demo_files, capsys):
+    d = demo_files
+    assert _fit_cli(d, d / "train.csv", "m") == 0
+    args = ["monitor", "--model", str(d / "m"), "--train", str(d / "train.csv"), "--test", str(d / "test.csv"), "--save", str(d / "mon")]
+    assert main(args) == 0
+    rows, _, head = _monitor_rows(capsys.readouterr().out)
+    assert head[-1].startswith(f"monitor saved to {d / 'mon'}")
+    with pytest.raises(SystemExit, match="already exists"):
+        main(args)  # refused before fitting
+    capsys.readouterr()
+    assert main(["score", "--monitor", str(d / "mon"), "--data", str(d / "test.csv"), "--csv", str(d / "s.csv")]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    start = next(i for i, line in enumerate(out) if line.split()[:1] == ["demo_id"])
+    scored = [line.split() for line in out[start + 1 : start + 21]]
+    # The saved monitor gives the verdicts and margins the fitting run printed.
+    assert [r[5] for r in scored] == [r[2] for r in rows]
+    np.testing.assert_allclose([float(r[6]) for r in scored], [float(r[3]) for r in rows], atol=2e-3)
+    header = (d / "s.csv").read_text().splitlines()[0]
+    assert header.split(",")[5:7] == ["success", "margin"]
+    with pytest.raises(SystemExit, match="one of them"):
+        main(["score", "--data", str(d / "test.csv")])
+    with pytest.raises(SystemExit, match="not a monitor"):
+        main(["score", "--monitor", str(d / "m"), "--data", str(d / "test.csv")])
+
+
 def test_cli_errors_are_clear(demo_files):
     d = demo_files
     with pytest.raises(SystemExit, match="no such file"):
