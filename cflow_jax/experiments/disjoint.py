@@ -46,7 +46,10 @@ def variant_configs(components: int = 2, base: str = "gaussian_init", **override
     """The three fitted models: unimodal K=3, unimodal K=4, mixture base K=3 (same flow otherwise).
 
     K=4 starts from k-means (one state per cluster): the default left-to-right "segments"
-    start gives 3-keyframe sequences to only 3 of 4 states, and that state stays empty."""
+    start gives 3-keyframe sequences to only 3 of 4 states, and that state stays empty.
+    The flows keep one fixed capacity (capacity="fixed", unless overridden): the comparison is
+    about the base distribution, and every variant should have the same flexibility."""
+    overrides = {"capacity": "fixed", **overrides}
     return {
         "standard K=3": CFlowHMMConfig(num_states=3, base=base, **overrides),
         "standard K=4": CFlowHMMConfig(num_states=4, base=base, **{"init": "kmeans", **overrides}),
