@@ -36,7 +36,7 @@ import numpy as np
 
 from cflow_jax import metrics as _metrics
 from cflow_jax import monitor_crossfit
-from cflow_jax._validation import as_demos, check_feature_dim
+from cflow_jax._validation import as_demos, as_key, check_feature_dim
 from cflow_jax.data.demos import Demos
 from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
 from cflow_jax.hmm import HMM
@@ -223,7 +223,7 @@ def fit_monitor(
         num_refits = 0
     else:
         pos_ids, neg_ids = monitor_crossfit.resolve_groups(groups, len(positives), len(negatives), reversed_mode)
-        key = jax.random.PRNGKey(0) if key is None else key
+        key = as_key(key)
         config = model.config if refit_config is None else refit_config
         cf = monitor_crossfit.cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, feature_set, fold_fitter)
         pos_f, neg_f = cf.pos_features, cf.neg_features

@@ -65,6 +65,7 @@ from flax import struct
 from jax import lax
 from jax.scipy.linalg import solve_triangular
 
+from cflow_jax._validation import as_key
 from cflow_jax.emissions import coupling
 from cflow_jax.emissions.base import EmissionFamily
 from cflow_jax.emissions.coupling import CouplingParams, FlowTrainingConfig
@@ -435,7 +436,7 @@ def from_gaussian_hmm(config: CFlowHMMConfig, gaussian_model, key=None):
         raise ValueError(f"gaussian_model must be a Gaussian HMM; got a {type(gaussian_model.config).__name__} model")
     if gaussian_model.num_states != config.num_states:
         raise ValueError(f"gaussian_model has {gaussian_model.num_states} states but config asks for {config.num_states}")
-    key = jax.random.PRNGKey(0) if key is None else key
+    key = as_key(key)
     g = gaussian_model.emission
     k, d = g.means.shape
     couplings = coupling.init_couplings(key, d, k, config.num_layers, config.hidden_width, config.hidden_layers, g.means.dtype)
@@ -466,7 +467,7 @@ def fit_from_gaussian(config: CFlowHMMConfig, demos, key=None, gaussian_config=N
     from cflow_jax.em import fit
     from cflow_jax.emissions.gaussian import GaussianHMMConfig
 
-    key = jax.random.PRNGKey(0) if key is None else key
+    key = as_key(key)
     k_gauss, k_init, k_flow = jax.random.split(key, 3)
     if gaussian_config is None:
         gaussian_config = GaussianHMMConfig(
