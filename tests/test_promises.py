@@ -173,3 +173,95 @@ def test_sample_states_draws_paths_from_the_posterior(left_to_right):
     # the key matters, and the same key gives the same draws
     np.testing.assert_array_equal(np.asarray(cj.sample_states(model, many, key=3)), paths)
     assert not np.array_equal(np.asarray(cj.sample_states(model, many, key=4)), paths)
+
+
+# ------------------------------------------------------------ fine_tune of flow kinds
+
+
+@pytest.mark.parametrize("config_cls", [cj.CFlowHMMConfig, cj.GenHMMConfig])
+def test_fine_tune_of_a_flow_starts_from_the_source_and_improves_the_target(config_cls, shapes):
+    source = cj.fit(config_cls(num_states=3, **SMALL_FLOW), shapes, key=0)
+    target = [s + np.array([0.8, 0.5]) for s in shapes_hmm(np.random.default_rng(9), 4)]
+    one = cj.fine_tune(source, target, key=1, max_iters=1)
+    assert int(one.info.iterations) == 1
+    np.testing.assert_allclose(float(one.info.trace[0]), mean_ll(source, target), rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(one.shift), np.asarray(source.shift))
+    assert one.config == source.config.replace(max_iters=1)
+    tuned = cj.fine_tune(source, target, key=1, max_iters=15)
+    assert mean_ll(tuned, target) > mean_ll(source, target) + 1.0, (mean_ll(tuned, target), mean_ll(source, target))
+
+
+# ------------------------------------------------------------ resuming a flow fit
+
+
+def test_resumed_flow_fit_reaches_the_same_parameters(shapes, tmp_path, monkeypatch):
+    from cflow_jax import checkpoint
+    from test_checkpoint import assert_same_tree
+
+    cfg = cj.CFlowHMMConfig(num_states=3, **{**SMALL_FLOW, "max_iters": 12, "tol": 0.0})
+    key = jax.random.PRNGKey(4)
+    straight = cj.fit(cfg, shapes, key=key)
+    saves = []
+    original = checkpoint.save_fit_state
+
+    def interrupted(*args, **kwargs):
+        original(*args, **kwargs)
+        saves.append(1)
+        if len(saves) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint, "save_fit_state", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        cj.fit(cfg, shapes, key=key, checkpoint_path=tmp_path / "f", checkpoint_every=4)
+    monkeypatch.undo()
+    state = cj.load(tmp_path / "f")
+    assert int(state.iteration) == 8
+    # the optimiser state is saved: Adam's moments are not at their initial zeros
+    moments = [np.asarray(leaf) for leaf in jax.tree_util.tree_leaves(state.opt_state) if np.ndim(leaf) > 0]
+    assert moments and any(np.any(m != 0) for m in moments)
+    resumed = cj.fit(cfg, shapes, key=jax.random.PRNGKey(99), checkpoint_path=tmp_path / "f", checkpoint_every=4, resume=True)
+    assert int(resumed.info.iterations) == 12
+    assert_same_tree(resumed, straight)
+
+
+# ------------------------------------------------------------ progress bars
+
+
+def test_progress_bar_changes_nothing_but_stderr(shapes, capsys):
+    from test_checkpoint import assert_same_tree
+
+    cfg = cj.GaussianHMMConfig(num_states=3, max_iters=15, init="kmeans")
+    quiet = cj.fit(cfg, shapes, key=2)
+    assert capsys.readouterr().err == ""
+    shown = cj.fit(cfg, shapes, key=2, progress=True)
+    err = capsys.readouterr().err
+    assert f"/{cfg.max_iters}" in err and "%" in err, err
+    assert_same_tree(shown, quiet)
+
+    grid = dict(num_states=[2, 3], seeds=[0, 1])
+    quiet = cj.sweep(cfg, shapes, **grid)
+    assert capsys.readouterr().err == ""
+    shown = cj.sweep(cfg, shapes, **grid, progress=True)
+    assert "%" in capsys.readouterr().err
+    for k in (2, 3):
+        for s in (0, 1):
+            assert_same_tree(shown.model(num_states=k, seed=s), quiet.model(num_states=k, seed=s))
+
+
+# ------------------------------------------------------------ State Traversal from a sweep member
+
+
+def test_state_traversal_from_a_sweep_member_equals_it_from_the_fit(x64, shapes):
+    cfg = cj.GaussianHMMConfig(num_states=3, max_iters=30, init="kmeans")
+    target = [s * np.array([1.0, -1.0]) + np.array([0.0, 0.7]) for s in shapes_hmm(np.random.default_rng(11), 3)]
+    res = cj.sweep(cfg, shapes, num_states=[2, 3, 4], seeds=[0, 1])
+    for k, s in [(3, 1), (2, 0)]:
+        member = res.model(num_states=k, seed=s)
+        fitted = cj.fit(cfg.replace(num_states=k), shapes, key=jax.random.PRNGKey(s))
+        from_member = cj.state_traversal_transfer(member, target, key=0)
+        from_fit = cj.state_traversal_transfer(fitted, target, key=0)
+        assert from_member.num_states == from_fit.num_states > k  # the mirrored skill needs new states
+        for name in ("log_initial", "log_transition", "log_end", "shift", "scale"):
+            np.testing.assert_allclose(np.asarray(getattr(from_member, name)), np.asarray(getattr(from_fit, name)), rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(np.asarray(from_member.emission.means), np.asarray(from_fit.emission.means), rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(np.asarray(cj.log_likelihood(from_member, target)), np.asarray(cj.log_likelihood(from_fit, target)), rtol=1e-7)
