@@ -124,12 +124,25 @@ def test_sweep_slicing_and_checkpoint_keep_the_mixture(tmp_path):
     np.testing.assert_allclose(cj.log_likelihood(back, demos), cj.log_likelihood(small, demos), rtol=1e-6)
 
 
-def test_em_fit_with_mixture_base_covers_disjoint_clusters_without_the_gap():
+def fit_toy_and_sample(base_components: int):
+    """A C-FlowHMM with base_components fitted on 40 toy sequences, and 500 sampled sequences (500, 3, 2)."""
     demos, _, _ = toy_clusters(jax.random.PRNGKey(0), 40)
-    cfg = cj.CFlowHMMConfig(num_states=3, base_components=2, num_layers=1, hidden_width=8, hidden_layers=1, m_step_steps=10, max_iters=8)
+    cfg = cj.CFlowHMMConfig(num_states=3, base_components=base_components, num_layers=1, hidden_width=8, hidden_layers=1,
+                            m_step_steps=10, max_iters=8)
     model = cj.fit(cfg, demos, key=jax.random.PRNGKey(0))
-    samples, states = cj.sample(model, jax.random.PRNGKey(1), 500, 3)
-    x = np.asarray(samples.x)
+    samples, _ = cj.sample(model, jax.random.PRNGKey(1), 500, 3)
+    return model, demos, np.asarray(samples.x)
+
+
+def test_em_fit_with_mixture_base_covers_disjoint_clusters_without_the_gap():
+    model, demos, x = fit_toy_and_sample(base_components=2)
     assert np.all(np.isfinite(x)) and x.shape == (500, 3, 2)
     assert gap_fraction(x) < 0.01
     assert np.all(np.isfinite(np.asarray(cj.log_likelihood(model, demos))))
+
+
+def test_standard_base_on_the_same_data_puts_mass_in_the_gap():
+    """The control arm of the test above: one Gaussian per state's base fails its criterion."""
+    _, _, x = fit_toy_and_sample(base_components=1)
+    assert np.all(np.isfinite(x))
+    assert gap_fraction(x) > 0.04  # measured: 0.089 (the mixture base: 0.0007)
