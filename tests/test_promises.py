@@ -265,3 +265,35 @@ def test_state_traversal_from_a_sweep_member_equals_it_from_the_fit(x64, shapes)
             np.testing.assert_allclose(np.asarray(getattr(from_member, name)), np.asarray(getattr(from_fit, name)), rtol=1e-6, atol=1e-8)
         np.testing.assert_allclose(np.asarray(from_member.emission.means), np.asarray(from_fit.emission.means), rtol=1e-6, atol=1e-8)
         np.testing.assert_allclose(np.asarray(cj.log_likelihood(from_member, target)), np.asarray(cj.log_likelihood(from_fit, target)), rtol=1e-7)
+
+
+# ------------------------------------------------------------ a monitor on a flow model
+
+
+def test_cross_fitted_monitor_on_a_cflowhmm():
+    from test_monitor import skill
+
+    rng = np.random.default_rng(5)
+    train, ids = skill(rng, [0, 1, 2, 3], per_demo=3)
+    near_misses, nm_ids = skill(rng, [0, 1, 2, 3], per_demo=3, near_miss=True)
+    test, _ = skill(rng, [4, 5], per_demo=3)
+    test_nm, _ = skill(rng, [4, 5], per_demo=3, near_miss=True)
+    cfg = cj.CFlowHMMConfig(num_states=3, **{**SMALL_FLOW, "max_iters": 10})
+    model = cj.fit(cfg, train, key=0)
+    mon = cj.fit_monitor(model, train, near_misses, groups=(ids, nm_ids), num_folds=2, key=jax.random.PRNGKey(0))
+    assert mon.predict_with == "folds" and len(mon.fold_models) == 2 == mon.info.num_refits
+    for fold_model in mon.fold_models:
+        assert isinstance(fold_model.config, cj.CFlowHMMConfig) and fold_model.config == model.config
+        assert isinstance(fold_model.emission, flow.CFlowParams)
+    # fold f holds out the demo ids dealt to it (round robin): 0, 2 and 1, 3
+    np.testing.assert_array_equal(np.asarray(mon.info.folds)[: len(train)], ids % 2)
+    by_hand = cj.fit(cfg, train[np.flatnonzero(ids % 2 != 0)], key=jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.asarray(cj.log_likelihood(mon.fold_models[0], test)), np.asarray(cj.log_likelihood(by_hand, test)), rtol=1e-5)
+    both = test.concatenate(test_nm)
+    predicted = np.asarray(mon.predict(both))
+    assert predicted.shape == (len(both),) and predicted.dtype == bool
+    assert np.asarray(mon.decision_function(both)).shape == (len(both),)
+    np.testing.assert_array_equal(predicted, np.asarray(mon.predict(model, both)))
+    # a near-miss stops at 50-80 % of the skill: the monitor tells most of them from successes
+    truth = np.r_[np.ones(len(test), bool), np.zeros(len(test_nm), bool)]
+    assert cj.metrics.macro_f1(truth, predicted) > 0.7
