@@ -274,6 +274,20 @@ def test_clear_errors_for_missing_foreign_and_corrupt_directories(gaussian_model
         cj.save({"a": np.zeros(3)}, tmp_path / "dict")
 
 
+def interrupt_after_saves(monkeypatch, count: int) -> None:
+    """Makes the ``count``-th save of a checkpointed fit raise KeyboardInterrupt (after it is written)."""
+    saves = []
+    original = checkpoint.save_fit_state
+
+    def interrupted(*args, **kwargs):
+        original(*args, **kwargs)
+        saves.append(1)
+        if len(saves) == count:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint, "save_fit_state", interrupted)
+
+
 def test_resumed_fit_reaches_the_same_parameters(seqs, tmp_path, monkeypatch):
     cfg = cj.GaussianHMMConfig(num_states=4, max_iters=30, tol=0.0, init="kmeans")
     key = jax.random.key(3)  # a typed key: the checkpoint stores its implementation
@@ -283,16 +297,7 @@ def test_resumed_fit_reaches_the_same_parameters(seqs, tmp_path, monkeypatch):
     state = cj.load(tmp_path / "a")
     assert int(state.iteration) == 30 and int(chunked.info.iterations) == 30
 
-    saves = []
-    original = checkpoint.save_fit_state
-
-    def interrupted(*args, **kwargs):
-        original(*args, **kwargs)
-        saves.append(1)
-        if len(saves) == 2:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(checkpoint, "save_fit_state", interrupted)
+    interrupt_after_saves(monkeypatch, 2)
     with pytest.raises(KeyboardInterrupt):
         cj.fit(cfg, seqs, key=key, checkpoint_path=tmp_path / "b", checkpoint_every=7)
     monkeypatch.undo()

@@ -195,22 +195,12 @@ def test_fine_tune_of_a_flow_starts_from_the_source_and_improves_the_target(conf
 
 
 def test_resumed_flow_fit_reaches_the_same_parameters(shapes, tmp_path, monkeypatch):
-    from cflow_jax import checkpoint
-    from test_checkpoint import assert_same_tree
+    from test_checkpoint import assert_same_tree, interrupt_after_saves
 
     cfg = cj.CFlowHMMConfig(num_states=3, **{**SMALL_FLOW, "max_iters": 12, "tol": 0.0})
     key = jax.random.PRNGKey(4)
     straight = cj.fit(cfg, shapes, key=key)
-    saves = []
-    original = checkpoint.save_fit_state
-
-    def interrupted(*args, **kwargs):
-        original(*args, **kwargs)
-        saves.append(1)
-        if len(saves) == 2:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(checkpoint, "save_fit_state", interrupted)
+    interrupt_after_saves(monkeypatch, 2)
     with pytest.raises(KeyboardInterrupt):
         cj.fit(cfg, shapes, key=key, checkpoint_path=tmp_path / "f", checkpoint_every=4)
     monkeypatch.undo()
