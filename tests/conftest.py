@@ -1,17 +1,12 @@
-import atexit
 import os
-import shutil
-import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # cflow_jax turns on jax's persistent compilation cache (default ~/.cache/cflow_jax/xla). The
-# tests use one fresh cache directory per run, shared by their subprocesses and by xdist
-# workers (which inherit it), removed at exit: nothing is written to the user's cache, and
-# a run on a clean machine starts cold. Set CFLOW_JAX_CACHE_DIR to keep a cache across runs.
-if "CFLOW_JAX_CACHE_DIR" not in os.environ:
-    _cache_dir = tempfile.mkdtemp(prefix="cflow_jax_test_xla_")
-    os.environ["CFLOW_JAX_CACHE_DIR"] = _cache_dir
-    atexit.register(shutil.rmtree, _cache_dir, True)
+# suite turns it off unless CFLOW_JAX_CACHE_DIR is set: nothing is written to the user's cache,
+# a run on a clean machine is what CI sees, and jax's cache write (executable serialisation)
+# once crashed a test worker with a segmentation fault on this CPU build. The cache's own
+# tests (test_compile_cache.py) run it in subprocesses with their own directories.
+os.environ.setdefault("CFLOW_JAX_CACHE_DIR", "off")
 
 import jax
 import numpy as np

@@ -105,13 +105,16 @@ print(json.dumps({{"dir": jax.config.jax_compilation_cache_dir, "child": json.lo
     assert out["dir"] == str(tmp_path / "parent") and out["child"] is None
 
 
-def test_the_test_suite_uses_its_own_cache_directory():
-    """conftest points the cache at a temporary directory, not ~/.cache."""
+def test_the_test_suite_does_not_write_the_users_cache():
+    """conftest turns the cache off for the suite unless CFLOW_JAX_CACHE_DIR is set."""
     import cflow_jax  # noqa: F401
 
-    assert os.environ["CFLOW_JAX_CACHE_DIR"] != "off"
-    assert jax.config.jax_compilation_cache_dir == os.path.abspath(os.environ["CFLOW_JAX_CACHE_DIR"])
-    assert not jax.config.jax_compilation_cache_dir.startswith(os.path.expanduser("~/.cache"))
+    setting = os.environ["CFLOW_JAX_CACHE_DIR"]
+    if setting == "off":
+        assert not jax.config.jax_compilation_cache_dir
+    else:
+        assert jax.config.jax_compilation_cache_dir == os.path.abspath(setting)
+    assert not (jax.config.jax_compilation_cache_dir or "").startswith(os.path.expanduser("~/.cache"))
 
 
 def test_import_is_light(tmp_path):
