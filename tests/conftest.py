@@ -2,10 +2,9 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # cflow_jax turns on jax's persistent compilation cache (default ~/.cache/cflow_jax/xla). The
-# suite turns it off unless CFLOW_JAX_CACHE_DIR is set: nothing is written to the user's cache,
-# a run on a clean machine is what CI sees, and jax's cache write (executable serialisation)
-# once crashed a test worker with a segmentation fault on this CPU build. The cache's own
-# tests (test_compile_cache.py) run it in subprocesses with their own directories.
+# suite turns it off unless CFLOW_JAX_CACHE_DIR is set: nothing is written to the user's cache
+# and a run on a clean machine is what CI sees. The cache's own tests (test_compile_cache.py)
+# run it in subprocesses with their own directories.
 os.environ.setdefault("CFLOW_JAX_CACHE_DIR", "off")
 
 import jax

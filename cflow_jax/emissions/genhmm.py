@@ -33,7 +33,8 @@ forever. The couplings start at the identity (zero output layers), as in the C-F
 Capacity (``flow_capacity``): ``params.capacity`` holds the input noise, scale bound,
 coupling gate and decay as traced values; gate 0 makes every component its diagonal
 Gaussian (a diagonal Gaussian-mixture HMM, trained by the same gradient steps), and
-``capacity="auto"`` chooses among levels on held-out demonstrations as for the C-FlowHMM.
+``capacity="auto"`` chooses among levels on held-out demonstrations as for the C-FlowHMM
+(not the default for GenHMM: see the note on ``GenHMMConfig.capacity``).
 """
 
 from __future__ import annotations
@@ -65,11 +66,16 @@ class GenHMMConfig(FlowTrainingConfig):
     num_components: M flows per state (the thesis uses 2 and 5).
     init_scale: start each component at its state's diagonal std (True) or unit std.
     min_scale: the smallest std (standardised units) a component's affine map can express.
+    capacity: "fixed" by default (the config's own input noise, scale bound and decay);
+        "auto" chooses it on held-out demonstrations as for the C-FlowHMM.
     """
 
     num_components: int = 2
     init_scale: bool = True
     min_scale: float = 1e-2
+    # The capacity search's compiled member program for GenHMM crashed XLA's CPU compiler
+    # (a segmentation fault, twice in four test-suite runs): GenHMM fits its own level by default.
+    capacity: str = "fixed"
 
     def __post_init__(self):
         super().__post_init__()
