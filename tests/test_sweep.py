@@ -131,7 +131,8 @@ def test_best_and_bad_arguments(rng):
         cj.sweep(cfg, seqs, num_states=[2], seeds=[0], held_out=[rng.normal(size=(4, 2))])
 
 
-SMALL = {"num_layers": 2, "hidden_width": 8, "hidden_layers": 1, "m_step_steps": 2, "num_components": 2}
+# hidden_layers=2: no zero-size hidden-layer arrays (a suspected trigger of an XLA CPU compiler segfault seen in this test).
+SMALL = {"num_layers": 2, "hidden_width": 8, "hidden_layers": 2, "m_step_steps": 2, "num_components": 2}
 
 
 def small_config(cls):
