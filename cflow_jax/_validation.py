@@ -5,92 +5,12 @@ Inside jit, data are trusted.
 
 from __future__ import annotations
 
-import numbers
 import warnings
-from typing import Sequence
 
 import numpy as np
 
-
-def _is_array(obj) -> bool:
-    """An array object (numpy, jax, ...) rather than a list or tuple of sequences."""
-    return not isinstance(obj, (list, tuple)) and hasattr(obj, "ndim") and hasattr(obj, "shape")
-
-
-def check_sequences(sequences: Sequence) -> list[np.ndarray]:
-    """Converts sequences to a list of float64 (T_i, D) arrays, or raises ValueError.
-
-    sequences: a list of (T_i, D) array-likes, an (R, T, D) array (R sequences of equal
-    length), or one (T, D) array (one sequence).
-    """
-    if _is_array(sequences) and sequences.ndim == 2:
-        sequences = [sequences]
-    elif _is_array(sequences) and (sequences.ndim == 3 or (sequences.ndim == 1 and sequences.dtype == object)):
-        sequences = list(sequences)  # equal-length sequences, or a ragged object array of them
-    elif _is_array(sequences):
-        hint = " (for a single feature use x[:, None])" if sequences.ndim == 1 else ""
-        raise ValueError(
-            f"demonstrations must be one (T, D) array, an (R, T, D) array or a list of (T_i, D) arrays; "
-            f"got an array of shape {tuple(sequences.shape)}{hint}"
-        )
-    if sequences is None or len(sequences) == 0:
-        raise ValueError("no sequences given: pass a non-empty list of (T_i, D) arrays")
-    arrays = []
-    for i, s in enumerate(sequences):
-        try:
-            a = np.asarray(s, dtype=np.float64)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"sequence {i} is not numeric: {e}") from None
-        if a.ndim != 2:
-            hint = (
-                " (for a single feature use x[:, None]; if the list is one sequence of keyframes, "
-                "pass np.asarray(list) or [np.asarray(list)])"
-                if a.ndim == 1
-                else ""
-            )
-            raise ValueError(f"sequence {i} must have shape (T, D); got rank {a.ndim}, shape {a.shape}{hint}")
-        if a.shape[0] == 0:
-            raise ValueError(f"sequence {i} has length 0: every sequence needs at least one keyframe")
-        if a.shape[1] == 0:
-            raise ValueError(f"sequence {i} has 0 features: D must be at least 1")
-        if not np.all(np.isfinite(a)):
-            bad = np.argwhere(~np.isfinite(a))[0]
-            raise ValueError(
-                f"sequence {i} has a NaN or inf value at keyframe {bad[0]}, feature {bad[1]}: "
-                "remove or impute it before fitting"
-            )
-        arrays.append(a)
-    dims = {a.shape[1] for a in arrays}
-    if len(dims) > 1:
-        raise ValueError(f"sequences have different feature dimensions {sorted(dims)}: all must share D")
-    return arrays
-
-
-def as_demos(demos):
-    """Demos from Demos, a list of (T_i, D) arrays or one (T, D) array; checks values are finite."""
-    from cflow_jax.data.demos import Demos
-
-    if isinstance(demos, Demos):
-        x = np.asarray(demos.x)
-        lengths = np.asarray(demos.lengths)
-        if x.ndim != 3 or lengths.shape != (x.shape[0],):
-            raise ValueError(f"Demos must hold x of shape (R, T_max, D) and lengths (R,); got {x.shape}, {lengths.shape}")
-        if x.shape[0] == 0:
-            raise ValueError("Demos is empty: at least one sequence is needed")
-        if np.any(lengths < 1) or np.any(lengths > x.shape[1]):
-            raise ValueError(f"Demos lengths must lie in 1..{x.shape[1]}; got {lengths.min()}..{lengths.max()}")
-        # A finite sum proves every value finite; only then is the slower masked check skipped.
-        if not np.isfinite(x.sum(dtype=np.float64)):
-            valid = np.arange(x.shape[1])[None, :] < lengths[:, None]
-            if not np.all(np.isfinite(x[valid])):
-                raise ValueError("Demos contain NaN or inf values: remove or impute them")
-        return demos
-    return Demos.from_sequences(demos)
-
-
-def is_integer(value) -> bool:
-    """Python or numpy integer (not bool)."""
-    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+from cflow_jax.data.checks import _is_array, check_sequences, is_integer  # noqa: F401 (re-exported)
+from cflow_jax.data.demos import Demos, as_demos  # noqa: F401 (re-exported)
 
 
 def check_int(value, name: str, minimum: int | None = None) -> int:

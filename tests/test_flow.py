@@ -7,7 +7,7 @@ import pytest
 
 import cflow_jax as cj
 from conftest import SMALL_FLOW as SMALL, badly_scaled_sequences, grid_density, shapes_hmm
-from cflow_jax import em
+from cflow_jax import em, flow_start
 from cflow_jax.emissions import coupling, flow
 
 
@@ -133,12 +133,12 @@ def test_zero_layers_standard_base_is_a_unit_gaussian_hmm(x64, rng):
 @pytest.mark.parametrize("num_layers", [0, 3])
 def test_from_gaussian_hmm_equals_the_gaussian_hmm(x64, rng, num_layers):
     gauss = cj.gaussian_hmm(*_random_gaussian_hmm(rng), end_probs=[0.2, 0.3, 0.5])
-    model = flow.from_gaussian_hmm(cj.CFlowHMMConfig(num_states=3, num_layers=num_layers), gauss, jax.random.PRNGKey(0))
+    model = flow_start.from_gaussian_hmm(cj.CFlowHMMConfig(num_states=3, num_layers=num_layers), gauss, jax.random.PRNGKey(0))
     seqs = [rng.normal(scale=2, size=(n, 2)) for n in (6, 3)]
     for fn in (cj.log_likelihood, cj.terminal_probability, cj.posteriors):
         np.testing.assert_allclose(fn(model, seqs), fn(gauss, seqs), rtol=1e-9, atol=1e-12)
     with pytest.raises(ValueError, match="states"):
-        flow.from_gaussian_hmm(cj.CFlowHMMConfig(num_states=4), gauss)
+        flow_start.from_gaussian_hmm(cj.CFlowHMMConfig(num_states=4), gauss)
 
 
 def test_init_params_is_the_gaussian_hmm_initial_model(rng):
@@ -179,12 +179,12 @@ def test_gaussian_initialised_flow_starts_at_the_gaussian_hmm(shapes_data):
     train, _ = shapes_data
     cfg = cj.CFlowHMMConfig(num_states=3, **SMALL)
     gauss = cj.fit(cj.GaussianHMMConfig(num_states=3), train, key=jax.random.PRNGKey(0))
-    model = cj.fit(cfg, train, key=jax.random.PRNGKey(1), init_model=flow.from_gaussian_hmm(cfg, gauss, jax.random.PRNGKey(2)))
+    model = cj.fit(cfg, train, key=jax.random.PRNGKey(1), init_model=flow_start.from_gaussian_hmm(cfg, gauss, jax.random.PRNGKey(2)))
     gauss_ll = float(np.mean(np.asarray(cj.log_likelihood(gauss, train))))
     np.testing.assert_allclose(float(model.info.trace[0]), gauss_ll, rtol=1e-5)
     assert float(np.mean(np.asarray(cj.log_likelihood(model, train)))) > gauss_ll
     # fit_from_gaussian does the same in one call.
-    again = flow.fit_from_gaussian(cfg, train, key=jax.random.PRNGKey(0))
+    again = flow_start.fit_from_gaussian(cfg, train, key=jax.random.PRNGKey(0))
     assert np.isfinite(float(again.info.trace[0]))
 
 

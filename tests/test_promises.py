@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import cflow_jax as cj
-from cflow_jax import em
+from cflow_jax import em, flow_start
 from cflow_jax.emissions import flow
 from conftest import SMALL_FLOW, shapes_hmm
 
@@ -28,7 +28,7 @@ def shapes():
 def test_fit_from_gaussian_starts_at_the_gaussian_hmms_log_likelihood(x64, shapes):
     cfg = cj.CFlowHMMConfig(num_states=3, init="kmeans", **{**SMALL_FLOW, "max_iters": 3})
     key = jax.random.PRNGKey(5)
-    model = flow.fit_from_gaussian(cfg, shapes, key)
+    model = flow_start.fit_from_gaussian(cfg, shapes, key)
     # the Gaussian HMM fit_from_gaussian fits: config's K, init, pseudo-count and covariance
     # settings, and the first of three keys split from key
     gauss_cfg = cj.GaussianHMMConfig(num_states=3, init="kmeans", pseudo_count=cfg.pseudo_count,

@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from cflow_jax.data.checks import check_sequences, is_integer
+
 Array = jax.Array
 
 
@@ -33,8 +35,6 @@ class Demos:
         """Pads a list of (T_i, D) array-likes (or takes one (T, D) array as one sequence).
 
         Raises ValueError on bad input."""
-        from cflow_jax._validation import check_sequences
-
         arrays = check_sequences(sequences)
         dtype = dtype or default_float_dtype()
         lengths = np.array([a.shape[0] for a in arrays], dtype=np.int32)
@@ -58,8 +58,6 @@ class Demos:
     @classmethod
     def from_concatenated(cls, x, lengths, dtype=None) -> "Demos":
         """hmmlearn's layout: all keyframes stacked in x (N, D), split by lengths (R,) summing to N."""
-        from cflow_jax._validation import is_integer
-
         x = np.asarray(x)
         if x.ndim != 2:
             hint = " (for a single feature use x[:, None])" if x.ndim == 1 else ""
@@ -128,3 +126,23 @@ class Demos:
 
     def __repr__(self) -> str:
         return f"Demos(R={len(self)}, T_max={self.max_length}, D={self.num_features})"
+
+
+def as_demos(demos):
+    """Demos from Demos, a list of (T_i, D) arrays or one (T, D) array; checks values are finite."""
+    if isinstance(demos, Demos):
+        x = np.asarray(demos.x)
+        lengths = np.asarray(demos.lengths)
+        if x.ndim != 3 or lengths.shape != (x.shape[0],):
+            raise ValueError(f"Demos must hold x of shape (R, T_max, D) and lengths (R,); got {x.shape}, {lengths.shape}")
+        if x.shape[0] == 0:
+            raise ValueError("Demos is empty: at least one sequence is needed")
+        if np.any(lengths < 1) or np.any(lengths > x.shape[1]):
+            raise ValueError(f"Demos lengths must lie in 1..{x.shape[1]}; got {lengths.min()}..{lengths.max()}")
+        # A finite sum proves every value finite; only then is the slower masked check skipped.
+        if not np.isfinite(x.sum(dtype=np.float64)):
+            valid = np.arange(x.shape[1])[None, :] < lengths[:, None]
+            if not np.all(np.isfinite(x[valid])):
+                raise ValueError("Demos contain NaN or inf values: remove or impute them")
+        return demos
+    return Demos.from_sequences(demos)

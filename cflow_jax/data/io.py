@@ -26,7 +26,7 @@ from typing import NamedTuple, Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from cflow_jax._validation import as_demos
+from cflow_jax.data.demos import as_demos
 from cflow_jax.data.demos import Demos, default_float_dtype
 
 __all__ = ["save_npz", "load_npz", "save_csv", "load_csv", "read_demos", "DemoTable"]

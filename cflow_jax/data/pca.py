@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from cflow_jax._validation import as_demos
+from cflow_jax.data.demos import as_demos
 from cflow_jax.data.demos import Demos, default_float_dtype
 
 __all__ = ["PCA"]

@@ -33,7 +33,7 @@ Where a fit starts:
     sets the affine layer to the closed-form Gaussian moments of those responsibilities
     (the same floor and prior as ``GaussianHMMConfig``): ``cj.fit(CFlowHMMConfig(...))``
     starts exactly at the Gaussian HMM's *initial* model and then trains the flow by EM.
-  * ``from_gaussian_hmm(config, gaussian_model, key)`` builds a C-FlowHMM whose initial,
+  * ``cflow_jax.flow_start.from_gaussian_hmm(config, gaussian_model, key)`` builds a C-FlowHMM whose initial,
     transition, end probabilities, standardisation and affine layer are those of a
     FITTED Gaussian HMM, couplings at the identity: its log-likelihood equals the
     Gaussian HMM's. ``cj.fit(config, demos, key, init_model=...)`` then continues EM,
@@ -65,7 +65,6 @@ from flax import struct
 from jax import lax
 from jax.scipy.linalg import solve_triangular
 
-from cflow_jax._validation import as_key
 from cflow_jax.emissions import coupling
 from cflow_jax.emissions.base import EmissionFamily
 from cflow_jax.emissions.coupling import CouplingParams, FlowTrainingConfig
@@ -413,69 +412,3 @@ def sample(config: CFlowHMMConfig, params: CFlowParams, key, states: Array) -> A
 
 
 FAMILY = EmissionFamily(init_params, log_prob, init_optimizer, m_step, sample)
-
-
-def from_gaussian_hmm(config: CFlowHMMConfig, gaussian_model, key=None):
-    """A C-FlowHMM equal to a fitted Gaussian HMM: same initial, transition and end
-    probabilities, standardisation and state mask; the affine layer holds its means and
-    covariances; couplings at the identity (hidden weights drawn from key).
-
-    Continue with ``cj.fit(config, demos, key, init_model=model)``. config.base must be
-    "gaussian_init" and config.num_states the Gaussian model's.
-    """
-    from cflow_jax.emissions.gaussian import GaussianHMMConfig
-    from cflow_jax.hmm import HMM
-
-    if not isinstance(config, CFlowHMMConfig) or config.base != "gaussian_init":
-        raise ValueError("from_gaussian_hmm needs a CFlowHMMConfig with base='gaussian_init'")
-    if config.base_components != 1:
-        raise ValueError(
-            "from_gaussian_hmm needs base_components=1 (a mixture base is started from the data: use cj.fit)"
-        )
-    if not isinstance(gaussian_model.config, GaussianHMMConfig):
-        raise ValueError(f"gaussian_model must be a Gaussian HMM; got a {type(gaussian_model.config).__name__} model")
-    if gaussian_model.num_states != config.num_states:
-        raise ValueError(f"gaussian_model has {gaussian_model.num_states} states but config asks for {config.num_states}")
-    key = as_key(key)
-    g = gaussian_model.emission
-    k, d = g.means.shape
-    couplings = coupling.init_couplings(key, d, k, config.num_layers, config.hidden_width, config.hidden_layers, g.means.dtype)
-    emission = CFlowParams(
-        couplings=couplings,
-        affine=affine_from_gaussian(config, g.means, g.scale_trils),
-        capacity=capacity_from_config(config, g.means.dtype),
-    )
-    return HMM(
-        config=config,
-        log_initial=gaussian_model.log_initial,
-        log_transition=gaussian_model.log_transition,
-        log_end=gaussian_model.log_end,
-        emission=emission,
-        shift=gaussian_model.shift,
-        scale=gaussian_model.scale,
-        state_mask=gaussian_model.state_mask,
-    )
-
-
-def fit_from_gaussian(config: CFlowHMMConfig, demos, key=None, gaussian_config=None, **fit_kwargs):
-    """Fits a Gaussian HMM, then continues EM with the C-FlowHMM started from it.
-
-    gaussian_config: default GaussianHMMConfig with config's num_states, init,
-        pseudo_count, min_covar and covariance_prior. fit_kwargs go to the flow fit.
-    Returns the fitted C-FlowHMM; its info.trace[0] is the Gaussian HMM's log-likelihood.
-    """
-    from cflow_jax.em import fit
-    from cflow_jax.emissions.gaussian import GaussianHMMConfig
-
-    key = as_key(key)
-    k_gauss, k_init, k_flow = jax.random.split(key, 3)
-    if gaussian_config is None:
-        gaussian_config = GaussianHMMConfig(
-            num_states=config.num_states,
-            init=config.init,
-            pseudo_count=config.pseudo_count,
-            min_covar=config.min_covar,
-            covariance_prior=config.covariance_prior,
-        )
-    gaussian_model = fit(gaussian_config, demos, k_gauss)
-    return fit(config, demos, k_flow, init_model=from_gaussian_hmm(config, gaussian_model, k_init), **fit_kwargs)
