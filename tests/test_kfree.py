@@ -5,16 +5,13 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from test_monitor import CONFIG, skill
+from test_monitor import CONFIG, skill_sets
 
 
 @pytest.fixture(scope="module")
 def data():
-    rng = np.random.default_rng(11)
-    train, ids = skill(rng, [0, 1, 2])
-    nm, nm_ids = skill(rng, [0, 1, 2], near_miss=True)
-    test, _ = skill(rng, [3, 4])
-    test_nm, _ = skill(rng, [3, 4], near_miss=True)
+    d = skill_sets(11)
+    train, ids, nm, nm_ids, test, test_nm = (d[k] for k in ("train", "ids", "nm", "nm_ids", "test", "test_nm"))
     res = cj.sweep(CONFIG, train, num_states=(3, 4), seeds=(0, 1))
     return dict(train=train, ids=ids, nm=nm, nm_ids=nm_ids, test=test.concatenate(test_nm), res=res)
 

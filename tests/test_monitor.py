@@ -28,6 +28,17 @@ def skill(rng, demo_ids, per_demo=4, near_miss=False):
     return cj.Demos.from_sequences(seqs), np.array(ids)
 
 
+def skill_sets(seed: int) -> dict:
+    """Training successes (demos 0-2) with their near-misses and test successes / near-misses
+    (demos 3, 4), drawn in that order from default_rng(seed). Keys: train, ids, nm, nm_ids, test, test_nm."""
+    rng = np.random.default_rng(seed)
+    train, ids = skill(rng, [0, 1, 2])
+    nm, nm_ids = skill(rng, [0, 1, 2], near_miss=True)
+    test, _ = skill(rng, [3, 4])
+    test_nm, _ = skill(rng, [3, 4], near_miss=True)
+    return dict(train=train, ids=ids, nm=nm, nm_ids=nm_ids, test=test, test_nm=test_nm)
+
+
 @pytest.fixture(scope="module")
 def data():
     rng = np.random.default_rng(0)

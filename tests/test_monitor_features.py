@@ -8,16 +8,13 @@ import pytest
 import cflow_jax as cj
 from cflow_jax import inference, monitoring_features as mf
 from cflow_jax.monitoring_features import FEATURE_SETS, PRIOR_COUNT
-from test_monitor import CONFIG, skill
+from test_monitor import CONFIG, skill, skill_sets
 
 
 @pytest.fixture(scope="module")
 def data():
-    rng = np.random.default_rng(3)
-    train, ids = skill(rng, [0, 1, 2])
-    nm, nm_ids = skill(rng, [0, 1, 2], near_miss=True)
-    test, _ = skill(rng, [3, 4])
-    test_nm, _ = skill(rng, [3, 4], near_miss=True)
+    d = skill_sets(3)
+    train, ids, nm, nm_ids, test, test_nm = (d[k] for k in ("train", "ids", "nm", "nm_ids", "test", "test_nm"))
     model = cj.fit(CONFIG, train, jax.random.PRNGKey(0))
     return dict(train=train, ids=ids, nm=nm, nm_ids=nm_ids, test=test, test_nm=test_nm, model=model)
 

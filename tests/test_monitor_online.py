@@ -5,16 +5,13 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from test_monitor import CONFIG, skill
+from test_monitor import CONFIG, skill_sets
 
 
 @pytest.fixture(scope="module")
 def data():
-    rng = np.random.default_rng(21)
-    train, ids = skill(rng, [0, 1, 2])
-    nm, nm_ids = skill(rng, [0, 1, 2], near_miss=True)
-    test, _ = skill(rng, [3, 4])
-    test_nm, _ = skill(rng, [3, 4], near_miss=True)
+    d = skill_sets(21)
+    train, ids, nm, nm_ids, test, test_nm = (d[k] for k in ("train", "ids", "nm", "nm_ids", "test", "test_nm"))
     model = cj.fit(CONFIG, train, jax.random.PRNGKey(0))
     mon = cj.fit_monitor(model, train, nm, groups=(ids, nm_ids), feature_set="predictive")
     return dict(train=train, test=test, test_nm=test_nm, model=model, mon=mon)
