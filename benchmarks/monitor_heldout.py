@@ -138,30 +138,37 @@ def _test_eval(mon, u):
     return scores(np.asarray(mon.decision_function(test)), y)
 
 
-def part_shift(args):
-    rows = []
+def units(args):
+    """Every (kind, config, shape, family, seed, unit data) of the run, with a progress line per shape."""
     for kind, cfg in configs().items():
+        if kind not in args.kinds:
+            continue
         for shape in args.shapes:
             for family in args.families:
                 for seed in range(args.repeats):
-                    u = unit_data(shape, family, seed)
-                    key = jax.random.PRNGKey(seed)
-                    model = cj.fit(cfg, u["train_pos"], key)
-                    cache = {}
+                    yield kind, cfg, shape, family, seed, unit_data(shape, family, seed)
+            print(f"  {kind} {shape} done ({time.time() - START:.0f}s)", flush=True)
 
-                    def fitter(fold, train):
-                        if fold not in cache:
-                            cache[fold] = cj.fit(cfg, train, key)
-                        return cache[fold]
 
-                    common = dict(groups=(u["train_ids"], u["train_ids"]), key=key, fold_fitter=fitter)
-                    variants = {"in-sample thesis": cj.fit_monitor(model, u["train_pos"], u["train_neg"], cross_fit=False)}
-                    for fs in ("thesis", "predictive"):
-                        for pw in ("full", "calibrated", "folds"):
-                            variants[f"{fs} {pw}"] = cj.fit_monitor(model, u["train_pos"], u["train_neg"], feature_set=fs, predict_with=pw, **common)
-                    for name, mon in variants.items():
-                        rows.append(dict(kind=kind, shape=shape, family=family, seed=seed, monitor=name, **_test_eval(mon, u)))
-                print(f"  {kind} {shape} done ({time.time() - START:.0f}s)", flush=True)
+def part_shift(args):
+    rows = []
+    for kind, cfg, shape, family, seed, u in units(args):
+        key = jax.random.PRNGKey(seed)
+        model = cj.fit(cfg, u["train_pos"], key)
+        cache = {}
+
+        def fitter(fold, train):
+            if fold not in cache:
+                cache[fold] = cj.fit(cfg, train, key)
+            return cache[fold]
+
+        common = dict(groups=(u["train_ids"], u["train_ids"]), key=key, fold_fitter=fitter)
+        variants = {"in-sample thesis": cj.fit_monitor(model, u["train_pos"], u["train_neg"], cross_fit=False)}
+        for fs in ("thesis", "predictive"):
+            for pw in ("full", "calibrated", "folds"):
+                variants[f"{fs} {pw}"] = cj.fit_monitor(model, u["train_pos"], u["train_neg"], feature_set=fs, predict_with=pw, **common)
+        for name, mon in variants.items():
+            rows.append(dict(kind=kind, shape=shape, family=family, seed=seed, monitor=name, **_test_eval(mon, u)))
     table(rows, ("kind", "monitor"), "fitted F1, best-threshold F1, gap, AUC (mean over shapes x families x repeats)")
     table(rows, ("kind", "family", "monitor"), "per family", monitors=("in-sample thesis", "thesis full", "thesis folds", "predictive folds"))
 
@@ -169,47 +176,33 @@ def part_shift(args):
 def part_kfree(args):
     rows = []
     ks = (3, 4, 5, 6, 7)
-    for kind, cfg in configs().items():
-        if kind not in args.kinds:
-            continue
-        for shape in args.shapes:
-            for family in args.families:
-                for seed in range(args.repeats):
-                    u = unit_data(shape, family, seed)
-                    res = cj.sweep(cfg, u["train_pos"], num_states=ks, seeds=(seed,))
-                    for fs in ("thesis", "predictive"):
-                        kf = cj.fit_monitor(res, u["train_pos"], u["train_neg"], groups=(u["train_ids"], u["train_ids"]), feature_set=fs)
-                        for k in ks:
-                            rows.append(dict(kind=kind, features=fs, monitor=f"K={k}", **_test_eval(kf.member(k), u)))
-                        rows.append(dict(kind=kind, features=fs, monitor="K-free ensemble", **_test_eval(kf, u)))
-                        rows.append(dict(kind=kind, features=fs, monitor="K-free select", **_test_eval(kf.replace(combine="select"), u)))
-                print(f"  {kind} {shape} done ({time.time() - START:.0f}s)", flush=True)
+    for kind, cfg, shape, family, seed, u in units(args):
+        res = cj.sweep(cfg, u["train_pos"], num_states=ks, seeds=(seed,))
+        for fs in ("thesis", "predictive"):
+            kf = cj.fit_monitor(res, u["train_pos"], u["train_neg"], groups=(u["train_ids"], u["train_ids"]), feature_set=fs)
+            for k in ks:
+                rows.append(dict(kind=kind, features=fs, monitor=f"K={k}", **_test_eval(kf.member(k), u)))
+            rows.append(dict(kind=kind, features=fs, monitor="K-free ensemble", **_test_eval(kf, u)))
+            rows.append(dict(kind=kind, features=fs, monitor="K-free select", **_test_eval(kf.replace(combine="select"), u)))
     table(rows, ("kind", "features", "monitor"), "monitors over K and the K-free monitor (fitted F1 etc.)")
 
 
 def part_alarm(args):
     rows = []
-    for kind, cfg in configs().items():
-        if kind not in args.kinds:
-            continue
-        for shape in args.shapes:
-            for family in args.families:
-                for seed in range(args.repeats):
-                    u = unit_data(shape, family, seed)
-                    key = jax.random.PRNGKey(seed)
-                    model = cj.fit(cfg, u["train_pos"], key)
-                    mon = cj.fit_monitor(model, u["train_pos"], u["train_neg"], feature_set="predictive", groups=(u["train_ids"], u["train_ids"]), key=key)
-                    ok = cj.monitor_online(mon, u["test_pos"])
-                    bad = cj.monitor_online(mon, u["test_neg"])
-                    depart = u["test_depart"]
-                    for name, field in (("deviation", "deviation_alarm"), ("settled", "settled_alarm"), ("first prefix", "first_alarm")):
-                        a_ok, a_bad = np.asarray(getattr(ok, field)), np.asarray(getattr(bad, field))
-                        fired = a_bad >= 0
-                        delay = (a_bad - depart)[fired]
-                        rows.append(dict(kind=kind, family=family, alarm=name, false_alarm=float(np.mean(a_ok >= 0)),
-                                         detected=float(np.mean(fired)), delay=float(np.mean(delay)) if delay.size else np.nan,
-                                         early=float(np.mean(delay < 0)) if delay.size else np.nan))
-                print(f"  {kind} {shape} done ({time.time() - START:.0f}s)", flush=True)
+    for kind, cfg, shape, family, seed, u in units(args):
+        key = jax.random.PRNGKey(seed)
+        model = cj.fit(cfg, u["train_pos"], key)
+        mon = cj.fit_monitor(model, u["train_pos"], u["train_neg"], feature_set="predictive", groups=(u["train_ids"], u["train_ids"]), key=key)
+        ok = cj.monitor_online(mon, u["test_pos"])
+        bad = cj.monitor_online(mon, u["test_neg"])
+        depart = u["test_depart"]
+        for name, field in (("deviation", "deviation_alarm"), ("settled", "settled_alarm"), ("first prefix", "first_alarm")):
+            a_ok, a_bad = np.asarray(getattr(ok, field)), np.asarray(getattr(bad, field))
+            fired = a_bad >= 0
+            delay = (a_bad - depart)[fired]
+            rows.append(dict(kind=kind, family=family, alarm=name, false_alarm=float(np.mean(a_ok >= 0)),
+                             detected=float(np.mean(fired)), delay=float(np.mean(delay)) if delay.size else np.nan,
+                             early=float(np.mean(delay < 0)) if delay.size else np.nan))
     table(rows, ("kind", "family", "alarm"), "online alarms: false-alarm rate on test successes, detection rate and delay (keyframes after the departure) on test near-misses")
 
 
