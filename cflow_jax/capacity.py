@@ -37,12 +37,12 @@ from cflow_jax import inference
 from cflow_jax.data.demos import Demos
 from cflow_jax.em import _standardized, em_continue, em_init, em_result, fit_standardizer, initial_model
 from cflow_jax.emissions.base import HMMConfig
-from cflow_jax.emissions.flow_capacity import capacity_from_level, level_config
+from cflow_jax.emissions.flow_capacity import LEVEL_FIELDS, capacity_from_level, level_config
 from cflow_jax.hmm import HMM, emission_log_likes
 
 Array = jax.Array
 
-__all__ = ["CapacitySelection", "demo_folds", "fit_auto_capacity", "uses_auto_capacity"]
+__all__ = ["CapacitySelection", "demo_folds", "fit_auto_capacity", "search"]
 
 
 @struct.dataclass
@@ -59,11 +59,6 @@ class CapacitySelection:
     held_out: Array
     chosen: Array
     num_folds: int = struct.field(pytree_node=False, default=0)
-
-
-def uses_auto_capacity(config: HMMConfig) -> bool:
-    """Whether ``cj.fit`` chooses this config's capacity on held-out demonstrations."""
-    return getattr(config, "capacity", "fixed") == "auto"
 
 
 def searched_levels(config: HMMConfig) -> tuple:
@@ -142,7 +137,7 @@ def search(config: HMMConfig, shared: dict, key, state_mask, folds: np.ndarray, 
 
     config: a flow config (capacity="auto"); shared: ``shared_data``; state_mask: (K,) bool;
     folds: (R,) ``demo_folds``. Returns (model with capacity="fixed" at the chosen level and
-    info.capacity set, its level tuple).
+    info.capacity set, its per-sequence training log-likelihoods (R,) in data units).
     """
     strategy = default_strategy() if strategy is None else strategy
     if strategy not in ("vmap", "loop"):
@@ -154,11 +149,11 @@ def search(config: HMMConfig, shared: dict, key, state_mask, folds: np.ndarray, 
     if num_folds < 2:
         warnings.warn(
             "capacity='auto' needs at least 2 demonstrations to hold one out; fitting the config's own "
-            f"capacity (flow_gate={getattr(config, 'flow_gate', 1.0)}, input_noise={config.input_noise}, "
+            f"capacity (flow_gate={config.flow_gate}, input_noise={config.input_noise}, "
             f"scale_bound={config.scale_bound}); pass groups= with demo ids, or set capacity='fixed' to silence this",
             stacklevel=4,
         )
-        levels = ((getattr(config, "flow_gate", 1.0), config.input_noise, config.scale_bound, config.weight_decay),)
+        levels = (tuple(getattr(config, f) for f in LEVEL_FIELDS),)
         scores, chosen = np.full(1, np.nan), 0
     else:
         levels = searched_levels(config)
@@ -171,7 +166,7 @@ def search(config: HMMConfig, shared: dict, key, state_mask, folds: np.ndarray, 
         ll = np.asarray(ll, np.float64).reshape(num_folds, len(levels), -1)
         scores = _scores(ll, folds, np.asarray(shared["lengths"]))
         chosen = int(np.argmax(scores))
-    model, _ = _member_jit(base, key, state_mask, jnp.ones(folds.shape, dtype), jnp.asarray(levels[chosen], dtype), shared)
+    model, train_ll = _member_jit(base, key, state_mask, jnp.ones(folds.shape, dtype), jnp.asarray(levels[chosen], dtype), shared)
     selection = CapacitySelection(
         levels=jnp.asarray(levels, dtype),
         held_out=jnp.asarray(scores, dtype),
@@ -179,7 +174,7 @@ def search(config: HMMConfig, shared: dict, key, state_mask, folds: np.ndarray, 
         num_folds=max(num_folds, 1),
     )
     model = model.replace(config=base.replace(**level_config(base, levels[chosen])), info=model.info.replace(capacity=selection))
-    return model, levels[chosen]
+    return model, train_ll
 
 
 def fit_auto_capacity(config: HMMConfig, demos: Demos, key, groups=None, strategy: str | None = None) -> HMM:

@@ -112,8 +112,7 @@ def _fit(args) -> int:
         cfg = cfg.replace(max_iters=args.max_iters)
     try:
         # A progress bar's host callback keeps jax from caching the EM program across runs.
-        auto = getattr(cfg, "capacity", "fixed") == "auto"
-        model = cj.fit(cfg, demos, key=args.seed, progress=args.progress, groups=np.asarray(groups) if auto else None)
+        model = cj.fit(cfg, demos, key=args.seed, progress=args.progress, groups=np.asarray(groups) if cfg.chooses_capacity else None)
         cj.save(model, args.out, overwrite=args.overwrite)
     except (FileExistsError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None

@@ -356,7 +356,7 @@ def fit(
     if init_model is None:
         warn_few_demos(len(demos))
     selection = None
-    if getattr(config, "capacity", "fixed") == "auto":
+    if config.chooses_capacity:
         if init_model is not None:
             config = config.replace(capacity="fixed")
         else:

@@ -265,6 +265,9 @@ def _mean_log_likelihood(model: HMM, x: Array, lengths: Array) -> Array:
     return jnp.mean(lm)
 
 
+_mean_log_likelihood_jit = jax.jit(_mean_log_likelihood)
+
+
 def _member_init(config, key, state_mask, shared):
     z, lengths, shift, scale = shared["z"], shared["lengths"], shared["shift"], shared["scale"]
     k_init, k_em = jax.random.split(key)  # as cj.fit does with key=PRNGKey(seed)
@@ -385,7 +388,7 @@ def sweep(
         check_num_states(k, demos)
     k_max = max(num_states)
     config = cfg.replace(num_states=k_max)
-    if getattr(cfg, "capacity", "fixed") == "auto":
+    if cfg.chooses_capacity:
         return _auto_capacity_sweep(config, demos, num_states, seeds, held_out, groups, progress)
     if groups is not None:
         raise ValueError("groups is used only by capacity='auto' flow configs")
@@ -477,12 +480,12 @@ def _auto_capacity_sweep(config: HMMConfig, demos: Demos, num_states, seeds, hel
     with progress_bar(len(num_states) * len(seeds), enabled=progress, desc=f"sweep {type(config).__name__} (capacity auto)") as bar:
         for k in num_states:
             for seed in seeds:
-                model, _ = capacity.search(config, shared, jax.random.PRNGKey(int(seed)), np.arange(config.num_states) < k, folds)
+                model, train_ll = capacity.search(config, shared, jax.random.PRNGKey(int(seed)), np.arange(config.num_states) < k, folds)
                 model = model.replace(config=config)
                 members.append(model)
-                train.append(_mean_log_likelihood(model, shared["x"], shared["lengths"]))
+                train.append(jnp.mean(train_ll))
                 if held_out is not None:
-                    held.append(_mean_log_likelihood(model, held_x, held_out.lengths))
+                    held.append(_mean_log_likelihood_jit(model, held_x, held_out.lengths))
                 if bar is not None:
                     bar.update(1)
     shape = (len(num_states), len(seeds))

@@ -67,6 +67,11 @@ class HMMConfig:
         if self.init not in ("segments", "kmeans"):
             raise ValueError(f"init must be 'segments' or 'kmeans'; got {self.init!r}")
 
+    @property
+    def chooses_capacity(self) -> bool:
+        """Whether ``cj.fit`` chooses this model's capacity on held-out demos (flow kinds with capacity="auto")."""
+        return getattr(self, "capacity", "fixed") == "auto"
+
     def replace(self, **changes) -> "HMMConfig":
         return dataclasses.replace(self, **changes)
 

@@ -37,7 +37,7 @@ def model_config(kind: str, num_states: int) -> HMMConfig:
 
 def chooses_capacity(kind: str) -> bool:
     """Whether the kind's config chooses its capacity on held-out demos (capacity="auto")."""
-    return kind in MODEL_KINDS and getattr(model_config(kind, 2), "capacity", "fixed") == "auto"
+    return kind in MODEL_KINDS and model_config(kind, 2).chooses_capacity
 
 
 def check_kinds(kinds) -> tuple[str, ...]:
@@ -146,6 +146,6 @@ def fit_over_k(kind: str, demos, num_states, seed: int, progress: bool = False, 
         models = {k: None if like[k] is None else cj.fit(like[k].config, demos, key=key) for k in num_states}
         return FittedOverK(models, feature_set=feature_set, train=demos)
     cfg = model_config(kind, max(num_states))
-    groups = groups if getattr(cfg, "capacity", "fixed") == "auto" else None
+    groups = groups if cfg.chooses_capacity else None
     res = cj.sweep(cfg, demos, num_states=num_states, seeds=(seed,), progress=progress, groups=groups)
     return FittedOverK({k: res.model(num_states=k, seed=seed) for k in num_states}, res, feature_set=feature_set, train=demos)
