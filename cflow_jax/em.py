@@ -17,6 +17,7 @@ import numpy as np
 from jax import lax
 
 from cflow_jax import inference
+from cflow_jax._memory_maps import release_if_crowded
 from cflow_jax._progress import progress_callback, progress_bar
 from cflow_jax._validation import as_demos, as_key, check_feature_dim, check_fit_trace, check_num_states, is_integer, warn_few_demos
 from cflow_jax.data.demos import Demos
@@ -352,6 +353,7 @@ def fit(
     demos = as_demos(demos)
     check_num_states(config.num_states, demos)
     freeze = _validate_freeze(freeze)
+    release_if_crowded()
     key = as_key(key)
     if init_model is None:
         warn_few_demos(len(demos))

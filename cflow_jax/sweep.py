@@ -29,6 +29,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from cflow_jax import inference
+from cflow_jax._memory_maps import release_if_crowded
 from cflow_jax._progress import progress_bar
 from cflow_jax._validation import as_demos, check_feature_dim, check_num_states, warn_identical_seeds
 from cflow_jax.data.demos import Demos
@@ -386,6 +387,7 @@ def sweep(
     warn_identical_seeds(cfg, seeds)
     for k in num_states:
         check_num_states(k, demos)
+    release_if_crowded()
     k_max = max(num_states)
     config = cfg.replace(num_states=k_max)
     if cfg.chooses_capacity:

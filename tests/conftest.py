@@ -78,3 +78,13 @@ def grid_density(log_prob_fn, half_width: float, num: int):
     grid = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
     dens = np.exp(np.asarray(jax.jit(log_prob_fn)(jnp.asarray(grid))))
     return grid, dens, (g[1] - g[0]) ** 2
+
+
+@pytest.fixture(autouse=True)
+def _release_compiled_programs():
+    """A worker runs hundreds of tests and compiles thousands of programs: keep it under the
+    kernel's memory-map limit, where XLA's CPU compiler would segfault (cflow_jax._memory_maps)."""
+    yield
+    from cflow_jax._memory_maps import release_if_crowded
+
+    release_if_crowded(fraction=0.3)
