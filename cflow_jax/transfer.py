@@ -5,13 +5,24 @@ keyframes through the source model's states, moving the state that explains a ke
 toward it or adding a new state where none does, then fix the emissions and learn the
 initial, transition and end probabilities by Baum-Welch.
 
+Two changes to the thesis' algorithm, both switchable back to it:
+  * A covariance floor (``covariance_floor``, default 0.5): the update
+    Z <- (1 - alpha) Z + alpha d d^T shrinks a state by (1 - alpha) in every direction the
+    keyframe offset d does not touch, so after a few updates the next keyframe no longer
+    reaches the state and opens a new one (measured: 5 source states grew to 9.7 on one
+    target demo). Every state's covariance is kept >= floor x its reference covariance
+    (the source covariance, or the one a new state opened with) in the Loewner order:
+    eigenvalues of L^-1 Z L^-T (R = L L^T the reference) are raised to the floor.
+    ``covariance_floor=0`` is the thesis' update.
+  * ``transitions="drop"`` (default) is the thesis: the source's initial, transition and
+    end probabilities are dropped and Baum-Welch starts from uniform ones; "mix" starts
+    from ``SOURCE_WEIGHT`` x the source's (zero on new states) + the rest uniform.
+
 ``fine_tune`` (any model kind, C-FlowHMM in particular): continue EM on the target demos
 from the source model's parameters, keeping the source's standardisation.
 """
 
 from __future__ import annotations
-
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -19,109 +30,27 @@ import numpy as np
 
 from cflow_jax import em
 from cflow_jax._validation import as_demos, as_key, check_feature_dim, check_fit_trace, check_int
-from cflow_jax.data.demos import Demos
 from cflow_jax.emissions.gaussian import GaussianHMMConfig, GaussianParams
 from cflow_jax.hmm import HMM
+from cflow_jax.state_traversal import DEFAULT_COVARIANCE_FLOOR, DEFAULT_COVERAGE, TraversalResult, default_log_prob_threshold, traverse_states
 
 __all__ = [
+    "DEFAULT_COVARIANCE_FLOOR",
     "DEFAULT_COVERAGE",
     "TraversalResult",
     "default_log_prob_threshold",
     "fine_tune",
     "state_traversal_transfer",
+    "traverse_source_states",
     "traverse_states",
 ]
 
-DEFAULT_COVERAGE = 0.99
-"""Coverage of the default State Traversal threshold (see ``default_log_prob_threshold``)."""
-
 SOURCE_WEIGHT = 0.5
-"""Starting probabilities of the transferred model's Baum-Welch: this share from the source
-model (zero on the new states) and the rest uniform over all states, so that every
-probability starts positive (EM never revives a zero) and the source's structure is kept."""
+"""With ``transitions="mix"``: starting probabilities of the transferred model's Baum-Welch
+take this share from the source model (zero on the new states) and the rest uniform over
+all states, so that every probability starts positive (EM never revives a zero)."""
 
-
-def _gaussian_log_pdf(x: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
-    """log N(x; mu_k, Z_k) for all k. (D,), (K, D), (K, D, D) -> (K,), float64."""
-    d = x.shape[0]
-    diff = x[None, :] - means
-    sol = np.linalg.solve(covs, diff[:, :, None])[:, :, 0]
-    _, logdet = np.linalg.slogdet(covs)
-    return -0.5 * (np.sum(diff * sol, axis=1) + logdet + d * np.log(2 * np.pi))
-
-
-def default_log_prob_threshold(means, covariances, coverage: float = DEFAULT_COVERAGE) -> float:
-    """The default State Traversal threshold, in the data's units.
-
-    A keyframe counts as explained by a state when its log-density there is at least what
-    the broadest state (largest covariance determinant) gives on its own ``coverage``
-    contour: min_k log N at Mahalanobis radius^2 = chi2.ppf(coverage, D), i.e.
-    min_k [-chi2.ppf(coverage, D) / 2 - log det(2 pi Z_k) / 2]. For 0.99 a keyframe inside
-    the 99 % ellipsoid of any state is explained by it; one far from every state is not.
-    means: (K, D), covariances: (K, D, D).
-    """
-    means = np.asarray(means, np.float64)
-    covs = np.asarray(covariances, np.float64)
-    d = means.shape[1]
-    from scipy.stats import chi2  # scipy.stats costs ~0.5 s to import: only when needed
-
-    r2 = chi2.ppf(coverage, d)
-    _, logdet = np.linalg.slogdet(covs)
-    return float(np.min(-0.5 * r2 - 0.5 * (logdet + d * np.log(2 * np.pi))))
-
-
-class TraversalResult(NamedTuple):
-    """Outcome of the traversal (data units, float64).
-
-    means: (K', D); covariances: (K', D, D); the first K rows are the source states.
-    events: one (demo index, keyframe index, state, "update" | "new") per keyframe.
-    num_source_states: K.
-    """
-
-    means: np.ndarray
-    covariances: np.ndarray
-    events: list
-    num_source_states: int
-
-
-def traverse_states(means, covariances, sequences, alpha: float, log_prob_threshold: float, assign: str = "keyframe") -> TraversalResult:
-    """The emission part of Algorithm 1, in numpy (sequential, with a growing state set).
-
-    For each keyframe kf of each sequence, in order, with the best state b = argmax_k log N(kf; mu_k, Z_k):
-    if log N(kf; mu_b, Z_b) >= log_prob_threshold (update)
-        mu_b <- mu_b + alpha (kf - mu_b);  Z_b <- Z_b + alpha ((mu_b - kf)(mu_b - kf)^T - Z_b)
-        (the covariance uses the updated mean, as the thesis writes)
-    else (new state)
-        mu = kf, Z = the mean of the covariances of the states at that moment.
-    assign="keyframe": log-probs are computed against the current states before each
-    keyframe. assign="demo": the thesis' literal order, log-probs of a whole demo computed
-    once against the states as they stand at its start (states added during the demo are
-    not candidates for its later keyframes; the one a keyframe picks is updated in place).
-    """
-    if assign not in ("keyframe", "demo"):
-        raise ValueError(f"assign must be 'keyframe' or 'demo'; got {assign!r}")
-    mus = [np.array(m, np.float64) for m in np.asarray(means, np.float64)]
-    zs = [np.array(z, np.float64) for z in np.asarray(covariances, np.float64)]
-    num_source = len(mus)
-    events = []
-    for r, seq in enumerate(sequences):
-        seq = np.asarray(seq, np.float64)
-        if assign == "demo":
-            table = np.stack([_gaussian_log_pdf(kf, np.stack(mus), np.stack(zs)) for kf in seq])
-        for t, kf in enumerate(seq):
-            log_probs = table[t] if assign == "demo" else _gaussian_log_pdf(kf, np.stack(mus), np.stack(zs))
-            best = int(np.argmax(log_probs))
-            if log_probs[best] >= log_prob_threshold:
-                mus[best] = mus[best] + alpha * (kf - mus[best])
-                diff = (mus[best] - kf)[:, None]
-                zs[best] = zs[best] + alpha * (diff @ diff.T - zs[best])
-                events.append((r, t, best, "update"))
-            else:
-                new_cov = np.mean(np.stack(zs), axis=0)
-                mus.append(kf.copy())
-                zs.append(new_cov)
-                events.append((r, t, len(mus) - 1, "new"))
-    return TraversalResult(np.stack(mus), np.stack(zs), events, num_source)
+TRANSITIONS = ("drop", "mix")
 
 
 def _mixed_log_probs(source_probs: np.ndarray, size: int) -> np.ndarray:
@@ -142,6 +71,38 @@ def _check_source_gaussian(source_model) -> None:
         )
 
 
+def _source_gaussians(source_model: HMM) -> tuple[np.ndarray, np.ndarray]:
+    """The active source states' means (K, D) and covariances (K, D, D) in the data's units."""
+    active = np.asarray(source_model.state_mask)
+    shift = np.asarray(source_model.shift, np.float64)
+    scale = np.asarray(source_model.scale, np.float64)
+    means_z = np.asarray(source_model.emission.means, np.float64)[active]
+    covs_z = np.asarray(source_model.emission.covariances, np.float64)[active]
+    return means_z * scale + shift, covs_z * scale[None, :, None] * scale[None, None, :]
+
+
+def traverse_source_states(
+    source_model: HMM,
+    target_demos,
+    alpha: float = 0.3,
+    log_prob_threshold: float | None = None,
+    assign: str = "keyframe",
+    covariance_floor: float = DEFAULT_COVARIANCE_FLOOR,
+) -> TraversalResult:
+    """The traversal step of ``state_traversal_transfer`` alone: its TraversalResult (states
+    in the data's units, one event per keyframe), e.g. to count updates and new states.
+    Arguments as in ``state_traversal_transfer``."""
+    _check_source_gaussian(source_model)
+    if not (0.0 < float(alpha) <= 1.0):
+        raise ValueError(f"alpha must lie in (0, 1]; got {alpha!r}")
+    target = as_demos(target_demos)
+    check_feature_dim(source_model.num_features, target)
+    means_x, covs_x = _source_gaussians(source_model)
+    if log_prob_threshold is None:
+        log_prob_threshold = default_log_prob_threshold(means_x, covs_x)
+    return traverse_states(means_x, covs_x, target.to_sequences(), float(alpha), float(log_prob_threshold), assign, covariance_floor)
+
+
 def state_traversal_transfer(
     source_model: HMM,
     target_demos,
@@ -150,6 +111,8 @@ def state_traversal_transfer(
     key=None,
     max_iters: int | None = None,
     assign: str = "keyframe",
+    covariance_floor: float = DEFAULT_COVARIANCE_FLOOR,
+    transitions: str = "drop",
 ) -> HMM:
     """State Traversal Transfer (thesis Algorithm 1) of a Gaussian HMM to target demos.
 
@@ -159,46 +122,45 @@ def state_traversal_transfer(
     alpha: step size in (0, 1] of the mean and covariance updates.
     log_prob_threshold: a keyframe whose best state log-density (data units) is below it
         opens a new state. Default: ``default_log_prob_threshold`` of the source states
-        (the log-density of the broadest source state on its 99 % contour).
+        (the log-density of the broadest source state on its 99 % contour). -inf: no new
+        state; +inf: every keyframe opens one.
     key: an int seed or a PRNGKey of the Baum-Welch run; max_iters: its cap (default the source config's).
     assign: "keyframe" (default) or "demo", see ``traverse_states``.
+    covariance_floor: in [0, 1], each traversed covariance stays >= this fraction of its
+        reference (module docstring; 0 = the thesis' update).
+    transitions: "drop" (default, the thesis: Baum-Welch starts from uniform initial,
+        transition and end probabilities) or "mix" (starts from the source's mixed with
+        uniform, ``SOURCE_WEIGHT``).
     Returns a Gaussian HMM with K' >= K states (source states first, then the new ones) in
     the source's standardisation; its emissions are the traversed ones and its initial,
     transition and end probabilities are fitted on the target demos by EM with the
-    emissions frozen, starting from the source's probabilities mixed with uniform
-    (``SOURCE_WEIGHT``). ``model.info`` is that EM's FitInfo.
+    emissions frozen. ``model.info`` is that EM's FitInfo.
     """
-    _check_source_gaussian(source_model)
-    if not (0.0 < float(alpha) <= 1.0):
-        raise ValueError(f"alpha must lie in (0, 1]; got {alpha!r}")
+    if transitions not in TRANSITIONS:
+        raise ValueError(f"transitions must be one of {TRANSITIONS}; got {transitions!r}")
+    result = traverse_source_states(source_model, target_demos, alpha, log_prob_threshold, assign, covariance_floor)
     target = as_demos(target_demos)
-    check_feature_dim(source_model.num_features, target)
-
-    active = np.asarray(source_model.state_mask)
-    shift = np.asarray(source_model.shift, np.float64)
-    scale = np.asarray(source_model.scale, np.float64)
-    means_z = np.asarray(source_model.emission.means, np.float64)[active]
-    covs_z = np.asarray(source_model.emission.covariances, np.float64)[active]
-    means_x = means_z * scale + shift
-    covs_x = covs_z * scale[None, :, None] * scale[None, None, :]
-    if log_prob_threshold is None:
-        log_prob_threshold = default_log_prob_threshold(means_x, covs_x)
-    log_prob_threshold = float(log_prob_threshold)
-
-    result = traverse_states(means_x, covs_x, target.to_sequences(), float(alpha), log_prob_threshold, assign)
     k_new = result.means.shape[0]
 
     # Back to the source's standardised units.
+    shift = np.asarray(source_model.shift, np.float64)
+    scale = np.asarray(source_model.scale, np.float64)
     new_means_z = (result.means - shift) / scale
     new_covs_z = result.covariances / scale[None, :, None] / scale[None, None, :]
     new_covs_z = 0.5 * (new_covs_z + np.swapaxes(new_covs_z, -1, -2))
     trils = _cholesky(new_covs_z)
 
-    initial = np.asarray(source_model.initial_probs, np.float64)[active]
-    transition = np.asarray(source_model.transition_matrix, np.float64)[np.ix_(active, active)]
-    end = np.asarray(source_model.end_probs, np.float64)[active]
-    trans_new = np.full((k_new, k_new), 1.0 / k_new)
-    trans_new[: len(initial)] = np.exp(_mixed_log_probs(transition, k_new))
+    if transitions == "drop":
+        log_initial = log_end = np.full(k_new, -np.log(k_new))
+        log_trans = np.full((k_new, k_new), -np.log(k_new))
+    else:
+        active = np.asarray(source_model.state_mask)
+        initial = np.asarray(source_model.initial_probs, np.float64)[active]
+        transition = np.asarray(source_model.transition_matrix, np.float64)[np.ix_(active, active)]
+        end = np.asarray(source_model.end_probs, np.float64)[active]
+        trans_new = np.full((k_new, k_new), 1.0 / k_new)
+        trans_new[: len(initial)] = np.exp(_mixed_log_probs(transition, k_new))
+        log_initial, log_trans, log_end = _mixed_log_probs(initial, k_new), np.log(trans_new), _mixed_log_probs(end, k_new)
 
     dtype = source_model.shift.dtype
     config = source_model.config.replace(num_states=k_new)
@@ -206,9 +168,9 @@ def state_traversal_transfer(
         config = config.replace(max_iters=check_int(max_iters, "max_iters", 1))
     model = HMM(
         config=config,
-        log_initial=jnp.asarray(_mixed_log_probs(initial, k_new), dtype),
-        log_transition=jnp.asarray(np.log(trans_new), dtype),
-        log_end=jnp.asarray(_mixed_log_probs(end, k_new), dtype),
+        log_initial=jnp.asarray(log_initial, dtype),
+        log_transition=jnp.asarray(log_trans, dtype),
+        log_end=jnp.asarray(log_end, dtype),
         emission=GaussianParams(jnp.asarray(new_means_z, dtype), jnp.asarray(trils, dtype)),
         shift=source_model.shift,
         scale=source_model.scale,

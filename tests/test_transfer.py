@@ -6,7 +6,7 @@ import pytest
 
 import cflow_jax as cj
 from cflow_jax.emissions.base import HMMConfig
-from cflow_jax.transfer import default_log_prob_threshold, traverse_states
+from cflow_jax.transfer import DEFAULT_COVARIANCE_FLOOR, default_log_prob_threshold, traverse_source_states, traverse_states
 
 LOG_2PI = np.log(2 * np.pi)
 
@@ -69,7 +69,7 @@ def test_state_traversal_transfer_model(rng):
     source = two_state_source()
     target = TARGET + [np.array([[0.2, 0.1], [5.1, 5.2], [9.8, 0.4]])]
     # the last demo moves the states again; compute what the traversal gives and compare
-    expected = traverse_states([[0.0, 0.0], [10.0, 0.0]], [np.eye(2), np.eye(2)], target, 0.3, -6.0)
+    expected = traverse_states([[0.0, 0.0], [10.0, 0.0]], [np.eye(2), np.eye(2)], target, 0.3, -6.0, covariance_floor=DEFAULT_COVARIANCE_FLOOR)
     model = cj.state_traversal_transfer(source, target, alpha=0.3, log_prob_threshold=-6.0, key=jax.random.PRNGKey(0))
     assert model.num_states == 3 and isinstance(model.config, cj.GaussianHMMConfig)
     np.testing.assert_allclose(means_x(model), expected.means, atol=1e-5)
@@ -97,7 +97,7 @@ def test_transfer_undoes_the_source_standardisation(rng):
     target = [np.array([[101.0, -49.0], [112.0, -39.0], [150.0, 0.0]])]
     m_x, c_x = means_x(source), covariances_x(source)
     thr = default_log_prob_threshold(m_x, c_x)
-    expected = traverse_states(m_x, c_x, target, 0.3, thr)
+    expected = traverse_states(m_x, c_x, target, 0.3, thr, covariance_floor=DEFAULT_COVARIANCE_FLOOR)
     assert [e[3] for e in expected.events] == ["update", "update", "new"]
     model = cj.state_traversal_transfer(source, target)  # default threshold
     np.testing.assert_allclose(means_x(model), expected.means, rtol=1e-5, atol=1e-3)
@@ -127,6 +127,74 @@ def test_transfer_errors():
         cj.state_traversal_transfer(source, [np.zeros((3, 3))])
     with pytest.raises(ValueError, match="assign"):
         cj.state_traversal_transfer(source, TARGET, assign="batch")
+    with pytest.raises(ValueError, match="covariance_floor must lie in"):
+        cj.state_traversal_transfer(source, TARGET, covariance_floor=1.5)
+    with pytest.raises(ValueError, match="transitions must be one of"):
+        cj.state_traversal_transfer(source, TARGET, transitions="keep")
+
+
+def relative_eigenvalues(cov, ref):
+    """Eigenvalues of L^-1 cov L^-T, ref = L L^T."""
+    chol = np.linalg.cholesky(ref)
+    w = np.linalg.solve(chol, np.linalg.solve(chol, cov).T).T
+    return np.linalg.eigvalsh(0.5 * (w + w.T))
+
+
+@pytest.mark.parametrize("floor", [0.2, 0.5, 0.9])
+def test_the_floor_keeps_every_traversed_covariance_above_it(floor):
+    rng = np.random.default_rng(int(floor * 10))
+    a = rng.normal(size=(3, 3, 3))
+    covs = a @ np.swapaxes(a, 1, 2) + 0.1 * np.eye(3)
+    means = rng.normal(scale=5.0, size=(3, 3))
+    # keyframes along one direction near each state: the thesis' update shrinks the others
+    seqs = [means[rng.integers(3)] + np.outer(rng.normal(size=6), [1.0, 0.0, 0.0]) for _ in range(8)]
+    kw = dict(alpha=0.4, log_prob_threshold=-np.inf)
+    floored = traverse_states(means, covs, seqs, covariance_floor=floor, **kw)
+    thesis = traverse_states(means, covs, seqs, **kw)
+    assert len(floored.means) == 3  # -inf: no new state
+    lows = [relative_eigenvalues(z, ref).min() for z, ref in zip(floored.covariances, covs)]
+    assert min(lows) >= floor - 1e-9
+    assert all(np.linalg.eigvalsh(z).min() > 0 for z in floored.covariances)
+    # control arm: without the floor some state shrinks below it
+    assert min(relative_eigenvalues(z, ref).min() for z, ref in zip(thesis.covariances, covs)) < floor
+
+
+def test_new_states_keep_a_floor_relative_to_the_covariance_they_opened_with():
+    source = two_state_source()
+    far = [np.array([[50.0, 50.0]] + [[50.0 + d, 50.0] for d in (0.5, -0.5, 0.3, -0.3, 0.1)])]
+    res = traverse_source_states(source, far, alpha=0.5, log_prob_threshold=-6.0, covariance_floor=0.5)
+    assert res.events[0][3] == "new" and all(e[3] == "update" for e in res.events[1:])
+    # opened with the mean of the two unit covariances: I; the y direction never moves
+    assert relative_eigenvalues(res.covariances[2], np.eye(2)).min() == pytest.approx(0.5, abs=1e-9)
+
+
+def test_thresholds_minus_and_plus_infinity():
+    source = two_state_source()
+    keyframes = sum(len(t) for t in TARGET)
+    none_new = cj.state_traversal_transfer(source, TARGET, log_prob_threshold=-np.inf)
+    all_new = cj.state_traversal_transfer(source, TARGET, log_prob_threshold=np.inf)
+    assert none_new.num_states == 2 and all_new.num_states == 2 + keyframes
+    res = traverse_source_states(source, TARGET, log_prob_threshold=np.inf)
+    assert [e[3] for e in res.events] == ["new"] * keyframes
+
+
+def test_drop_transitions_forgets_the_source_and_mix_does_not():
+    source = two_state_source()
+    other = cj.gaussian_hmm([0.2, 0.8], [[0.3, 0.7], [0.6, 0.4]], [[0.0, 0.0], [10.0, 0.0]], [np.eye(2), np.eye(2)])
+    kw = dict(log_prob_threshold=-6.0, max_iters=3, key=0)
+    dropped = [cj.state_traversal_transfer(m, TARGET, transitions="drop", **kw) for m in (source, other)]
+    mixed = [cj.state_traversal_transfer(m, TARGET, transitions="mix", **kw) for m in (source, other)]
+    # trace[0]: the log-likelihood of Baum-Welch's starting model on the target
+    start = lambda m: float(m.info.trace[0])  # noqa: E731
+    assert start(dropped[0]) == pytest.approx(start(dropped[1]), abs=1e-6)
+    assert abs(start(mixed[0]) - start(mixed[1])) > 1e-2
+    uniform = cj.log_likelihood(dropped[0].replace(log_transition=dropped[0].log_transition * 0 - np.log(3),
+                                                   log_initial=dropped[0].log_initial * 0 - np.log(3),
+                                                   log_end=dropped[0].log_end * 0 - np.log(3)), TARGET)
+    assert start(dropped[0]) == pytest.approx(float(np.mean(uniform)), abs=1e-5)
+    # "drop" is the default
+    default = cj.state_traversal_transfer(source, TARGET, **kw)
+    assert start(default) == pytest.approx(start(dropped[0]), abs=1e-7)
 
 
 def test_transfer_with_more_states_than_target_keyframes():
