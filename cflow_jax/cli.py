@@ -170,14 +170,21 @@ def _experiment(args) -> int:
     out = Path(args.out or f"results/{args.name}")
     if args.name == "transfer":
         protocol = transfer.FULL_TRANSFER_PROTOCOL if args.full else transfer.TransferProtocol()
+        changes = {}
         if args.repeats:
-            protocol = dataclasses.replace(protocol, repeats=args.repeats)
+            changes["repeats"] = args.repeats
         if args.num_states:
-            protocol = dataclasses.replace(protocol, num_states=tuple(args.num_states))
+            if len(args.num_states) != 1:
+                raise SystemExit("error: transfer takes one --num-states value (the K of every source and target model)")
+            changes["num_states"] = args.num_states[0]
         if args.pairs:
-            protocol = dataclasses.replace(protocol, pairs=tuple(tuple(p.split(":")) for p in args.pairs))
-        if args.traversal_steps:
-            protocol = dataclasses.replace(protocol, traversal_steps=args.traversal_steps)
+            changes["pairs"] = tuple(tuple(p.split(":")) for p in args.pairs)
+        if args.target_demos:
+            changes["target_demos"] = tuple(args.target_demos)
+        try:
+            protocol = dataclasses.replace(protocol, **changes)
+        except ValueError as e:
+            raise SystemExit(f"error: {e}") from None
         summary = transfer.run(protocol, out, resume=args.resume)
         print((out / "table.md").read_text())
     else:
@@ -233,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--families", nargs="+", choices=NEAR_MISS_FAMILIES, metavar="FAMILY",
                    help=f"monitoring: near-miss families to report (default all: {' '.join(NEAR_MISS_FAMILIES)})")
     p.add_argument("--pairs", nargs="+", help="transfer: SOURCE:TARGET shape pairs")
-    p.add_argument("--traversal-steps", type=int, help="transfer: State Traversal iterations (target demos 1..N)")
+    p.add_argument("--target-demos", nargs="+", type=int, help="transfer: numbers of target training demos (default 1 2 3)")
     p.set_defaults(func=_experiment)
 
     p = sub.add_parser("fit", help="fit a model on demos in a .npz or .csv file and save it")

@@ -88,6 +88,7 @@ def traverse_source_states(
     log_prob_threshold: float | None = None,
     assign: str = "keyframe",
     covariance_floor: float = DEFAULT_COVARIANCE_FLOOR,
+    coverage: float = DEFAULT_COVERAGE,
 ) -> TraversalResult:
     """The traversal step of ``state_traversal_transfer`` alone: its TraversalResult (states
     in the data's units, one event per keyframe), e.g. to count updates and new states.
@@ -99,7 +100,9 @@ def traverse_source_states(
     check_feature_dim(source_model.num_features, target)
     means_x, covs_x = _source_gaussians(source_model)
     if log_prob_threshold is None:
-        log_prob_threshold = default_log_prob_threshold(means_x, covs_x)
+        if not (0.0 < float(coverage) < 1.0):
+            raise ValueError(f"coverage must lie in (0, 1) (the share of a state's mass inside the contour that explains a keyframe); got {coverage!r}")
+        log_prob_threshold = default_log_prob_threshold(means_x, covs_x, float(coverage))
     return traverse_states(means_x, covs_x, target.to_sequences(), float(alpha), float(log_prob_threshold), assign, covariance_floor)
 
 
@@ -113,6 +116,7 @@ def state_traversal_transfer(
     assign: str = "keyframe",
     covariance_floor: float = DEFAULT_COVARIANCE_FLOOR,
     transitions: str = "drop",
+    coverage: float = DEFAULT_COVERAGE,
 ) -> HMM:
     """State Traversal Transfer (thesis Algorithm 1) of a Gaussian HMM to target demos.
 
@@ -121,9 +125,11 @@ def state_traversal_transfer(
     target_demos: Demos or a list of (T_i, D) arrays of the target skill.
     alpha: step size in (0, 1] of the mean and covariance updates.
     log_prob_threshold: a keyframe whose best state log-density (data units) is below it
-        opens a new state. Default: ``default_log_prob_threshold`` of the source states
-        (the log-density of the broadest source state on its 99 % contour). -inf: no new
-        state; +inf: every keyframe opens one.
+        opens a new state. Default: ``default_log_prob_threshold`` of the source states (the
+        log-density of the broadest source state on its ``coverage`` contour, 99 %). -inf:
+        no new state; +inf: every keyframe opens one.
+    coverage: in (0, 1), the contour of the default threshold; a larger coverage explains
+        keyframes farther from the states, so fewer open new ones.
     key: an int seed or a PRNGKey of the Baum-Welch run; max_iters: its cap (default the source config's).
     assign: "keyframe" (default) or "demo", see ``traverse_states``.
     covariance_floor: in [0, 1], each traversed covariance stays >= this fraction of its
@@ -138,7 +144,7 @@ def state_traversal_transfer(
     """
     if transitions not in TRANSITIONS:
         raise ValueError(f"transitions must be one of {TRANSITIONS}; got {transitions!r}")
-    result = traverse_source_states(source_model, target_demos, alpha, log_prob_threshold, assign, covariance_floor)
+    result = traverse_source_states(source_model, target_demos, alpha, log_prob_threshold, assign, covariance_floor, coverage)
     target = as_demos(target_demos)
     k_new = result.means.shape[0]
 

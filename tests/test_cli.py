@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
+from cflow_jax.experiments import transfer
 from cflow_jax.cli import main
 
 
@@ -274,32 +275,47 @@ def test_experiment_monitoring_writes_results_and_resumes(tmp_path, capsys):
 
 def test_experiment_transfer_tiny(tmp_path, capsys):
     out = tmp_path / "tr"
-    args = ["experiment", "transfer", "--pairs", "JShape:JShape_2", "--num-states", "3", "--repeats", "1", "--traversal-steps", "2", "--out", str(out)]
+    args = ["experiment", "transfer", "--pairs", "JShape:JShape_2", "--num-states", "3", "--repeats", "1", "--target-demos", "1", "2", "--out", str(out)]
     assert main(args) == 0
-    assert "fine-tune" in capsys.readouterr().out
+    assert "cross-fit f1" in capsys.readouterr().out
     summary = json.loads((out / "results.json").read_text())
-    ft = summary["fine-tune"]["3"]
-    assert set(ft) == {"cflow fine-tuned", "cflow target only", "hmm target only", "cflow source only"}
-    assert all(0.0 <= v["mean"] <= 1.0 for v in ft.values())
-    assert set(summary["traversal"]) == {"1", "2"}
-    # State Traversal with one target demo (repeat 0), recomputed through the public API.
+    assert set(summary["by_n"]) == {"1", "2"}
+    assert set(summary["by_n"]["1"]) == set(transfer.MODELS)
+    cells = [c for models in summary["by_n"].values() for m in models.values() for k, c in m.items() if k.endswith(("f1", "auc"))]
+    assert all(0.0 <= c["mean"] <= 1.0 for c in cells)
+    # Recomputed through the public API (repeat 0): the splits, State Traversal with one target
+    # demo and its in-sample monitor, and the cross-fitted monitor of the target-only Gaussian HMM.
     k_src, k_tgt, k_ssplit, k_order = jax.random.split(jax.random.PRNGKey(0), 4)
     src_train, _ = cj.datasets.train_test_split(cj.datasets.lasa_keyframes("JShape", k_src), k_ssplit, 0.3)
     target = cj.datasets.lasa_keyframes("JShape_2", k_tgt)
     order = np.asarray(jax.random.permutation(k_order, 7))
-    source = cj.fit(cj.GaussianHMMConfig(num_states=5), src_train.success, key=0)
+    source = cj.fit(cj.GaussianHMMConfig(num_states=3), src_train.success, key=0)
 
     def demos_of(ids):
-        return target.success[np.isin(target.success_ids, ids)], target.near_miss[np.isin(target.near_miss_ids, ids)]
+        s, n = np.isin(target.success_ids, ids), np.isin(target.near_miss_ids, ids)
+        return target.success[s], target.near_miss[n], target.success_ids[s], target.near_miss_ids[n]
 
-    (train_s, train_nm), (test_s, test_nm) = demos_of(order[:1]), demos_of(order[1:])
-    transferred = cj.state_traversal_transfer(source, train_s, key=0)
-    assert summary["traversal"]["1"]["transferred states"]["mean"] == transferred.num_states
-    mon = cj.fit_monitor(transferred, train_s, train_nm, features="2d", cross_fit=False)
+    train_s, train_nm, _, _ = demos_of(order[:1])
+    test_s, test_nm, _, _ = demos_of(order[3:])
     y_true = np.r_[np.ones(len(test_s)), np.zeros(len(test_nm))].astype(bool)
-    f1 = cj.metrics.macro_f1(y_true, np.r_[mon.predict(transferred, test_s), mon.predict(transferred, test_nm)])
-    assert summary["traversal"]["1"]["state traversal"]["mean"] == pytest.approx(f1, abs=1e-9)
-    assert (out / "table.md").exists() and (out / "transfer_fine-tune.png").exists()
+
+    def test_f1(mon):
+        return cj.metrics.macro_f1(y_true, np.r_[mon.predict(test_s), mon.predict(test_nm)])
+
+    transferred = cj.state_traversal_transfer(source, train_s, key=0)
+    stt = summary["by_n"]["1"]["state traversal"]
+    assert stt["states"]["mean"] == transferred.num_states
+    assert test_f1(cj.fit_monitor(transferred, train_s, train_nm, features="2d", cross_fit=False)) == pytest.approx(stt["in-sample f1"]["mean"], abs=1e-9)
+    two_s, two_nm, two_ids, two_nm_ids = demos_of(order[:2])
+    hmm = cj.fit(cj.GaussianHMMConfig(num_states=3), two_s, key=0)
+    mon = cj.fit_monitor(hmm, two_s, two_nm, features="2d", groups=(two_ids, two_nm_ids))
+    assert mon.info.num_refits == 2
+    assert test_f1(mon) == pytest.approx(summary["by_n"]["2"]["hmm target only"]["cross-fit f1"]["mean"], abs=1e-9)
+    assert (out / "table.md").exists() and (out / "transfer_cross-fit.png").exists() and (out / "transfer_in-sample.png").exists()
+    with pytest.raises(SystemExit, match="one --num-states"):
+        main(["experiment", "transfer", "--num-states", "3", "4", "--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit, match="source shape, target shape"):
+        main(["experiment", "transfer", "--pairs", "JShape", "--out", str(tmp_path / "x")])
 
 
 def test_summary_averages_scalars_and_ignores_traces():

@@ -238,3 +238,14 @@ def test_fine_tune_freeze_transitions(rng):
     assert not np.allclose(np.asarray(tuned.emission.means), np.asarray(source.emission.means))
     with pytest.raises(ValueError, match="features but the model"):
         cj.fine_tune(source, [np.zeros((4, 5))])
+
+
+def test_a_larger_coverage_opens_fewer_states():
+    source = two_state_source()
+    # keyframes at growing distances from state 0: 2.0 is inside the 99.9 % contour (radius 3.7) but not the 80 % one (1.8)
+    target = [np.array([[d, 0.0] for d in (0.5, 1.0, 2.0, 3.0, 4.5)])]
+    opened = {c: sum(e[3] == "new" for e in traverse_source_states(source, target, coverage=c, covariance_floor=0.0).events)
+              for c in (0.8, 0.99, 0.999)}
+    assert opened[0.8] > opened[0.99] >= opened[0.999]
+    with pytest.raises(ValueError, match="coverage must lie in"):
+        cj.state_traversal_transfer(source, target, coverage=1.0)

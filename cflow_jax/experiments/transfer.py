@@ -1,62 +1,82 @@
-"""Thesis 5.8.4 (fine-tune transfer of a C-FlowHMM) and chapter 4 (State Traversal
-iterations) on LASA pairs of similar shapes.
+"""Transfer with 1, 2, 3 target demonstrations (thesis chapter 4 and 5.8.4) on LASA pairs.
 
-Fine-tune: a C-FlowHMM fitted on 30 % of a source shape's demos is fine-tuned on 15 % of
-the target's (1 of 7 demos); it is compared with a Gaussian HMM and a C-FlowHMM trained on
-that 15 % alone. State Traversal: a Gaussian HMM of the source is transferred to the
-target with 1, 2, ... target demos (thesis Algorithm 1) and compared with a Gaussian HMM
-fitted on those demos alone. Every monitor is "2d" with near-miss negatives of the
-target's training demos; the score is test macro-F1 (target successes vs near-misses).
+One unit is (pair, repeat, n): source models (Gaussian HMM and C-FlowHMM, K states) are
+fitted on ``source_fraction`` of the source shape's demos; the target's 7 demos are put in a
+random order, the first n train and the last ``test_demos`` test (the same test demos for
+every n of a repeat). Models, each a procedure from the target training successes:
+
+  state traversal     State Traversal Transfer of the Gaussian source (defaults of the library)
+  hmm fine-tuned      EM on the target from the Gaussian source
+  cflow fine-tuned    EM on the target from the C-FlowHMM source
+  hmm target only     a Gaussian HMM fitted on the target alone
+  cflow target only   a C-FlowHMM fitted on the target alone (capacity chosen on held-out
+                      demos where there are two, else its own level)
+  hmm source only, cflow source only   the source models unchanged
+
+Monitors (2-D, logistic on the thesis' two features, the target's near-misses as
+negatives), every model the same way:
+  cross-fit   the model's procedure is rerun without each fold of the target training
+              successes; the classifier is trained on out-of-fold features and predicts with
+              the fold models. Folds: leave one demo out for n >= 2; with one demo, 3 folds over
+              its keyframe draws (every draw is a different keyframe subsampling of the same
+              trajectory, so held-out draws are closer to the training ones than a new demo
+              would be: every model trained on the target gets the same optimism, and the
+              source-only models are unaffected).
+  in-sample   the thesis: trained on the full model's features of its own training demos.
+Scores: test macro-F1 and ROC AUC (successes vs near-misses of the test demos), mean and
+95 % t interval over pairs x repeats. State Traversal also reports its state count and how
+many keyframes opened a state.
+
+Tuning and reporting are separate: the State Traversal defaults (covariance floor) were
+chosen on TUNE_PAIRS; the report pairs (``TransferProtocol.pairs``) were not looked at.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from cflow_jax import metrics
 from cflow_jax.data.lasa import LASA_NUM_DEMOS, LasaKeyframes, lasa_keyframes, train_test_split
-from cflow_jax.experiments.models import fit_over_k, model_config
+from cflow_jax.experiments.models import model_config
 from cflow_jax.experiments.monitoring import _progress
+from cflow_jax.experiments.monitoring_report import interval
 from cflow_jax.experiments.store import ResultStore, markdown_table, write_json
-from cflow_jax.monitor import fit_monitor_from_features, monitor_features
+
+MODELS = ("state traversal", "hmm fine-tuned", "cflow fine-tuned", "hmm target only", "cflow target only", "hmm source only", "cflow source only")
+MONITORS = ("cross-fit", "in-sample")
+TUNE_PAIRS = (("Multi_Models_1", "Multi_Models_2"), ("Multi_Models_3", "Multi_Models_4"))
+ONE_DEMO_FOLDS = 3
 
 
 @dataclasses.dataclass(frozen=True)
 class TransferProtocol:
     pairs: tuple = (("JShape", "JShape_2"), ("Leaf_1", "Leaf_2"))
-    num_states: tuple = (3, 5, 7)
-    repeats: int = 3
+    num_states: int = 5
+    repeats: int = 5
+    target_demos: tuple = (1, 2, 3)
+    test_demos: int = 4
     source_fraction: float = 0.3
-    target_fraction: float = 0.15
-    traversal_steps: int = 4  # State Traversal iterations: 1..steps target demos
-    traversal_states: int = 5
+    models: tuple = MODELS
+    traversal: tuple = ()  # extra keyword arguments of state_traversal_transfer, as (name, value) pairs
     seed: int = 0
 
+    def __post_init__(self):
+        for pair in self.pairs:
+            if not (isinstance(pair, (tuple, list)) and len(pair) == 2):
+                raise ValueError(f"every pair is (source shape, target shape), e.g. JShape:JShape_2 on the command line; got {pair!r}")
+        unknown = set(self.models) - set(MODELS)
+        if unknown:
+            raise ValueError(f"unknown transfer models {sorted(unknown)}; choose among {MODELS}")
+        if not self.target_demos or max(self.target_demos) + self.test_demos > LASA_NUM_DEMOS or min(self.target_demos) < 1:
+            raise ValueError(f"need 1 <= target demos and max(target_demos) + test_demos <= {LASA_NUM_DEMOS}; got {self.target_demos}, {self.test_demos}")
 
-FULL_TRANSFER_PROTOCOL = TransferProtocol(
-    pairs=(("JShape", "JShape_2"), ("Leaf_1", "Leaf_2"), ("Multi_Models_1", "Multi_Models_2"), ("Multi_Models_3", "Multi_Models_4")),
-    num_states=tuple(range(3, 10)),
-    repeats=5,
-    traversal_steps=5,
-)
 
-
-def _f1(model, train: LasaKeyframes, test: LasaKeyframes) -> float:
-    """Test macro-F1 of a 2-D monitor fitted on the training successes vs near-misses."""
-    y_true = np.r_[np.ones(len(test.success)), np.zeros(len(test.near_miss))].astype(bool)
-    if model is None:
-        return float(metrics.macro_f1(y_true, np.ones_like(y_true)))
-    pos, neg = (np.asarray(monitor_features(model, d), np.float64) for d in (train.success, train.near_miss))
-    test_f = np.concatenate([np.asarray(monitor_features(model, d), np.float64) for d in (test.success, test.near_miss)])
-    if not all(np.all(np.isfinite(a)) for a in (pos, neg, test_f)):
-        return float(metrics.macro_f1(y_true, np.ones_like(y_true)))
-    mon = fit_monitor_from_features(pos, neg, features="2d")
-    return float(metrics.macro_f1(y_true, np.asarray(mon.decide(test_f)) >= 0))
+FULL_TRANSFER_PROTOCOL = TransferProtocol(pairs=TransferProtocol.pairs + TUNE_PAIRS, repeats=10)
 
 
 def _subset(data: LasaKeyframes, demo_ids) -> LasaKeyframes:
@@ -65,66 +85,107 @@ def _subset(data: LasaKeyframes, demo_ids) -> LasaKeyframes:
     return LasaKeyframes(data.success[s], data.near_miss[n], data.success_ids[s], data.near_miss_ids[n], data.shape)
 
 
-def fine_tune_unit(source: str, target: str, repeat: int, protocol: TransferProtocol) -> dict:
-    """{K: {model name: F1}} for one (pair, repeat)."""
-    import cflow_jax as cj
-
-    key = jax.random.PRNGKey(protocol.seed * 100_003 + repeat)
-    k_src, k_tgt, k_ssplit, k_tsplit = jax.random.split(key, 4)
-    src_train, _ = train_test_split(lasa_keyframes(source, k_src), k_ssplit, protocol.source_fraction)
-    tgt_train, tgt_test = train_test_split(lasa_keyframes(target, k_tgt), k_tsplit, protocol.target_fraction)
-    source_flows = fit_over_k("cflow", src_train.success, protocol.num_states, seed=repeat, groups=src_train.success_ids).models
-    target_flows = fit_over_k("cflow", tgt_train.success, protocol.num_states, seed=repeat, groups=tgt_train.success_ids).models
-    target_hmms = fit_over_k("hmm", tgt_train.success, protocol.num_states, seed=repeat).models
-    out = {}
-    for k in protocol.num_states:
-        tuned = cj.fine_tune(source_flows[k], tgt_train.success, key=jax.random.PRNGKey(repeat))
-        out[k] = {
-            "cflow fine-tuned": _f1(tuned, tgt_train, tgt_test),
-            "cflow target only": _f1(target_flows[k], tgt_train, tgt_test),
-            "hmm target only": _f1(target_hmms[k], tgt_train, tgt_test),
-            "cflow source only": _f1(source_flows[k], tgt_train, tgt_test),
-        }
+def _draw_ids(ids: np.ndarray) -> np.ndarray:
+    """The index of every sequence among its demo's sequences (0, 1, ... per demo)."""
+    out = np.zeros(len(ids), int)
+    for i in np.unique(ids):
+        out[ids == i] = np.arange(np.sum(ids == i))
     return out
 
 
-def traversal_unit(source: str, target: str, repeat: int, protocol: TransferProtocol) -> dict:
-    """{number of target demos: {"state traversal": F1, "hmm target only": F1}}."""
+def procedures(name: str, sources: dict, protocol: TransferProtocol, key):
+    """(training successes Demos, their demo ids) -> model, for one of MODELS."""
     import cflow_jax as cj
+
+    traversal = dict(protocol.traversal)
+    if name == "state traversal":
+        return lambda train, ids: cj.state_traversal_transfer(sources["hmm"], train, key=key, **traversal)
+    if name.endswith("fine-tuned"):
+        return lambda train, ids: cj.fine_tune(sources[name.split()[0]], train, key=key)
+    if name.endswith("source only"):
+        return lambda train, ids: sources[name.split()[0]]
+    kind = name.split()[0]
+    cfg = model_config(kind, protocol.num_states)
+
+    def target_only(train, ids):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", cj.FewDemonstrationsWarning)
+            warnings.filterwarnings("ignore", message="capacity='auto' needs")
+            return cj.fit(cfg, train, key=key, groups=ids if cfg.chooses_capacity else None)
+
+    return target_only
+
+
+def _evaluate(procedure, train: LasaKeyframes, test: LasaKeyframes) -> dict:
+    """{"cross-fit": {"f1", "auc"}, "in-sample": {...}} of one model procedure."""
+    import cflow_jax as cj
+    from cflow_jax import metrics
+    from cflow_jax.monitor_crossfit import fold_assignment
+
+    one_demo = np.unique(train.success_ids).size == 1
+    pos_ids, neg_ids = (_draw_ids(train.success_ids), _draw_ids(train.near_miss_ids)) if one_demo else (train.success_ids, train.near_miss_ids)
+    num_folds = ONE_DEMO_FOLDS if one_demo else None
+    fold_of = fold_assignment(pos_ids, num_folds)
+    pos_fold = np.array([fold_of[i.item()] for i in pos_ids])
+
+    def fold_fitter(fold, fold_train):
+        return procedure(fold_train, train.success_ids[pos_fold != fold])
+
+    model = procedure(train.success, train.success_ids)
+    y_true = np.r_[np.ones(len(test.success), bool), np.zeros(len(test.near_miss), bool)]
+    out = {}
+    for monitor in MONITORS:
+        crossed = monitor == "cross-fit"
+        mon = cj.fit_monitor(model, train.success, train.near_miss, features="2d", cross_fit=crossed,
+                             groups=(pos_ids, neg_ids) if crossed else None, num_folds=num_folds if crossed else None,
+                             fold_fitter=fold_fitter if crossed else None)
+        d = np.r_[np.asarray(mon.decision_function(test.success), np.float64), np.asarray(mon.decision_function(test.near_miss), np.float64)]
+        if not np.all(np.isfinite(d)):
+            d = np.ones_like(d)  # a model that cannot score: every sequence a success
+        out[monitor] = {"f1": metrics.macro_f1(y_true, d >= 0), "auc": metrics.roc_auc(y_true, d)}
+    out["states"] = int(model.num_states)
+    return out, model
+
+
+def run_unit(source: str, target: str, repeat: int, protocol: TransferProtocol) -> dict:
+    """{n: {model: {"cross-fit": {...}, "in-sample": {...}, "states": K'}}} for one (pair, repeat)."""
+    import cflow_jax as cj
+    from cflow_jax.transfer import traverse_source_states
 
     key = jax.random.PRNGKey(protocol.seed * 100_003 + repeat)
     k_src, k_tgt, k_ssplit, k_order = jax.random.split(key, 4)
     src_train, _ = train_test_split(lasa_keyframes(source, k_src), k_ssplit, protocol.source_fraction)
+    fit_key = jax.random.PRNGKey(repeat)
+    needed = {"hmm" if name == "state traversal" else name.split()[0] for name in protocol.models if "target only" not in name}
+    sources = {kind: cj.fit(model_config(kind, protocol.num_states), src_train.success, key=fit_key,
+                            groups=src_train.success_ids if kind == "cflow" else None) for kind in sorted(needed)}
     target_data = lasa_keyframes(target, k_tgt)
-    cfg = model_config("hmm", protocol.traversal_states)
-    source_hmm = cj.fit(cfg, src_train.success, key=jax.random.PRNGKey(repeat))
     order = np.asarray(jax.random.permutation(k_order, LASA_NUM_DEMOS))
+    test = _subset(target_data, order[LASA_NUM_DEMOS - protocol.test_demos:])
     out = {}
-    for n in range(1, protocol.traversal_steps + 1):
-        train, test = _subset(target_data, order[:n]), _subset(target_data, order[n:])
-        transferred = cj.state_traversal_transfer(source_hmm, train.success, key=jax.random.PRNGKey(repeat))
-        baseline = cj.fit(cfg, train.success, key=jax.random.PRNGKey(repeat))
-        out[n] = {
-            "state traversal": _f1(transferred, train, test),
-            "hmm target only": _f1(baseline, train, test),
-            "transferred states": int(transferred.num_states),
-        }
+    for n in protocol.target_demos:
+        train = _subset(target_data, order[:n])
+        row = {}
+        for name in protocol.models:
+            row[name], model = _evaluate(procedures(name, sources, protocol, fit_key), train, test)
+            if name == "state traversal":
+                kw = {k: v for k, v in protocol.traversal if k != "transitions"}
+                events = traverse_source_states(sources["hmm"], train.success, **kw).events
+                row[name]["opened"] = sum(e[3] == "new" for e in events)
+        out[n] = row
     return out
 
 
 def run(protocol: TransferProtocol, out, resume: bool = False, progress: bool = True) -> dict:
     store = ResultStore(out, resume=resume)
-    units = [(kind, pair, r) for kind in ("fine-tune", "traversal") for pair in protocol.pairs for r in range(protocol.repeats)]
+    units = [(pair, r) for pair in protocol.pairs for r in range(protocol.repeats)]
     bar = _progress(len(units), progress, "transfer")
     started = time.perf_counter()
-    for kind, (source, target), repeat in units:
-        unit_key = {"experiment": kind, "source": source, "target": target, "repeat": repeat}
-        if store.done(unit_key):
-            bar.update(1)
-            continue
-        fn = fine_tune_unit if kind == "fine-tune" else traversal_unit
-        result = fn(source, target, repeat, protocol)
-        store.add(unit_key, {"by_step": {str(k): v for k, v in result.items()}})
+    for (source, target), repeat in units:
+        unit_key = {"source": source, "target": target, "repeat": repeat}
+        if not store.done(unit_key):
+            result = run_unit(source, target, repeat, protocol)
+            store.add(unit_key, {"by_n": {str(n): v for n, v in result.items()}})
         bar.update(1)
     bar.close()
     summary = summarize(store.records)
@@ -135,30 +196,37 @@ def run(protocol: TransferProtocol, out, resume: bool = False, progress: bool = 
 
 
 def summarize(records) -> dict:
-    """{experiment: {step: {model: {mean, std}}}} over pairs and repeats."""
-    out: dict = {}
+    """{"by_n": {n: {model: {metric path: interval}}}} over pairs x repeats; metric paths are
+    "cross-fit f1", "cross-fit auc", "in-sample f1", "in-sample auc", "states", "opened"."""
+    values: dict = {}
     for r in records:
-        exp = out.setdefault(r["key"]["experiment"], {})
-        for step, values in r["by_step"].items():
-            for name, v in values.items():
-                exp.setdefault(step, {}).setdefault(name, []).append(v)
-    return {
-        exp: {step: {name: {"mean": float(np.mean(v)), "std": float(np.std(v))} for name, v in models.items()} for step, models in steps.items()}
-        for exp, steps in out.items()
-    }
+        for n, models in r["by_n"].items():
+            for name, res in models.items():
+                cell = values.setdefault(n, {}).setdefault(name, {})
+                for metric, v in res.items():
+                    if isinstance(v, dict):
+                        for score, x in v.items():
+                            cell.setdefault(f"{metric} {score}", []).append(x)
+                    else:
+                        cell.setdefault(metric, []).append(v)
+    return {"by_n": {n: {name: {m: interval(v) for m, v in cell.items()} for name, cell in models.items()} for n, models in values.items()},
+            "units": len(records)}
+
+
+def _cell(entry: dict) -> str:
+    return f"{entry['mean']:.2f}" + (f" ± {entry['ci95']:.2f}" if entry.get("ci95") is not None else "")
 
 
 def tables(summary: dict) -> str:
+    ns = sorted(summary["by_n"], key=int)
+    names = list(summary["by_n"][ns[0]])
     parts = []
-    for exp, label in (("fine-tune", "K"), ("traversal", "target demos")):
-        if exp not in summary:
-            continue
-        steps = sorted(summary[exp], key=int)
-        names = [n for n in summary[exp][steps[0]] if n != "transferred states"]
-        rows = [[name] + [f"{summary[exp][s][name]['mean']:.2f} ± {summary[exp][s][name]['std']:.2f}" for s in steps] for name in names]
-        if exp == "traversal":
-            rows.append(["states after traversal"] + [f"{summary[exp][s]['transferred states']['mean']:.1f}" for s in steps])
-        parts += [f"## {exp}", "", markdown_table(["model"] + [f"{label}={s}" for s in steps], rows), ""]
+    for metric in ("cross-fit f1", "cross-fit auc", "in-sample f1", "in-sample auc"):
+        rows = [[name] + [_cell(summary["by_n"][n][name][metric]) for n in ns] for name in names]
+        parts += [f"## {metric}", "", markdown_table(["model"] + [f"{n} target demo{'s' * (int(n) > 1)}" for n in ns], rows), ""]
+    stt = [[m] + [_cell(summary["by_n"][n]["state traversal"][m]) for n in ns] for m in ("states", "opened") if "state traversal" in names]
+    if stt:
+        parts += ["## State Traversal", "", markdown_table([""] + [f"n={n}" for n in ns], stt), ""]
     return "\n".join(parts)
 
 
@@ -166,13 +234,15 @@ def write_outputs(summary: dict, out: Path) -> None:
     from cflow_jax import plots
 
     write_json(out / "results.json", summary)
-    (out / "table.md").write_text("# transfer\n\nMean test macro-F1 (2-D monitor, near-miss negatives).\n\n" + tables(summary))
-    for exp, label in (("fine-tune", "K"), ("traversal", "target demos")):
-        if exp not in summary:
-            continue
-        steps = sorted(summary[exp], key=int)
-        names = [n for n in summary[exp][steps[0]] if n != "transferred states"]
-        curves = {n: ([int(s) for s in steps], [summary[exp][s][n]["mean"] for s in steps], [summary[exp][s][n]["std"] for s in steps]) for n in names}
-        fig = plots.f1_against_k(curves, title=f"transfer: {exp}")
-        fig.axes[0].set_xlabel(label)
-        plots.save(fig, out / f"transfer_{exp}.png")
+    header = ("# transfer\n\nTest macro-F1 and ROC AUC (2-D monitor, near-miss negatives), mean ± 95 % t interval over "
+              f"{summary['units']} units (pairs x repeats).\n\n")
+    (out / "table.md").write_text(header + tables(summary))
+    ns = sorted(summary["by_n"], key=int)
+    for monitor in MONITORS:
+        curves = {}
+        for name in summary["by_n"][ns[0]]:
+            cells = [summary["by_n"][n][name][f"{monitor} f1"] for n in ns]
+            curves[name] = ([int(n) for n in ns], [c["mean"] for c in cells], [c["ci95"] or 0.0 for c in cells])
+        fig = plots.f1_against_k(curves, title=f"transfer, {monitor} monitor (band: 95 % interval)")
+        fig.axes[0].set_xlabel("target demonstrations")
+        plots.save(fig, out / f"transfer_{monitor}.png")
