@@ -1,6 +1,7 @@
 """Transfer of a goal model from a source skill to a target skill with few demonstrations.
 
-``state_traversal_transfer`` (thesis Algorithm 1, Gaussian HMMs): walk the target
+``state_traversal_transfer`` (thesis Algorithm 1, Gaussian HMMs; beyond the thesis also a
+C-FlowHMM through its Gaussian affine layer, ``cflow_jax.traversable``): walk the target
 keyframes through the source model's states, moving the state that explains a keyframe
 toward it or adding a new state where none does, then fix the emissions and learn the
 initial, transition and end probabilities by Baum-Welch.
@@ -30,8 +31,8 @@ import numpy as np
 
 from cflow_jax import em
 from cflow_jax._validation import as_demos, as_key, check_feature_dim, check_fit_trace, check_int
-from cflow_jax.emissions.gaussian import GaussianHMMConfig, GaussianParams
 from cflow_jax.hmm import HMM
+from cflow_jax.traversable import check_traversable, state_gaussians, with_state_gaussians
 from cflow_jax.state_traversal import DEFAULT_COVARIANCE_FLOOR, DEFAULT_COVERAGE, TraversalResult, default_log_prob_threshold, traverse_states
 
 __all__ = [
@@ -61,23 +62,11 @@ def _mixed_log_probs(source_probs: np.ndarray, size: int) -> np.ndarray:
     return np.log(SOURCE_WEIGHT * padded + (1.0 - SOURCE_WEIGHT) / size)
 
 
-def _check_source_gaussian(source_model) -> None:
-    if not isinstance(source_model, HMM):
-        raise ValueError(f"source_model must be an HMM; got {type(source_model).__name__}")
-    if not isinstance(source_model.config, GaussianHMMConfig) or not isinstance(source_model.emission, GaussianParams):
-        raise ValueError(
-            "state_traversal_transfer needs a Gaussian HMM source (its states are Gaussians to move); "
-            f"got a {type(source_model.config).__name__} model: use cj.fine_tune for other kinds"
-        )
-
-
 def _source_gaussians(source_model: HMM) -> tuple[np.ndarray, np.ndarray]:
     """The active source states' means (K, D) and covariances (K, D, D) in the data's units."""
-    active = np.asarray(source_model.state_mask)
     shift = np.asarray(source_model.shift, np.float64)
     scale = np.asarray(source_model.scale, np.float64)
-    means_z = np.asarray(source_model.emission.means, np.float64)[active]
-    covs_z = np.asarray(source_model.emission.covariances, np.float64)[active]
+    means_z, covs_z = state_gaussians(source_model)
     return means_z * scale + shift, covs_z * scale[None, :, None] * scale[None, None, :]
 
 
@@ -93,7 +82,7 @@ def traverse_source_states(
     """The traversal step of ``state_traversal_transfer`` alone: its TraversalResult (states
     in the data's units, one event per keyframe), e.g. to count updates and new states.
     Arguments as in ``state_traversal_transfer``."""
-    _check_source_gaussian(source_model)
+    check_traversable(source_model)
     if not (0.0 < float(alpha) <= 1.0):
         raise ValueError(f"alpha must lie in (0, 1]; got {alpha!r}")
     target = as_demos(target_demos)
@@ -120,8 +109,9 @@ def state_traversal_transfer(
 ) -> HMM:
     """State Traversal Transfer (thesis Algorithm 1) of a Gaussian HMM to target demos.
 
-    source_model: a Gaussian HMM (cj.fit with GaussianHMMConfig, or cj.gaussian_hmm);
-        inactive (masked) states are dropped.
+    source_model: a Gaussian HMM (cj.fit with GaussianHMMConfig, or cj.gaussian_hmm), or a
+        C-FlowHMM with base="gaussian_init" and base_components=1, whose affine layer's
+        Gaussians are traversed (``cflow_jax.traversable``); inactive states are dropped.
     target_demos: Demos or a list of (T_i, D) arrays of the target skill.
     alpha: step size in (0, 1] of the mean and covariance updates.
     log_prob_threshold: a keyframe whose best state log-density (data units) is below it
@@ -137,7 +127,7 @@ def state_traversal_transfer(
     transitions: "drop" (default, the thesis: Baum-Welch starts from uniform initial,
         transition and end probabilities) or "mix" (starts from the source's mixed with
         uniform, ``SOURCE_WEIGHT``).
-    Returns a Gaussian HMM with K' >= K states (source states first, then the new ones) in
+    Returns a model of the source's kind with K' >= K states (source states first, then the new ones) in
     the source's standardisation; its emissions are the traversed ones and its initial,
     transition and end probabilities are fitted on the target demos by EM with the
     emissions frozen. ``model.info`` is that EM's FitInfo.
@@ -169,7 +159,7 @@ def state_traversal_transfer(
         log_initial, log_trans, log_end = _mixed_log_probs(initial, k_new), np.log(trans_new), _mixed_log_probs(end, k_new)
 
     dtype = source_model.shift.dtype
-    config = source_model.config.replace(num_states=k_new)
+    config, emission = with_state_gaussians(source_model, new_means_z, trils)
     if max_iters is not None:
         config = config.replace(max_iters=check_int(max_iters, "max_iters", 1))
     model = HMM(
@@ -177,7 +167,7 @@ def state_traversal_transfer(
         log_initial=jnp.asarray(log_initial, dtype),
         log_transition=jnp.asarray(log_trans, dtype),
         log_end=jnp.asarray(log_end, dtype),
-        emission=GaussianParams(jnp.asarray(new_means_z, dtype), jnp.asarray(trils, dtype)),
+        emission=emission,
         shift=source_model.shift,
         scale=source_model.scale,
         state_mask=jnp.ones(k_new, bool),

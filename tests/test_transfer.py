@@ -249,3 +249,33 @@ def test_a_larger_coverage_opens_fewer_states():
     assert opened[0.8] > opened[0.99] >= opened[0.999]
     with pytest.raises(ValueError, match="coverage must lie in"):
         cj.state_traversal_transfer(source, target, coverage=1.0)
+
+
+def test_a_cflowhmm_source_traverses_through_its_gaussian_affine_layer():
+    from cflow_jax.flow_start import from_gaussian_hmm
+    from cflow_jax.traversable import state_gaussians
+
+    gaussian = two_state_source()
+    cfg = cj.CFlowHMMConfig(num_states=2, num_layers=2, hidden_width=8, hidden_layers=1, m_step_steps=2, capacity="fixed")
+    flow = from_gaussian_hmm(cfg, gaussian, key=0)
+    kw = dict(alpha=0.3, log_prob_threshold=-6.0, key=0, max_iters=5)
+    moved = cj.state_traversal_transfer(flow, TARGET, **kw)
+    assert isinstance(moved.config, cj.CFlowHMMConfig) and moved.num_states == 3
+    means, covs = state_gaussians(moved)
+    # the hand-worked numbers of the Gaussian source (cj.gaussian_hmm: shift 0, scale 1)
+    np.testing.assert_allclose(means, EXPECTED_MEANS, atol=1e-5)
+    np.testing.assert_allclose(covs, EXPECTED_COVS, atol=1e-5)
+    # couplings still the identity: the transferred flow is the transferred Gaussian HMM
+    reference = cj.state_traversal_transfer(gaussian, TARGET, **kw)
+    np.testing.assert_allclose(cj.log_likelihood(moved, TARGET), cj.log_likelihood(reference, TARGET), rtol=1e-4)
+    # the new state's coupling code row is copied from a source state's
+    c_in = np.asarray(moved.emission.couplings.c_in)
+    assert c_in.shape[-2] == 3 and any(np.array_equal(c_in[..., 2, :], c_in[..., j, :]) for j in (0, 1))
+
+
+def test_sources_without_gaussian_states_are_refused():
+    cfg = cj.CFlowHMMConfig(num_states=2, base="standard", num_layers=2, hidden_width=8, m_step_steps=2, capacity="fixed", max_iters=2)
+    rng = np.random.default_rng(0)
+    flow = cj.fit(cfg, [rng.normal(size=(5, 2)) for _ in range(3)])
+    with pytest.raises(ValueError, match="base='gaussian_init'.*fine_tune"):
+        cj.state_traversal_transfer(flow, TARGET)

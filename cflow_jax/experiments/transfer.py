@@ -6,6 +6,7 @@ random order, the first n train and the last ``test_demos`` test (the same test 
 every n of a repeat). Models, each a procedure from the target training successes:
 
   state traversal     State Traversal Transfer of the Gaussian source (defaults of the library)
+  cflow state traversal   the same of the C-FlowHMM source, through its Gaussian affine layer
   hmm fine-tuned      EM on the target from the Gaussian source
   cflow fine-tuned    EM on the target from the C-FlowHMM source
   hmm target only     a Gaussian HMM fitted on the target alone
@@ -47,7 +48,7 @@ from cflow_jax.experiments.monitoring import _progress
 from cflow_jax.experiments.monitoring_report import interval
 from cflow_jax.experiments.store import ResultStore, markdown_table, write_json
 
-MODELS = ("state traversal", "hmm fine-tuned", "cflow fine-tuned", "hmm target only", "cflow target only", "hmm source only", "cflow source only")
+MODELS = ("state traversal", "cflow state traversal", "hmm fine-tuned", "cflow fine-tuned", "hmm target only", "cflow target only", "hmm source only", "cflow source only")
 MONITORS = ("cross-fit", "in-sample")
 TUNE_PAIRS = (("Multi_Models_1", "Multi_Models_2"), ("Multi_Models_3", "Multi_Models_4"))
 ONE_DEMO_FOLDS = 3
@@ -93,13 +94,21 @@ def _draw_ids(ids: np.ndarray) -> np.ndarray:
     return out
 
 
+def _source_kind(name: str) -> str | None:
+    """The source model a procedure starts from ("hmm", "cflow"), None for target-only ones."""
+    if "target only" in name:
+        return None
+    return "hmm" if name == "state traversal" else name.split()[0]
+
+
 def procedures(name: str, sources: dict, protocol: TransferProtocol, key):
     """(training successes Demos, their demo ids) -> model, for one of MODELS."""
     import cflow_jax as cj
 
     traversal = dict(protocol.traversal)
-    if name == "state traversal":
-        return lambda train, ids: cj.state_traversal_transfer(sources["hmm"], train, key=key, **traversal)
+    if name.endswith("state traversal"):
+        source = sources[_source_kind(name)]
+        return lambda train, ids: cj.state_traversal_transfer(source, train, key=key, **traversal)
     if name.endswith("fine-tuned"):
         return lambda train, ids: cj.fine_tune(sources[name.split()[0]], train, key=key)
     if name.endswith("source only"):
@@ -156,7 +165,7 @@ def run_unit(source: str, target: str, repeat: int, protocol: TransferProtocol) 
     k_src, k_tgt, k_ssplit, k_order = jax.random.split(key, 4)
     src_train, _ = train_test_split(lasa_keyframes(source, k_src), k_ssplit, protocol.source_fraction)
     fit_key = jax.random.PRNGKey(repeat)
-    needed = {"hmm" if name == "state traversal" else name.split()[0] for name in protocol.models if "target only" not in name}
+    needed = {_source_kind(name) for name in protocol.models} - {None}
     sources = {kind: cj.fit(model_config(kind, protocol.num_states), src_train.success, key=fit_key,
                             groups=src_train.success_ids if kind == "cflow" else None) for kind in sorted(needed)}
     target_data = lasa_keyframes(target, k_tgt)
@@ -168,9 +177,9 @@ def run_unit(source: str, target: str, repeat: int, protocol: TransferProtocol) 
         row = {}
         for name in protocol.models:
             row[name], model = _evaluate(procedures(name, sources, protocol, fit_key), train, test)
-            if name == "state traversal":
+            if name.endswith("state traversal"):
                 kw = {k: v for k, v in protocol.traversal if k != "transitions"}
-                events = traverse_source_states(sources["hmm"], train.success, **kw).events
+                events = traverse_source_states(sources[_source_kind(name)], train.success, **kw).events
                 row[name]["opened"] = sum(e[3] == "new" for e in events)
         out[n] = row
     return out
@@ -224,7 +233,7 @@ def tables(summary: dict) -> str:
     for metric in ("cross-fit f1", "cross-fit auc", "in-sample f1", "in-sample auc"):
         rows = [[name] + [_cell(summary["by_n"][n][name][metric]) for n in ns] for name in names]
         parts += [f"## {metric}", "", markdown_table(["model"] + [f"{n} target demo{'s' * (int(n) > 1)}" for n in ns], rows), ""]
-    stt = [[m] + [_cell(summary["by_n"][n]["state traversal"][m]) for n in ns] for m in ("states", "opened") if "state traversal" in names]
+    stt = [[f"{name}: {m}"] + [_cell(summary["by_n"][n][name][m]) for n in ns] for name in names if name.endswith("state traversal") for m in ("states", "opened")]
     if stt:
         parts += ["## State Traversal", "", markdown_table([""] + [f"n={n}" for n in ns], stt), ""]
     return "\n".join(parts)
