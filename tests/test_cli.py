@@ -283,6 +283,8 @@ def test_experiment_transfer_tiny(tmp_path, capsys):
     assert set(summary["by_n"]["1"]) == set(transfer.MODELS)
     cells = [c for models in summary["by_n"].values() for m in models.values() for k, c in m.items() if k.endswith(("f1", "auc"))]
     assert all(0.0 <= c["mean"] <= 1.0 for c in cells)
+    diff = summary["paired"]["state traversal - hmm target only"]["1"]["mean"]
+    assert diff == pytest.approx(summary["by_n"]["1"]["state traversal"]["cross-fit f1"]["mean"] - summary["by_n"]["1"]["hmm target only"]["cross-fit f1"]["mean"])
     # Recomputed through the public API (repeat 0): the splits, State Traversal with one target
     # demo and its in-sample monitor, and the cross-fitted monitor of the target-only Gaussian HMM.
     k_src, k_tgt, k_ssplit, k_order = jax.random.split(jax.random.PRNGKey(0), 4)

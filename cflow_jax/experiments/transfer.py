@@ -50,6 +50,9 @@ from cflow_jax.experiments.store import ResultStore, markdown_table, write_json
 
 MODELS = ("state traversal", "cflow state traversal", "hmm fine-tuned", "cflow fine-tuned", "hmm target only", "cflow target only", "hmm source only", "cflow source only")
 MONITORS = ("cross-fit", "in-sample")
+COMPARISONS = (("state traversal", "hmm target only"), ("cflow state traversal", "cflow target only"),
+               ("cflow fine-tuned", "cflow target only"), ("hmm fine-tuned", "hmm target only"))
+"""Paired differences the summary reports (same units, cross-fitted F1): transferred - target only."""
 TUNE_PAIRS = (("Multi_Models_1", "Multi_Models_2"), ("Multi_Models_3", "Multi_Models_4"))
 ONE_DEMO_FOLDS = 3
 
@@ -218,8 +221,14 @@ def summarize(records) -> dict:
                             cell.setdefault(f"{metric} {score}", []).append(x)
                     else:
                         cell.setdefault(metric, []).append(v)
+    paired = {}
+    for a, b in COMPARISONS:
+        for n, models in values.items():
+            if a in models and b in models:
+                diff = np.subtract(models[a]["cross-fit f1"], models[b]["cross-fit f1"])
+                paired.setdefault(f"{a} - {b}", {})[n] = interval(diff)
     return {"by_n": {n: {name: {m: interval(v) for m, v in cell.items()} for name, cell in models.items()} for n, models in values.items()},
-            "units": len(records)}
+            "paired": paired, "units": len(records)}
 
 
 def _cell(entry: dict) -> str:
@@ -236,6 +245,10 @@ def tables(summary: dict) -> str:
     stt = [[f"{name}: {m}"] + [_cell(summary["by_n"][n][name][m]) for n in ns] for name in names if name.endswith("state traversal") for m in ("states", "opened")]
     if stt:
         parts += ["## State Traversal", "", markdown_table([""] + [f"n={n}" for n in ns], stt), ""]
+    paired = [[name] + [_cell(diffs[n]) if n in diffs else "" for n in ns] for name, diffs in summary.get("paired", {}).items()]
+    if paired:
+        parts += ["## Paired differences of cross-fit F1 (a tie where the interval holds 0)", "",
+                  markdown_table(["transferred - target only"] + [f"n={n}" for n in ns], paired), ""]
     return "\n".join(parts)
 
 
