@@ -31,8 +31,8 @@ _NAMES = {
     "GaussianHMMConfig": "cflow_jax.emissions.gaussian",
     "CFlowHMMConfig": "cflow_jax.emissions.flow",
     "GenHMMConfig": "cflow_jax.emissions.genhmm",
-    "fit": "cflow_jax.em",
-    "SweepResult": "cflow_jax.sweep",
+    "fit": "cflow_jax.training",
+    "SweepResult": "cflow_jax.sweep_result",
     "sweep": "cflow_jax.sweep",
     "load": "cflow_jax.checkpoint",
     "save": "cflow_jax.checkpoint",
@@ -114,7 +114,7 @@ if TYPE_CHECKING:  # for static analysis and editors; at run time the names load
     from cflow_jax.data.demos import Demos
     from cflow_jax.data.io import load_csv, load_npz, save_csv, save_npz
     from cflow_jax.data.pca import PCA
-    from cflow_jax.em import fit
+    from cflow_jax.training import fit
     from cflow_jax.emissions.base import HMMConfig
     from cflow_jax.emissions.flow import CFlowHMMConfig
     from cflow_jax.emissions.gaussian import GaussianHMMConfig
@@ -137,5 +137,6 @@ if TYPE_CHECKING:  # for static analysis and editors; at run time the names load
     from cflow_jax.monitor import Monitor, fit_monitor, monitor_features
     from cflow_jax.online import monitor_online
     from cflow_jax.parameters import emission_parameters
-    from cflow_jax.sweep import SweepResult, sweep
+    from cflow_jax.sweep import sweep
+    from cflow_jax.sweep_result import SweepResult
     from cflow_jax.transfer import fine_tune, state_traversal_transfer

@@ -108,16 +108,3 @@ def check_fit_trace(model):
             iteration=i,
         )
     return model
-
-
-def warn_identical_seeds(config, seeds) -> None:
-    """Warns when several seeds cannot give different members (a Gaussian HMM's segments start uses no key)."""
-    from cflow_jax.emissions.gaussian import GaussianHMMConfig
-
-    if isinstance(config, GaussianHMMConfig) and config.init == "segments" and len(seeds) > 1:
-        warnings.warn(
-            f"the {len(seeds)} seeds give identical Gaussian HMMs: init='segments' does not use the key and the "
-            "Gaussian M-step is deterministic. Use init='kmeans' for members that differ, or seeds=[0]",
-            UserWarning,
-            stacklevel=3,
-        )

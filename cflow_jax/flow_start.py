@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 
 from cflow_jax._validation import as_key
-from cflow_jax.em import fit
+from cflow_jax.training import fit
 from cflow_jax.emissions import coupling
 from cflow_jax.emissions.flow import CFlowHMMConfig, CFlowParams, affine_from_gaussian
 from cflow_jax.emissions.flow_capacity import capacity_from_config

@@ -30,7 +30,9 @@ from flax import struct
 from cflow_jax import monitor_crossfit
 from cflow_jax._validation import as_demos
 from cflow_jax.hmm import HMM
-from cflow_jax.monitor import DEFAULT_L2, Monitor, _auto_cross_fit, fit_monitor
+from cflow_jax.fitted_monitor import Monitor
+from cflow_jax.monitor_classifier import DEFAULT_L2
+from cflow_jax.monitor_fit import _auto_cross_fit, fit_model_monitor
 
 Array = jax.Array
 
@@ -163,7 +165,7 @@ def fit_kfree_monitor(
         fitter = None
         if fold_models:
             fitter = lambda fold, train, k=k: fold_models[fold].model(k, seed_of[k])  # noqa: E731
-        mon = fit_monitor(
+        mon = fit_model_monitor(
             by_k[k], positives, negatives, features=features, cross_fit=cross_fit, groups=groups,
             num_folds=num_folds, key=jax.random.PRNGKey(seed_of[k]), l2=l2, feature_set=feature_set,
             predict_with=predict_with, alarm_false_rate=alarm_false_rate, fold_fitter=fitter,

@@ -21,7 +21,8 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from cflow_jax import checkpoint
+from cflow_jax import checkpoint_io
+from cflow_jax.checkpoint_codec import FORMAT, META_FILE, VERSION
 from cflow_jax._atomic_dir import atomic_directory
 from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
 from cflow_jax.kfree import KFreeMonitor
@@ -39,7 +40,7 @@ def is_monitor(obj) -> bool:
 
 def _meta(path: Path) -> dict | None:
     try:
-        meta = json.loads((path / checkpoint.META_FILE).read_text())
+        meta = json.loads((path / META_FILE).read_text())
     except (OSError, ValueError):
         return None
     return meta if isinstance(meta, dict) and meta.get("kind") in KINDS else None
@@ -64,9 +65,9 @@ def _write(mon: Monitor, directory: Path) -> dict:
             arrays[f"info_{name}"] = np.asarray(getattr(mon.info, name))
         meta["info"] = {"num_refits": mon.info.num_refits, "train_macro_f1": mon.info.train_macro_f1}
     np.savez(directory / "rule.npz", **arrays)
-    checkpoint.save(mon.model, directory / "model")
+    checkpoint_io.save_tree(mon.model, directory / "model")
     for i, m in enumerate(mon.fold_models or ()):
-        checkpoint.save(m, directory / f"fold_{i}")
+        checkpoint_io.save_tree(m, directory / f"fold_{i}")
     return meta
 
 
@@ -79,14 +80,14 @@ def _read(directory: Path, meta: dict) -> Monitor:
             return None
         return ProgressModel(arrays[f"progress_{i}_mean"], arrays[f"progress_{i}_spread"])
 
-    folds = tuple(checkpoint.load(directory / f"fold_{i}") for i in range(meta["num_folds"])) or None
+    folds = tuple(checkpoint_io.load_tree(directory / f"fold_{i}") for i in range(meta["num_folds"])) or None
     info = None
     if meta["info"] is not None:
         info = MonitorFitInfo(arrays["info_features"], arrays["info_labels"], arrays["info_folds"],
                               num_refits=meta["info"]["num_refits"], train_macro_f1=meta["info"]["train_macro_f1"])
     return Monitor(
         kind=meta["classifier"], **{name: arrays.get(name) for name in _RULE}, info=info,
-        feature_set=meta["feature_set"], model=checkpoint.load(directory / "model"), progress=progress(0),
+        feature_set=meta["feature_set"], model=checkpoint_io.load_tree(directory / "model"), progress=progress(0),
         fold_models=folds, fold_progress=None if folds is None else tuple(progress(i + 1) for i in range(len(folds))),
         predict_with=meta["predict_with"],
     )
@@ -101,8 +102,8 @@ def _write_any(obj, directory: Path) -> dict:
             _write_any(member, directory / f"member_{k}")
         meta = {"kind": "kfree_monitor", "num_states": list(obj.num_states), "combine": obj.combine,
                 "chosen": obj.chosen, "train_macro_f1": list(obj.train_macro_f1)}
-    meta = {"format": checkpoint.FORMAT, "version": checkpoint.VERSION, **meta}
-    (directory / checkpoint.META_FILE).write_text(json.dumps(meta, indent=1))  # last: marks it complete
+    meta = {"format": FORMAT, "version": VERSION, **meta}
+    (directory / META_FILE).write_text(json.dumps(meta, indent=1))  # last: marks it complete
     return meta
 
 
@@ -112,7 +113,7 @@ def save_monitor(obj, path, overwrite: bool = False) -> Path:
     if path.exists():
         if not overwrite:
             raise FileExistsError(f"{path} already exists: pass overwrite=True to replace it")
-        if not checkpoint.exists(path):
+        if not checkpoint_io.exists(path):
             raise ValueError(f"{path} exists and is not a cflow_jax checkpoint: refusing to replace it; choose another path")
     with atomic_directory(path) as tmp:
         _write_any(obj, tmp)
@@ -125,7 +126,7 @@ def load_monitor(path):
     meta = _meta(path)
     if meta is None:
         raise ValueError(f"{path} is not a cflow_jax monitor checkpoint")
-    if meta.get("version", 0) > checkpoint.VERSION:
+    if meta.get("version", 0) > VERSION:
         raise ValueError(f"the checkpoint at {path} has format version {meta.get('version')}; upgrade cflow_jax")
     if meta["kind"] == "monitor":
         return _read(path, meta)

@@ -13,10 +13,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from cflow_jax import em
+from cflow_jax import training
 from cflow_jax.monitoring_features import fit_progress, needs_progress, numpy_features
 
-__all__ = ["CrossFit", "check_ids", "cross_fit", "fold_assignment", "resolve_groups"]
+__all__ = ["CrossFit", "assign_folds", "check_ids", "cross_fit", "fold_assignment", "resolve_groups"]
 
 
 class CrossFit(NamedTuple):
@@ -84,16 +84,23 @@ def fold_assignment(pos_ids: np.ndarray, num_folds: int | None) -> dict:
     return {u.item(): i % int(num_folds) for i, u in enumerate(unique)}
 
 
+def assign_folds(pos_ids: np.ndarray, neg_ids: np.ndarray, num_folds: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """(pos_fold (R_pos,), neg_fold (R_neg,)) int: every sequence's fold by its demonstration id
+    (``fold_assignment``); -1 for a negative whose id no positive has (no fold holds it out)."""
+    fold_of_id = fold_assignment(np.asarray(pos_ids), num_folds)
+    pos_fold = np.array([fold_of_id[i.item()] for i in np.asarray(pos_ids)])
+    neg_fold = np.array([fold_of_id.get(i.item(), -1) for i in np.asarray(neg_ids)], dtype=int)
+    return pos_fold, neg_fold
+
+
 def cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, feature_set: str, fit_fold=None) -> CrossFit:
     """Refits one model per fold and scores the held-out sequences with it.
 
     fit_fold: optional (fold index, training positives) -> model, in place of
-    ``em.fit(config, train, key)`` (e.g. one member of a sweep over the fold's positives).
+    ``training.fit(config, train, key)`` (``cj.fit``) (e.g. one member of a sweep over the fold's positives).
     """
-    fold_of_id = fold_assignment(pos_ids, num_folds)
-    num_folds = max(fold_of_id.values()) + 1
-    pos_fold = np.array([fold_of_id[i.item()] for i in pos_ids])
-    neg_fold = np.array([fold_of_id.get(i.item(), -1) for i in neg_ids])
+    pos_fold, neg_fold = assign_folds(pos_ids, neg_ids, num_folds)
+    num_folds = int(pos_fold.max()) + 1
     pos_f = neg_f = None
     models, progresses, train_folds = [], [], []
     for fold in range(num_folds):
@@ -102,7 +109,7 @@ def cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, fe
         in_train = pos_fold != fold
         train = positives[np.flatnonzero(in_train)]
         try:
-            refit = em.fit(config, train, key) if fit_fold is None else fit_fold(fold, train)
+            refit = training.fit(config, train, key) if fit_fold is None else fit_fold(fold, train)
         except ValueError as e:
             raise ValueError(f"cross-fitting: refitting without fold {fold} failed: {e}") from e
         progress = fit_progress(refit, train) if needs_progress(feature_set) else None

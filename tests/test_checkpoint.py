@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from cflow_jax import checkpoint, emissions
+from cflow_jax import checkpoint, checkpoint_io, emissions
 
 SMALL = {"num_layers": 2, "hidden_width": 8, "hidden_layers": 1, "m_step_steps": 2, "num_components": 2}
 
@@ -144,14 +144,14 @@ def test_overwrite_rules(gaussian_model, tmp_path):
 def test_save_is_atomic_under_a_crash(gaussian_model, tmp_path, monkeypatch):
     path = tmp_path / "m"
     cj.save(gaussian_model, path)
-    original = checkpoint._write_arrays
+    original = checkpoint_io._write_arrays
 
     def crash(directory, arrays):
         first = dict(list(arrays.items())[:2])
         original(directory, first)  # a partial write...
         raise RuntimeError("disk full")  # ...then the crash
 
-    monkeypatch.setattr(checkpoint, "_write_arrays", crash)
+    monkeypatch.setattr(checkpoint_io, "_write_arrays", crash)
     other = two_state_model()
     with pytest.raises(RuntimeError, match="disk full"):
         cj.save(other, path, overwrite=True)
@@ -199,12 +199,12 @@ def test_save_after_a_sigkill_mid_save_cleans_up(tmp_path):
     script = textwrap.dedent(
         f"""
         import time, numpy as np, cflow_jax as cj
-        from cflow_jax import checkpoint
-        original = checkpoint._write_arrays
+        from cflow_jax import checkpoint_io
+        original = checkpoint_io._write_arrays
         def slow(directory, arrays):
             original(directory, arrays)
             time.sleep(120)
-        checkpoint._write_arrays = slow
+        checkpoint_io._write_arrays = slow
         model = cj.gaussian_hmm([1.0], [[1.0]], [[0.0, 0.0, 0.0]], [np.eye(3)])
         cj.save(model, {str(path)!r}, overwrite=True)
         """
@@ -277,7 +277,7 @@ def test_clear_errors_for_missing_foreign_and_corrupt_directories(gaussian_model
 def interrupt_after_saves(monkeypatch, count: int) -> None:
     """Makes the ``count``-th save of a checkpointed fit raise KeyboardInterrupt (after it is written)."""
     saves = []
-    original = checkpoint.save_fit_state
+    original = checkpoint_io.save_fit_state
 
     def interrupted(*args, **kwargs):
         original(*args, **kwargs)
@@ -285,7 +285,7 @@ def interrupt_after_saves(monkeypatch, count: int) -> None:
         if len(saves) == count:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(checkpoint, "save_fit_state", interrupted)
+    monkeypatch.setattr(checkpoint_io, "save_fit_state", interrupted)
 
 
 def test_resumed_fit_reaches_the_same_parameters(seqs, tmp_path, monkeypatch):

@@ -8,7 +8,7 @@ import pytest
 import cflow_jax as cj
 from conftest import SMALL_FLOW as SMALL, badly_scaled_sequences, grid_density, shapes_hmm
 from cflow_jax import em, flow_start
-from cflow_jax.emissions import coupling, flow
+from cflow_jax.emissions import affine, base_distributions, coupling, flow
 
 
 def randomized(params, key, scale=0.4):
@@ -75,7 +75,7 @@ def test_state_flow_round_trip_and_log_det(x64, dim, base):
     def check(c):
         z, log_det = flow.state_inverse(cfg, params, x, c)
         jac = jax.jacfwd(lambda v: flow.state_inverse(cfg, params, v, c)[0])(x)
-        return flow.state_forward(cfg, params, z, c), log_det, jnp.linalg.slogdet(jac)[1], coupling.standard_normal_log_prob(z) + log_det
+        return flow.state_forward(cfg, params, z, c), log_det, jnp.linalg.slogdet(jac)[1], base_distributions.standard_normal_log_prob(z) + log_det
 
     lp = np.asarray(jax.jit(lambda v: flow.log_prob(cfg, params, v))(x[None])[0])
     for k in range(3):

@@ -10,7 +10,7 @@ import cflow_jax as cj
 from conftest import grid_density
 from cflow_jax import em
 from cflow_jax.data.toy import gap_fraction, toy_clusters
-from cflow_jax.emissions import coupling, flow
+from cflow_jax.emissions import affine, base_distributions, coupling, flow
 from cflow_jax.sweep import select_states
 
 
@@ -65,13 +65,13 @@ def test_one_component_is_the_unimodal_model_exactly(x64):
     p1 = randomized(p1, 5)
     lp1 = np.asarray(jax.jit(lambda p, v: flow.log_prob(cfg1, p, v))(p1, x))
     z, log_det = jax.jit(lambda p, v: flow.state_inverse(cfg1, p, v[:, None, :], jnp.eye(3)))(p1, x)
-    np.testing.assert_allclose(lp1, np.asarray(coupling.standard_normal_log_prob(z) + log_det), rtol=1e-12)
+    np.testing.assert_allclose(lp1, np.asarray(base_distributions.standard_normal_log_prob(z) + log_det), rtol=1e-12)
 
     cfg3 = cfg1.replace(base_components=3)
     same = flow.MixtureParams(
         logits=jnp.zeros((3, 3)),
         means=jnp.zeros((3, 3, 2)),
-        log_scales=jnp.full((3, 3, 2), flow._softplus_inverse(jnp.asarray(-np.log(cfg3.min_scale))) + np.log(cfg3.min_scale)),
+        log_scales=jnp.full((3, 3, 2), affine.softplus_inverse(jnp.asarray(-np.log(cfg3.min_scale))) + np.log(cfg3.min_scale)),
     )
     np.testing.assert_allclose(np.asarray(flow.mixture_log_scales(cfg3, same)), 0.0, atol=1e-12)
     lp3 = np.asarray(jax.jit(lambda p, v: flow.log_prob(cfg3, p, v))(p1.replace(mixture=same), x))

@@ -1,11 +1,34 @@
-"""The layer rule, read from the package's imports (every import, inside functions too):
-data imports only data; inference and emissions import only themselves and data; and the
-modules' top-level imports form no cycle."""
+"""The layer rule, read from the package's imports (every import, inside functions too).
+
+Layers, from the bottom up (README, "Architecture"):
+  0 data and utilities; 1 inference and emissions; 2 the model (hmm, parameters);
+  3 EM (em_steps, em_start, em); 4 services above EM (capacity, sweeps, training,
+  checkpoints, monitors, transfer, the flow's Gaussian start); 5 experiments, plots, CLI.
+A module imports only its own layer and the layers below it, at module level and inside
+functions alike, and the imports of the whole package (lazy ones included) form no
+cycle, so within a layer too every import points downward. Exempt: the top-level
+package's lazy public-name loader (``cflow_jax/__init__.py``) and the CLI (``cli.py``).
+"""
 
 import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "cflow_jax"
+
+LAYERS = (
+    ("cflow_jax.data", "cflow_jax._validation", "cflow_jax._memory_maps", "cflow_jax._progress", "cflow_jax._atomic_dir", "cflow_jax._compile_cache", "cflow_jax.metrics"),
+    ("cflow_jax.inference", "cflow_jax.emissions"),
+    ("cflow_jax.hmm", "cflow_jax.parameters"),
+    ("cflow_jax.em_steps", "cflow_jax.em_start", "cflow_jax.em"),
+    (
+        "cflow_jax.capacity", "cflow_jax.sweep_program", "cflow_jax.sweep_result", "cflow_jax.sweep", "cflow_jax.checkpoint_codec",
+        "cflow_jax.checkpoint_templates", "cflow_jax.checkpoint_io", "cflow_jax.checkpoint", "cflow_jax.training", "cflow_jax.flow_start",
+        "cflow_jax.transfer", "cflow_jax.monitoring_features", "cflow_jax.monitor_classifier", "cflow_jax.monitor_crossfit",
+        "cflow_jax.fitted_monitor", "cflow_jax.monitor_fit", "cflow_jax.monitor", "cflow_jax.kfree", "cflow_jax.online", "cflow_jax.monitor_checkpoint",
+    ),
+    ("cflow_jax.experiments", "cflow_jax.plots", "cflow_jax.datasets", "cflow_jax._cli_files", "cflow_jax._cli_monitor", "cflow_jax.cli", "cflow_jax"),
+)
+EXEMPT = ("cflow_jax", "cflow_jax.cli")
 
 
 def _imports() -> dict:
@@ -18,7 +41,8 @@ def _imports() -> dict:
         for node in ast.walk(ast.parse(path.read_text())):
             names = []
             if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+                # ``from cflow_jax import em`` imports cflow_jax.em, not the package's public names
+                names = ([] if node.module == "cflow_jax" else [node.module]) + [f"{node.module}.{a.name}" for a in node.names]
             elif isinstance(node, ast.Import):
                 names = [a.name for a in node.names]
             for name in names:
@@ -35,29 +59,25 @@ def _real(name: str, modules) -> str | None:
     return name or None
 
 
-def test_lower_layers_import_nothing_above_them():
-    imports = _imports()
-    allowed = {
-        "cflow_jax.data": ("cflow_jax.data",),
-        "cflow_jax.inference": ("cflow_jax.inference", "cflow_jax.data"),
-        "cflow_jax.emissions": ("cflow_jax.emissions", "cflow_jax.data", "cflow_jax._validation"),
-    }
-    bad = []
-    for module, found in imports.items():
-        for prefix, ok in allowed.items():
-            if module == prefix or module.startswith(prefix + "."):
-                for name, _ in found:
-                    target = _real(name, imports)
-                    if target and target != "cflow_jax" and not target.startswith(ok):
-                        bad.append(f"{module} imports {target}")
-    assert not bad, bad
+def _layer(module: str) -> int:
+    """The layer of a module: the longest listed prefix it falls under (``cflow_jax`` itself: only the package)."""
+    best, best_len = None, -1
+    for i, members in enumerate(LAYERS):
+        for prefix in members:
+            under = module == prefix or (prefix != "cflow_jax" and module.startswith(prefix + "."))
+            if under and len(prefix) > best_len:
+                best, best_len = i, len(prefix)
+    assert best is not None, f"{module} is in no layer: add it to LAYERS (and to the README's architecture section)"
+    return best
 
 
-def test_no_import_cycle_at_module_level():
-    imports = _imports()
-    graph = {m: {_real(n, imports) for n, top in found if top} - {None, m, "cflow_jax"} for m, found in imports.items()}
-    # a package's __init__ importing its own submodules is not a cycle through them
-    graph = {m: {d for d in deps if not (d.startswith(m + ".") or m.startswith(d + ".") and d != "cflow_jax")} for m, deps in graph.items()}
+def _graph(imports: dict, top_level_only: bool) -> dict:
+    graph = {m: {_real(n, imports) for n, top in found if top or not top_level_only} - {None, m} for m, found in imports.items()}
+    # a package's __init__ importing its own submodules (or a submodule its package) is not a cycle through them
+    return {m: {d for d in deps if not (d.startswith(m + ".") or m.startswith(d + "."))} for m, deps in graph.items()}
+
+
+def _cycles(graph: dict) -> list:
     state, cycles = {}, []
 
     def visit(m, stack):
@@ -72,4 +92,53 @@ def test_no_import_cycle_at_module_level():
     for m in sorted(graph):
         if m not in state:
             visit(m, [m])
-    assert not cycles, cycles
+    return cycles
+
+
+def test_every_module_is_in_a_layer():
+    for module in _imports():
+        _layer(module)
+
+
+def test_no_import_points_up_a_layer_even_inside_functions():
+    imports = _imports()
+    bad = []
+    for module, found in imports.items():
+        if module in EXEMPT:
+            continue
+        for name, top in found:
+            target = _real(name, imports)
+            if target and target != module and _layer(target) > _layer(module):
+                bad.append(f"{module} imports {target} ({'module level' if top else 'inside a function'})")
+    assert not bad, bad
+
+
+def test_lower_layers_import_nothing_above_them():
+    imports = _imports()
+    allowed = {
+        "cflow_jax.data": ("cflow_jax.data",),
+        "cflow_jax.inference": ("cflow_jax.inference", "cflow_jax.data"),
+        "cflow_jax.emissions": ("cflow_jax.emissions", "cflow_jax.data", "cflow_jax._validation"),
+        "cflow_jax.em": ("cflow_jax.em", "cflow_jax.hmm", "cflow_jax.emissions", "cflow_jax.inference", "cflow_jax.data", "cflow_jax._"),
+    }
+    bad = []
+    for module, found in imports.items():
+        for prefix, ok in allowed.items():
+            if module == prefix or module.startswith(prefix + ".") or module.startswith(prefix + "_"):
+                for name, _ in found:
+                    target = _real(name, imports)
+                    if target and not target.startswith(ok):
+                        bad.append(f"{module} imports {target}")
+    assert not bad, bad  # em knows no storage (checkpoint) and no capacity search
+
+
+def test_no_import_cycle_at_module_level():
+    graph = _graph(_imports(), top_level_only=True)
+    graph = {m: deps - {"cflow_jax"} for m, deps in graph.items()}
+    assert not _cycles(graph), _cycles(graph)
+
+
+def test_no_import_cycle_with_lazy_imports():
+    graph = _graph(_imports(), top_level_only=False)
+    graph = {m: deps for m, deps in graph.items() if m not in EXEMPT}
+    assert not _cycles(graph), _cycles(graph)

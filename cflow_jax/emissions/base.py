@@ -13,6 +13,9 @@ An emission family is a module that defines a frozen config dataclass (a subclas
     x: (N, D), weights: (N, K) posteriors, zero on padding.
 ``sample(config, params, key, states) -> (N, D)``
     one draw from p(x | s) for each entry of states (N,) int.
+``select_states(config, params, num_states) -> params``
+    the parameters of the first num_states of config.num_states state slots (how one
+    member of a sweep, padded to K_max states, becomes a model with exactly K states).
 
 inference.py and em.py see an emission only through these functions.
 """
@@ -77,10 +80,11 @@ class HMMConfig:
 
 
 class EmissionFamily(NamedTuple):
-    """The five functions of an emission family (see the module docstring)."""
+    """The six functions of an emission family (see the module docstring); all required."""
 
     init_params: Callable[..., Any]
     log_prob: Callable[..., Any]
     init_optimizer: Callable[..., Any]
     m_step: Callable[..., Any]
     sample: Callable[..., Any]
+    select_states: Callable[..., Any]

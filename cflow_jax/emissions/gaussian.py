@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from flax import struct
 from jax.scipy.linalg import solve_triangular
 
+from cflow_jax.emissions._distrax import distrax as load_distrax
 from cflow_jax.emissions.base import EmissionFamily, HMMConfig
 
 Array = jax.Array
@@ -127,9 +128,17 @@ def m_step(config: GaussianHMMConfig, params: GaussianParams, opt_state, x: Arra
 
 
 def sample(config: GaussianHMMConfig, params: GaussianParams, key, states: Array) -> Array:
+    """One draw of x | s per entry of states (N,) int: N(mu_s, L_s L_s^T) (distrax.MultivariateNormalTri). -> (N, D)."""
     del config
-    eps = jax.random.normal(key, (states.shape[0], params.means.shape[1]), params.means.dtype)
-    return params.means[states] + jnp.einsum("nde,ne->nd", params.scale_trils[states], eps)
+    distrax = load_distrax()
+
+    return distrax.MultivariateNormalTri(loc=params.means[states], scale_tri=params.scale_trils[states]).sample(seed=key)
 
 
-FAMILY = EmissionFamily(init_params, log_prob, init_optimizer, m_step, sample)
+def select_states(config: GaussianHMMConfig, params: GaussianParams, num_states: int) -> GaussianParams:
+    """The parameters of the first ``num_states`` state slots (means (K, D), scale_trils (K, D, D))."""
+    del config
+    return GaussianParams(params.means[:num_states], params.scale_trils[:num_states])
+
+
+FAMILY = EmissionFamily(init_params, log_prob, init_optimizer, m_step, sample, select_states)

@@ -47,9 +47,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from cflow_jax.emissions import coupling
+from cflow_jax.emissions import coupling, flow_training
 from cflow_jax.emissions.base import EmissionFamily
-from cflow_jax.emissions.coupling import CouplingParams, FlowTrainingConfig
+from cflow_jax.emissions.base_distributions import standard_normal, standard_normal_log_prob
+from cflow_jax.emissions.coupling import CouplingParams
+from cflow_jax.emissions.flow_training import FlowTrainingConfig
 from cflow_jax.emissions.flow_capacity import FlowCapacity, capacity_from_config
 
 Array = jax.Array
@@ -134,7 +136,7 @@ def component_log_probs(config: GenHMMConfig, params: GenHMMParams, x: Array) ->
 
     def one_flow(p, shift, lp):  # all N points at once (the coupling functions broadcast leading axes)
         z, log_det = coupling.inverse(p, (x - shift) * jnp.exp(lp), code, bound, config.activation, gate)
-        return coupling.standard_normal_log_prob(z) + log_det + jnp.sum(lp)  # (N,)
+        return standard_normal_log_prob(z) + log_det + jnp.sum(lp)  # (N,)
 
     out = jax.vmap(jax.vmap(one_flow))(params.flows, shifts, log_prec)  # (K, M, N)
     return jnp.moveaxis(out, -1, 0)
@@ -202,12 +204,12 @@ def _optimizer(config: GenHMMConfig, trainable: GenHMMParams, weight_decay=None)
         shifts=jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, bool), trainable.shifts),
         log_precisions=jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, bool), trainable.log_precisions),
     )
-    return coupling.optimizer(config, decay_mask=coupling.flat_mask(mask), weight_decay=weight_decay)
+    return flow_training.optimizer(config, decay_mask=flow_training.flat_mask(mask), weight_decay=weight_decay)
 
 
 def init_optimizer(config: GenHMMConfig, params: GenHMMParams):
     trainable = _trainable(params)
-    return coupling.init_optimizer(_optimizer(config, trainable), trainable)
+    return flow_training.init_optimizer(_optimizer(config, trainable), trainable)
 
 
 def m_step(config: GenHMMConfig, params: GenHMMParams, opt_state, x: Array, weights: Array, key):
@@ -229,7 +231,7 @@ def m_step(config: GenHMMConfig, params: GenHMMParams, opt_state, x: Array, weig
         return -jnp.sum(jnp.where(resp > 0, resp * lp, 0.0)) / total
 
     tx = _optimizer(config, trainable, capacity.weight_decay)
-    new, opt_state = coupling.gradient_steps(config, tx, loss, trainable, opt_state, x, key, input_noise=capacity.input_noise)
+    new, opt_state = flow_training.gradient_steps(config, tx, loss, trainable, opt_state, x, key, input_noise=capacity.input_noise)
     return new.replace(log_weights=log_weights, capacity=params.capacity), opt_state
 
 
@@ -238,7 +240,7 @@ def sample(config: GenHMMConfig, params: GenHMMParams, key, states: Array) -> Ar
     k_comp, k_z = jax.random.split(key)
     n = states.shape[0]
     comps = jax.random.categorical(k_comp, params.log_weights[states], axis=-1)  # (N,)
-    z = jax.random.normal(k_z, (n, params.dim), params.log_weights.dtype)
+    z = standard_normal(params.dim, params.log_weights.dtype).sample(seed=k_z, sample_shape=(n,))
     code = _no_code(z.dtype)
     bound, gate = _bound_and_gate(config, params)
     y = jax.vmap(jax.vmap(lambda p: coupling.forward(p, z, code, bound, config.activation, gate)[0]))(params.flows)  # (K, M, N, D)
@@ -249,4 +251,10 @@ def sample(config: GenHMMConfig, params: GenHMMParams, key, states: Array) -> Ar
     return params.shifts[states, comps] + y * jnp.exp(-log_prec)
 
 
-FAMILY = EmissionFamily(init_params, log_prob, init_optimizer, m_step, sample)
+def select_states(config: GenHMMConfig, params: GenHMMParams, num_states: int) -> GenHMMParams:
+    """The parameters of the first ``num_states`` state slots: every trained leaf has a leading K axis."""
+    keep = lambda tree: jax.tree_util.tree_map(lambda a: a[:num_states], tree)
+    return params.replace(flows=keep(params.flows), log_weights=params.log_weights[:num_states], shifts=keep(params.shifts), log_precisions=keep(params.log_precisions))
+
+
+FAMILY = EmissionFamily(init_params, log_prob, init_optimizer, m_step, sample, select_states)

@@ -25,6 +25,7 @@ import numpy as np
 
 from cflow_jax.data.lasa import lasa_keyframes, train_test_split
 from cflow_jax.data.near_miss import NEAR_MISS_FAMILIES, check_family, check_velocity
+from cflow_jax.monitor_crossfit import assign_folds
 from cflow_jax.monitoring_features import check_feature_set
 from cflow_jax.experiments.models import check_kinds, chooses_capacity, fit_over_k
 from cflow_jax.experiments.monitor_eval import K_FREE, evaluate_family
@@ -136,12 +137,15 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
 
     folds, oof = [], None
     if protocol.cross_fit:
-        for fold in np.unique(train.success_ids):
-            keep = train.success_ids != fold
+        # The library's folds (leave-one-demo-out: one fold per training demonstration id).
+        pos_fold, _ = assign_folds(train.success_ids, train.success_ids, None)
+        nm_fold = {f: assign_folds(train.success_ids, splits[f][0].near_miss_ids, None)[1] for f in families}
+        for fold in range(int(pos_fold.max()) + 1):
+            keep = pos_fold != fold
             # Flow folds refit the capacity level the full model chose (one demo cannot choose one).
             like = fitted.models if chooses_capacity(kind) else None
             fold_fitted = fit_over_k(kind, train.success[keep], num_states, seed=repeat, like=like, feature_set=protocol.feature_set)
-            held_nm = {f: splits[f][0].near_miss[splits[f][0].near_miss_ids == fold] for f in families}
+            held_nm = {f: splits[f][0].near_miss[nm_fold[f] == fold] for f in families}
             folds.append(_feature_sets(fold_fitted, train.success[~keep], held_nm, test.success, test_nm))
         oof = _out_of_fold(folds, num_states)
 

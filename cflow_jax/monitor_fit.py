@@ -1,0 +1,172 @@
+"""Fitting a monitor for one goal model: its features, optional cross-fitting, the classifier.
+
+``fit_model_monitor`` is ``cj.fit_monitor`` for one fitted HMM (``cflow_jax.monitor``
+documents every argument); ``fit_monitor_from_features`` fits the classifier alone on
+features computed elsewhere. A sweep result's K-free monitor (``cflow_jax.kfree``) fits one
+of these per K.
+"""
+
+
+from __future__ import annotations
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cflow_jax import metrics as _metrics
+from cflow_jax import monitor_crossfit
+from cflow_jax._validation import as_demos, as_key, check_feature_dim
+from cflow_jax.data.demos import Demos
+from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
+from cflow_jax.monitor_classifier import DEFAULT_L2, KINDS, fit_rule
+from cflow_jax.monitoring_features import (
+    FEATURE_SETS,
+    check_feature_set,
+    features_core,
+    fit_progress,
+    monitor_features,
+    needs_progress,
+    numpy_features,
+)
+
+Array = jax.Array
+
+__all__ = ["DEFAULT_L2", "FEATURE_NAMES", "PREDICT_WITH", "fit_model_monitor", "fit_monitor_from_features", "reversed_negatives"]
+
+FEATURE_NAMES = FEATURE_SETS["thesis"]
+PREDICT_WITH = ("folds", "full", "calibrated")
+
+
+def reversed_negatives(positives) -> Demos:
+    """The time-reversed positives, the thesis' stand-in negatives when no NM data exist."""
+    return as_demos(positives).reversed()
+
+
+def _check_kind(kind, l2):
+    if kind not in KINDS:
+        raise ValueError(f"features must be '1d' or '2d'; got {kind!r}")
+    if not l2 >= 0:
+        raise ValueError(f"l2 must be >= 0; got {l2}")
+
+
+def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", l2: float = DEFAULT_L2, dtype=None, feature_set=None) -> Monitor:
+    """The classifier of ``fit_monitor`` fitted on given features. (R_pos, F), (R_neg, F) -> Monitor.
+
+    Use it with features computed elsewhere (cached, or from ``monitor_features``).
+    feature_set: the set the columns come from (default: "thesis" for F = 2, else
+    "predictive"); it must match F.
+    """
+    _check_kind(features, l2)
+    pos_f = np.asarray(pos_features, np.float64)
+    neg_f = np.asarray(neg_features, np.float64)
+    for name, f in (("positive", pos_f), ("negative", neg_f)):
+        if f.ndim != 2 or f.shape[0] == 0 or f.shape[1] != pos_f.shape[-1]:
+            raise ValueError(f"{name} features must have shape (R, F) with R >= 1 and one F for both; got {f.shape}")
+    if feature_set is None:
+        feature_set = "thesis" if pos_f.shape[1] == 2 else "predictive"
+    if len(FEATURE_SETS[check_feature_set(feature_set)]) != pos_f.shape[1]:
+        raise ValueError(f"feature_set {feature_set!r} has {len(FEATURE_SETS[feature_set])} features; got {pos_f.shape[1]} columns")
+    train_features = np.concatenate([pos_f, neg_f])
+    labels = np.concatenate([np.ones(len(pos_f), bool), np.zeros(len(neg_f), bool)])
+    if not np.all(np.isfinite(train_features)):
+        bad = int(np.argwhere(~np.isfinite(train_features))[0, 0])
+        raise ValueError(
+            f"non-finite monitoring feature for training sequence {bad} (positives first, then "
+            "negatives): check the model and the data"
+        )
+    dtype = jnp.zeros(()).dtype if dtype is None else dtype
+    rule = fit_rule(features, train_features, labels, l2, dtype)
+    mon = Monitor(kind=features, weights=rule.weights, bias=rule.bias, feature_mean=rule.mean, feature_scale=rule.scale, feature_set=feature_set)
+    train_f1 = _metrics.macro_f1(labels, np.asarray(mon.decide(jnp.asarray(train_features, dtype))) >= 0)
+    info = MonitorFitInfo(
+        features=jnp.asarray(train_features, dtype),
+        labels=jnp.asarray(labels),
+        folds=jnp.full(len(labels), -1, jnp.int32),
+        train_macro_f1=float(train_f1),
+    )
+    return mon.replace(info=info)
+
+
+def _auto_cross_fit(groups) -> bool:
+    if groups is None:
+        return False
+    if not isinstance(groups, (tuple, list)) or len(groups) != 2:
+        raise ValueError("groups must be a pair (pos_ids, neg_ids)")
+    if len(np.unique(np.asarray(groups[0]))) >= 2:
+        return True
+    warnings.warn(
+        "groups name a single positive demonstration: cross-fitting needs two, so the monitor is "
+        "fitted on in-sample features (over-confident for flexible models)", stacklevel=3
+    )
+    return False
+
+
+def fit_model_monitor(
+    model,
+    positives,
+    negatives="reversed",
+    features: str = "2d",
+    cross_fit: bool | str = "auto",
+    groups=None,
+    num_folds: int | None = None,
+    key=None,
+    refit_config=None,
+    l2: float = DEFAULT_L2,
+    feature_set: str = "thesis",
+    predict_with: str = "folds",
+    alarm_false_rate: float = 0.05,
+    fold_fitter=None,
+) -> Monitor:
+    """``cj.fit_monitor`` for one fitted HMM ``model`` (the arguments: ``cflow_jax.monitor.fit_monitor``)."""
+    _check_kind(features, l2)
+    check_feature_set(feature_set)
+    if predict_with not in PREDICT_WITH:
+        raise ValueError(f"predict_with must be one of {PREDICT_WITH}; got {predict_with!r}")
+    positives = as_demos(positives)
+    check_feature_dim(model.num_features, positives)
+    reversed_mode = isinstance(negatives, str)
+    if reversed_mode:
+        if negatives != "reversed":
+            raise ValueError(f"negatives must be Demos, a list of arrays or 'reversed'; got {negatives!r}")
+        negatives = positives.reversed()
+    negatives = as_demos(negatives)
+    check_feature_dim(model.num_features, negatives)
+
+    if cross_fit == "auto":
+        cross_fit = _auto_cross_fit(groups)
+    elif not isinstance(cross_fit, bool):
+        raise ValueError(f"cross_fit must be True, False or 'auto'; got {cross_fit!r}")
+    progress = fit_progress(model, positives) if needs_progress(feature_set) else None
+    extra = {}
+    if not cross_fit:
+        if num_folds is not None:
+            raise ValueError("num_folds is only used with cross_fit=True")
+        pos_f = numpy_features(model, progress, positives, feature_set)
+        neg_f = numpy_features(model, progress, negatives, feature_set)
+        folds = np.full(len(positives) + len(negatives), -1)
+        num_refits = 0
+    else:
+        pos_ids, neg_ids = monitor_crossfit.resolve_groups(groups, len(positives), len(negatives), reversed_mode)
+        key = as_key(key)
+        config = model.config if refit_config is None else refit_config
+        cf = monitor_crossfit.cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, feature_set, fold_fitter)
+        pos_f, neg_f = cf.pos_features, cf.neg_features
+        extra = dict(predict_with=predict_with, fold_models=cf.models, fold_progress=cf.progress)
+        shift = None
+        if predict_with == "calibrated":
+            shift = monitor_crossfit.calibration_shift(model, progress, positives, cf, feature_set)
+            extra["calibration"] = jnp.asarray(shift, model.shift.dtype)
+        monitor_crossfit.score_unseen(neg_f, cf, negatives, model, progress, feature_set, predict_with, shift)
+        folds = np.concatenate([cf.pos_fold, cf.neg_fold])
+        num_refits = len(cf.models)
+
+    if needs_progress(feature_set):
+        if not 0.0 <= alarm_false_rate <= 1.0:
+            raise ValueError(f"alarm_false_rate must lie in [0, 1]; got {alarm_false_rate}")
+        column = FEATURE_SETS[feature_set].index("progress_deviation")
+        extra["alarm_level"] = jnp.asarray(np.quantile(pos_f[:, column], alarm_false_rate), model.shift.dtype)
+    mon = fit_monitor_from_features(pos_f, neg_f, features=features, l2=l2, dtype=model.shift.dtype, feature_set=feature_set)
+    info = mon.info.replace(folds=jnp.asarray(folds, jnp.int32), num_refits=int(num_refits))
+    return mon.replace(info=info, model=model, progress=progress, **extra)

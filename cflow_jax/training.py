@@ -1,0 +1,128 @@
+"""``cflow_jax.fit``: the training driver above EM, the capacity search and checkpoints.
+
+EM itself (``em.py``) knows no storage and no capacity search. This module puts the three
+together behind the one public entry point: a flow config with capacity="auto" first
+chooses its capacity (``capacity.fit_auto_capacity``); with a ``checkpoint_path`` EM runs
+in chunks (``em.em_continue``, which gives exactly the iterations of one call) and the
+full EM state is saved after each chunk (``checkpoint_io.save_fit_state``), so that a
+killed fit resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cflow_jax import checkpoint_io, em
+from cflow_jax._memory_maps import release_if_crowded
+from cflow_jax._progress import progress_bar
+from cflow_jax._validation import as_demos, as_key, check_fit_trace, check_num_states, is_integer, warn_few_demos
+from cflow_jax.capacity import fit_auto_capacity
+from cflow_jax.data.demos import Demos
+from cflow_jax.emissions.base import HMMConfig
+from cflow_jax.hmm import HMM
+
+__all__ = ["fit", "data_fingerprint"]
+
+
+def data_fingerprint(demos: Demos, *extra) -> str:
+    """A hash of the valid keyframes, the lengths and ``extra`` (to refuse resuming on other data)."""
+    x = np.asarray(demos.x, np.float64)[np.asarray(demos.mask)]
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(np.asarray(demos.lengths, np.int64)).tobytes())
+    h.update(np.ascontiguousarray(x).tobytes())
+    h.update(repr(extra).encode())
+    return h.hexdigest()
+
+
+def fit(
+    config: HMMConfig,
+    demos,
+    key=None,
+    *,
+    init_model: HMM | None = None,
+    freeze=(),
+    progress: bool = False,
+    checkpoint_path=None,
+    checkpoint_every: int | None = None,
+    resume: bool = False,
+    groups=None,
+) -> HMM:
+    """Fits a model of the kind ``config`` names to demos by EM.
+
+    demos: Demos, a list of (T_i, D) arrays or one (T, D) array. key: an int seed or a
+        PRNGKey (initialisation, noise; default 0).
+    init_model: continue EM from this model (its standardisation is kept) instead of
+        initialising from the data; its config must have the same number of states.
+    freeze: names among "initial", "transition", "end", "emission" kept fixed.
+    progress: show a progress bar of EM iterations.
+    checkpoint_path: a directory; with ``checkpoint_every=N`` EM runs in chunks of N
+        iterations and the full EM state (iteration, model, optimizer state, trace,
+        streak, key) is saved there (atomically, replacing the previous one) after each
+        chunk. Chunking does not change the result.
+    resume: continue from the EM state saved at ``checkpoint_path`` if there is one (it must
+        come from the same config and data; ``key``/``init_model`` are then not used) and
+        otherwise start afresh. A finished checkpoint returns its model at once.
+    groups: (R,) demonstration id of every sequence, used by ``capacity="auto"`` (flow
+        configs) to hold out whole demonstrations; default: every sequence its own demo.
+    Returns the fitted HMM; ``model.info`` holds iterations, the log-likelihood trace and
+    whether the criterion (not the cap) stopped it. Raises ``FitError`` (a ValueError) naming
+    the iteration when the training log-likelihood became NaN or infinite. A fit from scratch
+    on fewer than two demonstrations warns (``FewDemonstrationsWarning``). With
+    ``capacity="auto"`` the model's config is the chosen level (capacity="fixed") and
+    ``model.info.capacity`` tells how it was chosen (``cflow_jax.capacity``); with
+    ``init_model`` the capacity it carries is kept.
+    """
+    if not isinstance(config, HMMConfig):
+        raise ValueError(f"config must be a model config such as GaussianHMMConfig; got {type(config).__name__}")
+    if checkpoint_path is None and (checkpoint_every is not None or resume):
+        raise ValueError("checkpoint_every and resume need a checkpoint_path")
+    if checkpoint_every is not None and (not is_integer(checkpoint_every) or checkpoint_every < 1):
+        raise ValueError(f"checkpoint_every must be an integer >= 1; got {checkpoint_every!r}")
+    demos = as_demos(demos)
+    check_num_states(config.num_states, demos)
+    freeze = em.validate_freeze(freeze)
+    release_if_crowded()
+    key = as_key(key)
+    if init_model is None:
+        warn_few_demos(len(demos))
+    selection = None
+    if config.chooses_capacity:
+        if init_model is not None:
+            config = config.replace(capacity="fixed")
+        else:
+            chosen = fit_auto_capacity(config, demos, key, groups=groups)
+            if checkpoint_path is None and not freeze and not progress:
+                return check_fit_trace(chosen)
+            config, selection = chosen.config, chosen.info.capacity
+    elif groups is not None:
+        raise ValueError("groups is used only by capacity='auto' flow configs")
+    if checkpoint_path is None:
+        fitted = em.fit_checked(config, demos, key, init_model, freeze, progress)
+    else:
+        fitted = _checkpointed_fit(config, demos, key, init_model, freeze, progress, checkpoint_path, checkpoint_every, resume)
+    return fitted if selection is None else fitted.replace(info=fitted.info.replace(capacity=selection))
+
+
+def _checkpointed_fit(config: HMMConfig, demos: Demos, key, init_model, freeze: tuple, progress: bool, path, every, resume: bool) -> HMM:
+    """EM in chunks of ``every`` iterations, the EM state saved at ``path`` after each chunk."""
+    fingerprint = data_fingerprint(demos, freeze)
+    state = checkpoint_io.load_fit_state(path, config, fingerprint) if resume and checkpoint_io.exists(path) else None
+    if state is None:
+        model, z = em.starting_model(config, demos, key, init_model)
+        state = em._em_init_jit(model, z, jax.random.split(key)[1])
+    else:
+        model = state.model
+        z = em._standardized(jnp.asarray(demos.x, model.shift.dtype), model.shift, model.scale, demos.mask)
+    every = int(every or config.max_iters)
+    with progress_bar(config.max_iters, enabled=progress, desc=type(config).__name__) as bar:
+        if bar is not None:
+            bar.update(int(state.iteration))
+        while not bool(em.em_done(state, config)):
+            stop_at = jnp.asarray(min(int(state.iteration) + every, config.max_iters), jnp.int32)
+            state = em._em_continue_jit(state, z, demos.lengths, stop_at, freeze=freeze, progress=progress)
+            checkpoint_io.save_fit_state(state, path, fingerprint)
+    return check_fit_trace(em.em_result(state))
