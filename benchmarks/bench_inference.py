@@ -9,6 +9,7 @@ Two problems, the same data for every library (written once to a temporary .npz)
    every library. Rows: ours (``cj.log_likelihood``), a hand-written scaled forward in
    JAX (the floor), dynamax (jit + vmap of ``GaussianHMM.marginal_log_prob``, and of
    ``hmm_filter`` on log-likelihoods from dynamax's own emission distributions),
+   distrax (jit + vmap of ``distrax.HMM.forward``),
    hmmlearn (``score`` with ``lengths``) and pomegranate 1.1.2 (PyTorch CPU) when it is
    installed. Run time is the median of repeats after a first call; compilation
    (first call minus run time) is reported apart.
@@ -208,6 +209,31 @@ def worker_fwd_dynamax(data, repeats):
     return out
 
 
+def worker_fwd_distrax(data, repeats):
+    """distrax.HMM.forward (jit + vmap over sequences), full-covariance Gaussian observations
+    (distrax.MultivariateNormalTri on the covariances' Cholesky factors)."""
+    _jax_setup()
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from cflow_jax.emissions._distrax import distrax as load_distrax
+
+    distrax = load_distrax()
+    d = np.load(data)
+    scale_tri = np.linalg.cholesky(d["covs"])
+
+    @jax.jit
+    def loglik(init, trans, means, tri, xs):
+        hmm = distrax.HMM(distrax.Categorical(probs=init), distrax.Categorical(probs=trans), distrax.MultivariateNormalTri(means, tri))
+        return jax.vmap(lambda x: hmm.forward(x)[0])(xs)
+
+    args = [jnp.asarray(a, jnp.float32) for a in (d["init"], d["trans"], d["means"], scale_tri, d["x"])]
+    s, ll = _run_timed(lambda: jax.block_until_ready(loglik(*args)), repeats)
+    s["loglik_sum"] = float(np.sum(np.asarray(ll, np.float64)))
+    return s
+
+
 def _threads_info():
     try:
         from threadpoolctl import threadpool_info
@@ -376,6 +402,7 @@ WORKERS = {
     "fwd_ours": worker_fwd_ours,
     "fwd_plain": worker_fwd_plain,
     "fwd_dynamax": worker_fwd_dynamax,
+    "fwd_distrax": worker_fwd_distrax,
     "fwd_hmmlearn": worker_fwd_hmmlearn,
     "fwd_pomegranate": worker_fwd_pomegranate,
 }
@@ -423,6 +450,7 @@ def run_benchmark(args):
         fwd["dynamax_marginal_log_prob"] = fwd["dynamax_hmm_filter"] = dyn
     else:
         fwd["dynamax_marginal_log_prob"], fwd["dynamax_hmm_filter"] = dyn["marginal_log_prob"], dyn["hmm_filter"]
+    fwd["distrax_hmm_forward"] = _spawn(["fwd_distrax", fwd_data, reps], args.timeout)
     for label, env, unset in _hmmlearn_settings():
         fwd[f"hmmlearn [{label}]"] = _spawn(["fwd_hmmlearn", fwd_data, reps], args.hmmlearn_timeout, env, unset)
     pom = _spawn(["fwd_pomegranate", fwd_data, reps], args.timeout)

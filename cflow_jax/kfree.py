@@ -167,7 +167,7 @@ def fit_kfree_monitor(
             fitter = lambda fold, train, k=k: fold_models[fold].model(k, seed_of[k])  # noqa: E731
         mon = fit_model_monitor(
             by_k[k], positives, negatives, features=features, cross_fit=cross_fit, groups=groups,
-            num_folds=num_folds, key=jax.random.PRNGKey(seed_of[k]), l2=l2, feature_set=feature_set,
+            num_folds=num_folds, key=jax.random.PRNGKey(seed_of[k]), refit_config=None, l2=l2, feature_set=feature_set,
             predict_with=predict_with, alarm_false_rate=alarm_false_rate, fold_fitter=fitter,
         )
         members.append(mon)

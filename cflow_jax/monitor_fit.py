@@ -103,22 +103,8 @@ def _auto_cross_fit(groups) -> bool:
     return False
 
 
-def fit_model_monitor(
-    model,
-    positives,
-    negatives="reversed",
-    features: str = "2d",
-    cross_fit: bool | str = "auto",
-    groups=None,
-    num_folds: int | None = None,
-    key=None,
-    refit_config=None,
-    l2: float = DEFAULT_L2,
-    feature_set: str = "thesis",
-    predict_with: str = "folds",
-    alarm_false_rate: float = 0.05,
-    fold_fitter=None,
-) -> Monitor:
+def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, groups, num_folds, key, refit_config,
+                      l2: float, feature_set: str, predict_with: str, alarm_false_rate: float, fold_fitter) -> Monitor:
     """``cj.fit_monitor`` for one fitted HMM ``model`` (the arguments: ``cflow_jax.monitor.fit_monitor``)."""
     _check_kind(features, l2)
     check_feature_set(feature_set)

@@ -146,3 +146,17 @@ def test_standard_base_on_the_same_data_puts_mass_in_the_gap():
     _, _, x = fit_toy_and_sample(base_components=1)
     assert np.all(np.isfinite(x))
     assert gap_fraction(x) > 0.04  # measured: 0.089 (the mixture base: 0.0007)
+
+
+def test_base_log_densities_equal_the_distrax_distributions(x64):
+    """The hand-written base log-densities used inside EM are the distrax distributions' log_prob."""
+    from cflow_jax.emissions import base_distributions as bd
+
+    rng = np.random.default_rng(0)
+    z = jnp.asarray(rng.normal(size=(6, 3, 2)))
+    np.testing.assert_allclose(bd.standard_normal_log_prob(z), bd.standard_normal(2, z.dtype).log_prob(z), rtol=1e-12)
+    cfg = cj.CFlowHMMConfig(num_states=3, base_components=3)
+    mix = bd.MixtureParams(logits=jnp.asarray(rng.normal(size=(3, 3))), means=jnp.asarray(rng.normal(size=(3, 3, 2))),
+                           log_scales=jnp.asarray(rng.normal(size=(3, 3, 2)) * 0.3))
+    codes = jnp.eye(3)
+    np.testing.assert_allclose(bd.mixture_log_prob(cfg, mix, z, codes), bd.mixture_distribution(cfg, mix, codes).log_prob(z), rtol=1e-10)

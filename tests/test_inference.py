@@ -154,3 +154,28 @@ def test_vmap_over_padded_batch_equals_each_alone(x64, rng):
         np.testing.assert_allclose(batch.log_marginal[r], alone.log_marginal, atol=1e-12)
         np.testing.assert_allclose(batch.smoothed[r, :n], alone.smoothed, atol=1e-12)
         np.testing.assert_allclose(batch.transition_counts[r], alone.transition_counts, atol=1e-12)
+
+
+def test_matches_distrax_hmm(x64):
+    """distrax.HMM as an independent reference: a Gaussian-emission HMM on a padded sequence."""
+    from cflow_jax.emissions._distrax import distrax as load_distrax
+
+    distrax = load_distrax()
+    rng = np.random.default_rng(5)
+    k, t, length, d = 3, 9, 6, 2
+    log_init, log_trans, _ = random_hmm_arrays(rng, k, t)
+    means, scales = jnp.asarray(rng.normal(size=(k, d)) * 2), jnp.asarray(rng.uniform(0.5, 1.5, size=(k, d)))
+    x = jnp.asarray(rng.normal(size=(t, d)) * 2)
+    obs = distrax.MultivariateNormalDiag(means, scales)  # batch (K,), event (D,)
+    hmm = distrax.HMM(distrax.Categorical(logits=log_init), distrax.Categorical(logits=log_trans), obs)
+    log_likes = obs.log_prob(x[:, None, :])  # (T, K)
+
+    # distrax normalises its messages in probability space, cflow_jax works in log space (1e-8 relative, 1e-6 absolute on posteriors).
+    # Its forward pass truncates at a length; its backward pass does not (so smoothing is compared unpadded).
+    lm = inference.log_marginal(jnp.asarray(log_init), jnp.asarray(log_trans), log_likes, length)
+    np.testing.assert_allclose(lm, hmm.forward(x, length)[0], rtol=1e-8)
+    _, _, marginals, log_prob = hmm.forward_backward(x)
+    post = inference.smoother(jnp.asarray(log_init), jnp.asarray(log_trans), log_likes, t)
+    np.testing.assert_allclose(post.log_marginal, log_prob, rtol=1e-8)
+    np.testing.assert_allclose(post.smoothed, marginals, atol=1e-6)
+    np.testing.assert_array_equal(inference.viterbi(jnp.asarray(log_init), jnp.asarray(log_trans), log_likes, t), hmm.viterbi(x))

@@ -1,6 +1,9 @@
-"""Executes every tutorial notebook in notebooks/ end to end (nbclient, kernel "python3").
+"""Executes every tutorial notebook in notebooks/ end to end (nbclient, kernel "python3"), and
+checks that every notebook has its paired jupytext source (percent-format ``.py`` beside it)
+with the same cells.
 
-A notebook fails the test on any cell error. Each run's wall time is printed (see it with
+Edit either side and sync with ``jupytext --sync notebooks/NAME.ipynb`` (the pairing is in the
+notebooks' metadata). A notebook fails the test on any cell error. Each run's wall time is printed (see it with
 ``pytest -s`` or in the report of a failure) and recorded as a ``user_properties`` entry.
 """
 
@@ -53,3 +56,19 @@ def test_notebook_runs(path: Path, record_property, monkeypatch):
 
 def test_notebooks_found():
     assert NOTEBOOKS, f"no notebooks in {NOTEBOOK_DIR}"
+    assert not list(NOTEBOOK_DIR.glob("_make*.py")), "the notebooks are their own sources (jupytext pairs), not generated"
+
+
+def _cells(notebook) -> list[tuple[str, str]]:
+    return [(c.cell_type, c.source.strip()) for c in notebook.cells]
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_and_its_text_source_are_in_sync(path: Path):
+    import jupytext
+
+    source = path.with_suffix(".py")
+    assert source.is_file(), f"{path.name} has no paired source {source.name}: run jupytext --set-formats ipynb,py:percent {path}"
+    from_ipynb, from_py = jupytext.read(path), jupytext.read(source)
+    assert from_ipynb.metadata.get("jupytext", {}).get("formats") == "ipynb,py:percent"
+    assert _cells(from_py) == _cells(from_ipynb), f"{path.name} and {source.name} differ: run jupytext --sync {path}"

@@ -7,9 +7,12 @@ Gaussians in the flow-output space z (``distrax.MixtureSameFamily`` of a
 put its mass on disjoint clusters. Every ``MixtureParams`` leaf has a leading K axis, so
 sweeps slice it like the other state axes.
 
-distrax is imported inside the functions that use it: ``import cflow_jax`` and the core
-API stay light. Its log-probabilities compile to the same program as the hand-written
-formulas (``benchmarks/bench_flows.py --part base``; figures in the README).
+The distributions are distrax objects (``standard_normal``, ``mixture_distribution``) and
+sampling goes through them. Their log-densities inside EM (``standard_normal_log_prob``,
+``mixture_log_prob``, evaluated at every gradient step of every M-step) are the hand-written
+formulas: distrax measured 5-8 % slower there (``benchmarks/bench_distrax.py``; figures in
+the README), and a test checks that both give the same values. distrax is imported inside
+the functions that use it: ``import cflow_jax`` and the core API stay light.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ from cflow_jax.emissions.kmeans import weighted_kmeans
 
 Array = jax.Array
 
+LOG_2PI = math.log(2 * math.pi)
+
 
 def standard_normal(dim: int, dtype):
     """N(0, I_dim) as a distrax distribution (event shape (dim,))."""
@@ -35,8 +40,8 @@ def standard_normal(dim: int, dtype):
 
 
 def standard_normal_log_prob(z: Array) -> Array:
-    """log N(z; 0, I) over the last axis. (..., D) -> (...)."""
-    return standard_normal(z.shape[-1], z.dtype).log_prob(z)
+    """log N(z; 0, I) over the last axis, ``standard_normal(D).log_prob`` written out. (..., D) -> (...)."""
+    return -0.5 * jnp.sum(z * z, axis=-1) - 0.5 * z.shape[-1] * LOG_2PI
 
 
 @struct.dataclass
@@ -71,8 +76,14 @@ def mixture_distribution(config, mixture: MixtureParams, c: Array):
 
 
 def mixture_log_prob(config, mixture: MixtureParams, z: Array, c: Array) -> Array:
-    """log sum_m w_km N(z; mu_km, sigma_km^2) for base points z (..., D) and one-hot codes c (..., K) -> (...)."""
-    return mixture_distribution(config, mixture, c).log_prob(z)
+    """log sum_m w_km N(z; mu_km, sigma_km^2) for base points z (..., D) and one-hot codes c (..., K) -> (...):
+    ``mixture_distribution(config, mixture, c).log_prob(z)`` written out."""
+    log_w = jnp.tensordot(c, jax.nn.log_softmax(mixture.logits, axis=-1), 1)  # (..., M)
+    means = jnp.tensordot(c, mixture.means, 1)  # (..., M, D)
+    log_s = jnp.tensordot(c, mixture_log_scales(config, mixture), 1)  # (..., M, D)
+    u = (z[..., None, :] - means) * jnp.exp(-log_s)
+    comp = -0.5 * jnp.sum(u * u, axis=-1) - jnp.sum(log_s, axis=-1) - 0.5 * z.shape[-1] * LOG_2PI
+    return jax.scipy.special.logsumexp(log_w + comp, axis=-1)
 
 
 def sample_mixture(config, mixture: MixtureParams, key, states: Array, dim: int, dtype) -> Array:
