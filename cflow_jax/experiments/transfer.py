@@ -132,13 +132,12 @@ def _evaluate(procedure, train: LasaKeyframes, test: LasaKeyframes) -> dict:
     """{"cross-fit": {"f1", "auc"}, "in-sample": {...}} of one model procedure."""
     import cflow_jax as cj
     from cflow_jax import metrics
-    from cflow_jax.monitor_crossfit import fold_assignment
+    from cflow_jax.monitor_crossfit import assign_folds
 
     one_demo = np.unique(train.success_ids).size == 1
     pos_ids, neg_ids = (_draw_ids(train.success_ids), _draw_ids(train.near_miss_ids)) if one_demo else (train.success_ids, train.near_miss_ids)
     num_folds = ONE_DEMO_FOLDS if one_demo else None
-    fold_of = fold_assignment(pos_ids, num_folds)
-    pos_fold = np.array([fold_of[i.item()] for i in pos_ids])
+    pos_fold, _ = assign_folds(pos_ids, neg_ids, num_folds)
 
     def fold_fitter(fold, fold_train):
         return procedure(fold_train, train.success_ids[pos_fold != fold])
