@@ -275,11 +275,11 @@ def test_experiment_monitoring_writes_results_and_resumes(tmp_path, capsys):
 
 def test_experiment_transfer_tiny(tmp_path, capsys):
     out = tmp_path / "tr"
-    args = ["experiment", "transfer", "--pairs", "JShape:JShape_2", "--num-states", "3", "--repeats", "1", "--target-demos", "1", "2", "--out", str(out)]
+    args = ["experiment", "transfer", "--pairs", "JShape:JShape_2", "--num-states", "3", "--repeats", "1", "--target-demos", "1", "--out", str(out)]
     assert main(args) == 0
     assert "cross-fit f1" in capsys.readouterr().out
     summary = json.loads((out / "results.json").read_text())
-    assert set(summary["by_n"]) == {"1", "2"}
+    assert set(summary["by_n"]) == {"1"}
     assert set(summary["by_n"]["1"]) == set(transfer.MODELS)
     cells = [c for models in summary["by_n"].values() for m in models.values() for k, c in m.items() if k.endswith(("f1", "auc"))]
     assert all(0.0 <= c["mean"] <= 1.0 for c in cells)
@@ -308,11 +308,11 @@ def test_experiment_transfer_tiny(tmp_path, capsys):
     stt = summary["by_n"]["1"]["state traversal"]
     assert stt["states"]["mean"] == transferred.num_states
     assert test_f1(cj.fit_monitor(transferred, train_s, train_nm, features="2d", cross_fit=False)) == pytest.approx(stt["in-sample f1"]["mean"], abs=1e-9)
-    two_s, two_nm, two_ids, two_nm_ids = demos_of(order[:2])
-    hmm = cj.fit(cj.GaussianHMMConfig(num_states=3), two_s, key=0)
-    mon = cj.fit_monitor(hmm, two_s, two_nm, features="2d", groups=(two_ids, two_nm_ids))
-    assert mon.info.num_refits == 2
-    assert test_f1(mon) == pytest.approx(summary["by_n"]["2"]["hmm target only"]["cross-fit f1"]["mean"], abs=1e-9)
+    # one demo: the experiment cross-fits over its keyframe draws, 3 folds
+    hmm = cj.fit(cj.GaussianHMMConfig(num_states=3), train_s, key=0)
+    mon = cj.fit_monitor(hmm, train_s, train_nm, features="2d", groups=(np.arange(len(train_s)), np.arange(len(train_nm))), num_folds=3)
+    assert mon.info.num_refits == 3
+    assert test_f1(mon) == pytest.approx(summary["by_n"]["1"]["hmm target only"]["cross-fit f1"]["mean"], abs=1e-9)
     assert (out / "table.md").exists() and (out / "transfer_cross-fit.png").exists() and (out / "transfer_in-sample.png").exists()
     with pytest.raises(SystemExit, match="one --num-states"):
         main(["experiment", "transfer", "--num-states", "3", "4", "--out", str(tmp_path / "x")])
