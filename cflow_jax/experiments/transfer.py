@@ -129,7 +129,7 @@ def procedures(name: str, sources: dict, protocol: TransferProtocol, key):
 
 
 def _evaluate(procedure, train: LasaKeyframes, test: LasaKeyframes) -> dict:
-    """{"cross-fit": {"f1", "auc"}, "in-sample": {...}} of one model procedure."""
+    """{"cross-fit": {"f1", "auc"}, "in-sample": {...}, "states": K'} of one model procedure."""
     import cflow_jax as cj
     from cflow_jax import metrics
     from cflow_jax.monitor_crossfit import assign_folds
@@ -155,13 +155,12 @@ def _evaluate(procedure, train: LasaKeyframes, test: LasaKeyframes) -> dict:
             d = np.ones_like(d)  # a model that cannot score: every sequence a success
         out[monitor] = {"f1": metrics.macro_f1(y_true, d >= 0), "auc": metrics.roc_auc(y_true, d)}
     out["states"] = int(model.num_states)
-    return out, model
+    return out
 
 
 def run_unit(source: str, target: str, repeat: int, protocol: TransferProtocol) -> dict:
     """{n: {model: {"cross-fit": {...}, "in-sample": {...}, "states": K'}}} for one (pair, repeat)."""
     import cflow_jax as cj
-    from cflow_jax.transfer import traverse_source_states
 
     key = jax.random.PRNGKey(protocol.seed * 100_003 + repeat)
     k_src, k_tgt, k_ssplit, k_order = jax.random.split(key, 4)
@@ -178,11 +177,9 @@ def run_unit(source: str, target: str, repeat: int, protocol: TransferProtocol) 
         train = _subset(target_data, order[:n])
         row = {}
         for name in protocol.models:
-            row[name], model = _evaluate(procedures(name, sources, protocol, fit_key), train, test)
-            if name.endswith("state traversal"):
-                kw = {k: v for k, v in protocol.traversal if k != "transitions"}
-                events = traverse_source_states(sources[_source_kind(name)], train.success, **kw).events
-                row[name]["opened"] = sum(e[3] == "new" for e in events)
+            row[name] = _evaluate(procedures(name, sources, protocol, fit_key), train, test)
+            if name.endswith("state traversal"):  # every "new" traversal event adds one state
+                row[name]["opened"] = row[name]["states"] - int(np.sum(np.asarray(sources[_source_kind(name)].state_mask)))
         out[n] = row
     return out
 
