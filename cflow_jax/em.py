@@ -38,12 +38,24 @@ from cflow_jax.hmm import HMM, FitInfo
 Array = jax.Array
 
 
-def _criterion(trace: Array, i: Array, config: HMMConfig) -> Array:
+class StoppingRule(NamedTuple):
+    """The convergence settings of ``HMMConfig`` as traced values: () tol (trace dtype), () window, () patience (int32)."""
+
+    tol: Array
+    window: Array
+    patience: Array
+
+
+def stopping_rule(config: HMMConfig, dtype) -> StoppingRule:
+    return StoppingRule(jnp.asarray(config.tol, dtype), jnp.asarray(config.window, jnp.int32), jnp.asarray(config.patience, jnp.int32))
+
+
+def _criterion(trace: Array, i: Array, rule: StoppingRule) -> Array:
     """Whether iteration i is below tolerance: |moving-average change| < tol."""
-    w = config.window
+    w = rule.window
     prev = trace[jnp.maximum(i - w, 0)]
-    change = (trace[i] - prev) / w
-    return (i >= w) & (jnp.abs(change) < config.tol)
+    change = (trace[i] - prev) / w.astype(trace.dtype)
+    return (i >= w) & (jnp.abs(change) < rule.tol)
 
 
 class EMState(NamedTuple):
@@ -74,13 +86,22 @@ def em_init(model: HMM, z: Array, key) -> EMState:
     return EMState(jnp.array(0, jnp.int32), model.replace(info=None), opt_state0, trace0, jnp.array(0, jnp.int32), key)
 
 
-def em_done(state: EMState, config: HMMConfig) -> Array:
-    """() bool: the fit has stopped (criterion held ``patience`` times, or the cap)."""
-    return (state.iteration >= config.max_iters) | (state.streak >= config.patience)
+def em_done(state: EMState, config: HMMConfig, rule: StoppingRule | None = None) -> Array:
+    """() bool: the fit has stopped (criterion held ``patience`` times, or the cap).
+    rule: the stopping settings as traced values (default: the config's, as constants)."""
+    patience = config.patience if rule is None else rule.patience
+    return (state.iteration >= config.max_iters) | (state.streak >= patience)
 
 
 def em_continue(
-    state: EMState, z: Array, lengths: Array, stop_at=None, freeze: tuple = (), progress: bool = False, seq_weights: Array | None = None
+    state: EMState,
+    z: Array,
+    lengths: Array,
+    stop_at=None,
+    freeze: tuple = (),
+    progress: bool = False,
+    seq_weights: Array | None = None,
+    rule: StoppingRule | None = None,
 ) -> EMState:
     """Runs EM iterations from ``state`` until it is done or ``stop_at`` iterations are reached.
 
@@ -88,9 +109,11 @@ def em_continue(
     (``em_continue(em_continue(s, stop_at=n), stop_at=m)``) gives exactly the iterations
     of one call: the loop body sees nothing but the carry. Pure and jittable (freeze,
     progress static); under vmap each member stops on its own (finished members are frozen).
-    seq_weights: optional (R,) sequence weights (see ``e_step``).
+    seq_weights: optional (R,) sequence weights (see ``e_step``). rule: the stopping
+    settings as traced values (default: the config's; see ``run_em_program``).
     """
     config = state.model.config
+    rule = stopping_rule(config, state.trace.dtype) if rule is None else rule
     stop_at = config.max_iters if stop_at is None else jnp.minimum(stop_at, config.max_iters)
     if seq_weights is None:
         mean_length = jnp.mean(lengths)
@@ -99,14 +122,14 @@ def em_continue(
     log_scale_per_demo = mean_length * jnp.sum(jnp.log(state.model.scale))
 
     def cond(carry):
-        return (carry.iteration < stop_at) & ~em_done(carry, config)
+        return (carry.iteration < stop_at) & ~em_done(carry, config, rule)
 
     def body(carry):
         i, model, opt_state, trace, streak, key = carry
         key, k_m = jax.random.split(key)
         stats = e_step(model, z, lengths, seq_weights)
         trace = trace.at[i].set(stats.mean_log_likelihood - log_scale_per_demo)
-        streak = jnp.where(_criterion(trace, i, config), streak + 1, 0)
+        streak = jnp.where(_criterion(trace, i, rule), streak + 1, 0)
         model, opt_state = m_step(model, opt_state, stats, z, lengths, k_m, freeze)
         if progress:
             progress_callback(i, trace[i])
@@ -115,18 +138,28 @@ def em_continue(
     return lax.while_loop(cond, body, state)
 
 
-def em_result(state: EMState) -> HMM:
+def em_result(state: EMState, rule: StoppingRule | None = None) -> HMM:
     """The model of an EM carry, with its FitInfo."""
-    config = state.model.config
-    return state.model.replace(info=FitInfo(state.iteration, state.trace, state.streak >= config.patience))
+    patience = state.model.config.patience if rule is None else rule.patience
+    return state.model.replace(info=FitInfo(state.iteration, state.trace, state.streak >= patience))
 
 
-def run_em(model: HMM, z: Array, lengths: Array, key, freeze: tuple = (), progress: bool = False) -> HMM:
+def run_em(model: HMM, z: Array, lengths: Array, key, freeze: tuple = (), progress: bool = False, rule: StoppingRule | None = None) -> HMM:
     """EM from a starting model on standardised data. Pure and jittable (freeze, progress static)."""
-    return em_result(em_continue(em_init(model, z, key), z, lengths, freeze=freeze, progress=progress))
+    return em_result(em_continue(em_init(model, z, key), z, lengths, freeze=freeze, progress=progress, rule=rule), rule)
 
 
 _run_em_jit = jax.jit(run_em, static_argnames=("freeze", "progress"))
+
+
+def run_em_program(model: HMM, z: Array, lengths: Array, key, freeze: tuple = (), progress: bool = False) -> HMM:
+    """``run_em`` compiled once for every stopping rule: tol, window and patience are passed
+    as traced values and the program's config holds their defaults, so fits that differ only
+    there share one program (the result carries the model's own config)."""
+    config = model.config
+    program = model.replace(config=config.canonical(config.STOPPING_FIELDS))
+    fitted = _run_em_jit(program, z, lengths, key, freeze=freeze, progress=progress, rule=stopping_rule(config, z.dtype))
+    return fitted.replace(config=config)
 _em_init_jit = jax.jit(em_init)
 _em_continue_jit = jax.jit(em_continue, static_argnames=("freeze", "progress"))
 
@@ -145,7 +178,7 @@ def fit_checked(config: HMMConfig, demos: Demos, key, init_model: HMM | None = N
     config not choosing its capacity. One compiled program; the trace is checked (``FitError``)."""
     model, z = starting_model(config, demos, key, init_model)
     with progress_bar(config.max_iters, enabled=progress, desc=type(config).__name__):
-        fitted = _run_em_jit(model, z, demos.lengths, jax.random.split(key)[1], freeze=freeze, progress=progress)
+        fitted = run_em_program(model, z, demos.lengths, jax.random.split(key)[1], freeze=freeze, progress=progress)
     return check_fit_trace(fitted)
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from flax import struct
 
 from cflow_jax.hmm import HMM
-from cflow_jax.monitoring_features import features_of, monitor_features, needs_progress, prepare
+from cflow_jax.monitoring_features import bucketed_features, monitor_features, needs_progress, prepare
 
 Array = jax.Array
 
@@ -133,7 +133,7 @@ class Monitor:
         model, demos = self._model_and_demos(args)
         if self.predict_with == "folds":
             demos = prepare(model, demos)
-            per_fold = [features_of(m, p, demos, self.feature_set) for m, p in zip(self.fold_models, self.fold_progress)]
+            per_fold = [bucketed_features(m, p, demos, self.feature_set) for m, p in zip(self.fold_models, self.fold_progress)]
             return jnp.mean(jnp.stack(per_fold), axis=0)
         f = monitor_features(model, demos, self.feature_set, self.progress)
         return f - self.calibration if self.predict_with == "calibrated" else f

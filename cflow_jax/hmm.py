@@ -16,6 +16,7 @@ from flax import struct
 
 from cflow_jax import inference
 from cflow_jax._validation import as_demos, as_key, check_feature_dim, check_int
+from cflow_jax.data.buckets import pad_to_buckets
 from cflow_jax.data.demos import Demos, default_float_dtype
 from cflow_jax.emissions import family_of
 from cflow_jax.emissions.base import HMMConfig
@@ -156,19 +157,37 @@ def _checked(model: HMM, demos) -> Demos:
     return Demos(x=jnp.asarray(demos.x, model.shift.dtype), lengths=demos.lengths)
 
 
+def scoring_model(model: HMM) -> HMM:
+    """The model as the scoring programs see it: the config's fitting-only settings
+    (``TRAINING_FIELDS``) at their defaults and no FitInfo, so that models which differ only
+    in how they were fitted share one compiled program. Scores are unchanged."""
+    return model.replace(config=model.config.canonical(model.config.TRAINING_FIELDS), info=None)
+
+
+def _scored(fn, model: HMM, demos, per_step: bool = False, pad_steps: bool = True):
+    """fn(model, demos) on the checked demos padded to bucket shapes (``data.buckets``; T_max
+    only with pad_steps), cut back to (R,) or, with per_step, (R, T_max) leading axes."""
+    demos = _checked(model, demos)
+    r, t = demos.x.shape[:2]
+    out = fn(scoring_model(model), pad_to_buckets(demos, steps=pad_steps))
+    if out.shape[0] == r and (not per_step or out.shape[1] == t):
+        return out
+    return out[:r, :t] if per_step else out[:r]
+
+
 def log_likelihood(model: HMM, demos) -> Array:
     """Forward log p(x_{1:T}) of each demo. Demos (R, T_max, D) -> (R,)."""
-    return _log_likelihood(model, _checked(model, demos))
+    return _scored(_log_likelihood, model, demos)
 
 
 def posteriors(model: HMM, demos) -> Array:
     """Smoothed p(s_t = k | x). -> (R, T_max, K), zero rows past each length."""
-    return _smoother(model, _checked(model, demos)).smoothed
+    return _scored(lambda m, d: _smoother(m, d).smoothed, model, demos, per_step=True)
 
 
 def filtered_posteriors(model: HMM, demos) -> Array:
     """Filtered p(s_t = k | x_{1:t}). -> (R, T_max, K); rows past a length repeat the last."""
-    return _forward(model, _checked(model, demos)).filtered
+    return _scored(lambda m, d: _forward(m, d).filtered, model, demos, per_step=True)
 
 
 def terminal_probability(model: HMM, demos) -> Array:
@@ -185,20 +204,24 @@ def log_terminal_probability(model: HMM, demos) -> Array:
 
     -inf only where every state with positive end probability is impossible at T.
     """
-    return _log_terminal_probability(model, _checked(model, demos))
+    return _scored(_log_terminal_probability, model, demos)
 
 
 def viterbi(model: HMM, demos) -> Array:
     """Most likely state paths. -> (R, T_max) int32, -1 past each length."""
-    return _viterbi(model, _checked(model, demos))
+    return _scored(_viterbi, model, demos, per_step=True)
 
 
 def sample_states(model: HMM, demos, key) -> Array:
     """One state path per demo drawn from p(s | x). -> (R, T_max) int32, -1 past each length.
 
     key: an int seed or a PRNGKey."""
-    demos = _checked(model, demos)
-    return _sample_posterior(model, demos, jax.random.split(as_key(key), len(demos)))
+    keys = jax.random.split(as_key(key), len(as_demos(demos)))
+
+    def draw(m, padded):  # padded sequences get copies of the first key; their paths are dropped
+        return _sample_posterior(m, padded, jnp.concatenate([keys, jnp.broadcast_to(keys[:1], (len(padded) - len(keys),) + keys.shape[1:])]))
+
+    return _scored(draw, model, demos, per_step=True, pad_steps=False)  # its keys split over T_max
 
 
 def _sample_chain(model: HMM, key, num_sequences: int, length: int) -> Array:

@@ -34,8 +34,9 @@ from flax import struct
 
 from cflow_jax import inference
 from cflow_jax._validation import as_demos, check_feature_dim
+from cflow_jax.data.buckets import pad_to_buckets
 from cflow_jax.data.demos import Demos
-from cflow_jax.hmm import HMM, emission_log_likes
+from cflow_jax.hmm import HMM, emission_log_likes, scoring_model
 
 Array = jax.Array
 
@@ -137,7 +138,7 @@ def fit_progress(model: HMM, positives) -> ProgressModel:
     weighted ones, shrunk toward the pooled values with ``PRIOR_COUNT`` pseudo-observations;
     spreads are floored at ``MIN_SPREAD``. -> ProgressModel with (K,) leaves.
     """
-    return _fit_progress(model, prepare(model, positives))
+    return _fit_progress(scoring_model(model), prepare(model, positives))
 
 
 def _cummin(a: Array) -> Array:
@@ -183,9 +184,15 @@ def features_of(model: HMM, progress: ProgressModel | None, demos: Demos, featur
     return jnp.take_along_axis(prefix, (demos.lengths - 1)[:, None, None], axis=1)[:, 0]
 
 
+def bucketed_features(model: HMM, progress, demos: Demos, feature_set: str) -> Array:
+    """features_of on prepared demos padded to bucket shapes (``data.buckets``), cut back to (R, F)."""
+    out = features_of(scoring_model(model), progress, pad_to_buckets(demos), feature_set)
+    return out if out.shape[0] == len(demos) else out[: len(demos)]
+
+
 def numpy_features(model: HMM, progress, demos, feature_set: str) -> np.ndarray:
     """features_of on checked input, as float64 numpy. -> (R, F)."""
-    return np.asarray(features_of(model, progress, prepare(model, demos), feature_set), np.float64)
+    return np.asarray(bucketed_features(model, progress, prepare(model, demos), feature_set), np.float64)
 
 
 def monitor_features(model: HMM, demos, feature_set: str = "thesis", progress=None) -> Array:
@@ -202,7 +209,7 @@ def monitor_features(model: HMM, demos, feature_set: str = "thesis", progress=No
     demos = prepare(model, demos)
     if needs_progress(feature_set) and progress is None:
         progress = fit_progress(model, demos)
-    return features_of(model, progress, demos, feature_set)
+    return bucketed_features(model, progress, demos, feature_set)
 
 
 @jax.jit

@@ -178,7 +178,7 @@ def state_traversal_transfer(
     # More states than target keyframes: fit's check guards emission estimation, which is
     # frozen here, so run the same EM directly.
     z = em._standardized(jnp.asarray(target.x, dtype), model.shift, model.scale, target.mask)
-    return check_fit_trace(em._run_em_jit(model, z, target.lengths, jax.random.split(key)[1], freeze=("emission",)))
+    return check_fit_trace(em.run_em_program(model, z, target.lengths, jax.random.split(key)[1], freeze=("emission",)))
 
 
 def _cholesky(covs: np.ndarray) -> np.ndarray:

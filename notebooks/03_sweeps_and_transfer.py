@@ -147,10 +147,10 @@ def monitor_f1(model):
 K = 5
 cfg = cj.CFlowHMMConfig(num_states=K)
 t0 = time.perf_counter()
-src_flow = cj.fit(cfg, src_train.success, key=key)
+src_flow = cj.fit(cfg, src_train.success, key=key, groups=src_train.success_ids)  # capacity chosen by demo
 brief = cj.fine_tune(src_flow, tgt_train.success, key=key, max_iters=3)
 tuned = cj.fine_tune(src_flow, tgt_train.success, key=key)
-alone = cj.fit(cfg, tgt_train.success, key=key)
+alone = cj.fit(cfg, tgt_train.success, key=key, groups=tgt_train.success_ids)  # one demo: the default level
 print(f"four C-FlowHMM fits in {time.perf_counter() - t0:.1f} s; "
       f"the full fine-tune ran {int(tuned.info.iterations)} EM iterations")
 

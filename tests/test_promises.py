@@ -66,9 +66,10 @@ def stop_by_em(trace, tol, window, patience):
     streak = jnp.array(0, jnp.int32)
     i = 0
     state = em.EMState(jnp.array(0, jnp.int32), None, None, filled, streak, None)
-    while not bool(em.em_done(state, cfg)):
+    rule = em.stopping_rule(cfg, filled.dtype)
+    while not bool(em.em_done(state, cfg, rule)):
         filled = filled.at[i].set(trace[i])
-        streak = jnp.where(em._criterion(filled, jnp.array(i), cfg), streak + 1, 0)
+        streak = jnp.where(em._criterion(filled, jnp.array(i), rule), streak + 1, 0)
         i += 1
         state = state._replace(iteration=jnp.array(i, jnp.int32), trace=filled, streak=streak)
     return i

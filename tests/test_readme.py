@@ -21,7 +21,8 @@ def _example() -> str:
 def test_readme_example_runs_twice_and_prints_its_f1(tmp_path):
     script = tmp_path / "example.py"
     script.write_text(_example())
-    env = {**os.environ, "PYTHONPATH": str(README.parent)}
+    # The compilation cache on, as a user has it by default (own directory): the second run loads its programs.
+    env = {**os.environ, "PYTHONPATH": str(README.parent), "CFLOW_JAX_CACHE_DIR": str(tmp_path / "xla")}
     printed = []
     for _ in range(2):  # the second run finds runs/ already there
         proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
@@ -32,3 +33,4 @@ def test_readme_example_runs_twice_and_prints_its_f1(tmp_path):
         printed.append(proc.stdout)
     assert printed[0] == printed[1]  # the same figures from a fresh process (keys fix everything)
     assert (tmp_path / "runs" / "angle_k5").is_dir()
+    assert any((tmp_path / "xla").iterdir())

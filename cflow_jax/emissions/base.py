@@ -22,9 +22,10 @@ inference.py and em.py see an emission only through these functions.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import numbers
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, ClassVar, NamedTuple
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,7 +42,16 @@ class HMMConfig:
     pseudo_count: Dirichlet pseudo-count added to the initial, transition and end counts,
         so that a state that no data reaches keeps finite probabilities.
     init: "segments" (each sequence split left to right into K segments) or "kmeans".
+
+    Two class-level field lists say which settings shape which compiled program:
+    STOPPING_FIELDS are traced values of the EM program (``em.StoppingRule``), and
+    TRAINING_FIELDS (subclasses extend it) are read only while fitting, never by scoring,
+    sampling or state selection; ``canonical`` sets them to their defaults so that models
+    differing only there share one program.
     """
+
+    STOPPING_FIELDS: ClassVar[tuple] = ("tol", "window", "patience")
+    TRAINING_FIELDS: ClassVar[tuple] = ("max_iters", "tol", "window", "patience", "pseudo_count", "init")
 
     num_states: int
     max_iters: int = 100
@@ -77,6 +87,15 @@ class HMMConfig:
 
     def replace(self, **changes) -> "HMMConfig":
         return dataclasses.replace(self, **changes)
+
+    def canonical(self, fields) -> "HMMConfig":
+        """A copy with ``fields`` at their class defaults: the key of a compiled program, not a
+        config to fit with (not validated again: the defaults may not suit the other fields)."""
+        out = copy.copy(self)
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        for name in fields:
+            object.__setattr__(out, name, defaults[name])
+        return out
 
 
 class EmissionFamily(NamedTuple):

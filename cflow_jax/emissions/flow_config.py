@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import ClassVar
 
 from cflow_jax.emissions.flow_training import FlowTrainingConfig
 
@@ -29,6 +30,8 @@ class CFlowHMMConfig(FlowTrainingConfig):
     the affine layer in closed form, i.e. exactly a Gaussian HMM (needs base="gaussian_init");
     with base="standard" levels whose gate is below 1 are not searched.
     """
+
+    TRAINING_FIELDS: ClassVar[tuple] = FlowTrainingConfig.TRAINING_FIELDS + ("min_covar", "covariance_prior")
 
     base: str = "gaussian_init"
     base_components: int = 1

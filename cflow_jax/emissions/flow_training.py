@@ -9,6 +9,7 @@ non-finite steps skipped).
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -65,6 +66,11 @@ class FlowTrainingConfig(HMMConfig):
         window=5, patience=3: the change is averaged over 5 iterations and must stay
         below tol 3 times in a row, which tolerates the noise of the M-step.
     """
+
+    TRAINING_FIELDS: ClassVar[tuple] = HMMConfig.TRAINING_FIELDS + (
+        "learning_rate", "lr_half_life", "lr_floor", "m_step_steps", "grad_clip", "weight_decay", "input_noise",
+        "capacity", "capacity_levels", "capacity_folds",
+    )
 
     max_iters: int = 100
     tol: float = 0.05

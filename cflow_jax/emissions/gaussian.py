@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +33,8 @@ class GaussianHMMConfig(HMMConfig):
     min_covar: floor added to each covariance's diagonal (standardised units).
     covariance_prior: pseudo-observations of an identity covariance (0 = maximum likelihood).
     """
+
+    TRAINING_FIELDS: ClassVar[tuple] = HMMConfig.TRAINING_FIELDS + ("min_covar", "covariance_prior")
 
     min_covar: float = 1e-3
     covariance_prior: float = 1.0

@@ -42,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -71,6 +72,8 @@ class GenHMMConfig(FlowTrainingConfig):
     capacity: "fixed" by default (the config's own input noise, scale bound and decay);
         "auto" chooses it on held-out demonstrations as for the C-FlowHMM.
     """
+
+    TRAINING_FIELDS: ClassVar[tuple] = FlowTrainingConfig.TRAINING_FIELDS + ("init_scale",)
 
     num_components: int = 2
     init_scale: bool = True

@@ -1,0 +1,163 @@
+"""Fewer compiled programs per run: bucketed padding of scoring calls, fitting-only settings out of
+the scoring programs' keys, and the EM stopping rule as traced values. Each result is checked
+against the call that compiles its own program (bit for bit)."""
+
+import copy
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import cflow_jax as cj
+from cflow_jax import em, hmm
+from cflow_jax.data.buckets import bucket, pad_to_buckets
+from cflow_jax.emissions import family_of
+from cflow_jax.monitoring_features import features_of
+
+from conftest import SMALL_FLOW
+
+
+@given(st.integers(1, 100_000))
+def test_bucket_is_the_next_size_with_at_most_a_quarter_padding(n):
+    b = bucket(n)
+    assert b >= n and b == bucket(b)  # a bucket is its own bucket
+    assert b == n if n <= 8 else b <= 1.25 * n
+    assert bucket(n + 1) >= b  # monotone
+
+
+def test_buckets_are_few():
+    assert len({bucket(n) for n in range(1, 1025)}) == 8 + 4 * 7  # 1..8, then four per doubling up to 1024
+
+
+def _sequences(seed=0, num=11, dim=3):
+    rng = np.random.default_rng(seed)
+    return [rng.normal(size=(int(rng.integers(5, 20)), dim)) for _ in range(num)]
+
+
+@pytest.fixture(scope="module", params=["gaussian", "cflow"])
+def fitted(request):
+    seqs = _sequences()
+    if request.param == "gaussian":
+        cfg = cj.GaussianHMMConfig(num_states=4)
+    else:
+        cfg = cj.CFlowHMMConfig(num_states=3, **{**SMALL_FLOW, "max_iters": 3})
+    return cj.fit(cfg, seqs, key=0), seqs
+
+
+def test_bucketed_scoring_equals_the_unpadded_programs_bit_for_bit(fitted):
+    model, seqs = fitted
+    d = cj.Demos.from_sequences(seqs)
+    padded = pad_to_buckets(d).x.shape
+    assert padded[0] > d.x.shape[0] and padded[1] > d.x.shape[1]  # really padded, in both axes
+    key = jax.random.PRNGKey(3)
+    pairs = [
+        (cj.log_likelihood(model, seqs), hmm._log_likelihood(model, d)),
+        (cj.log_terminal_probability(model, seqs), hmm._log_terminal_probability(model, d)),
+        (cj.posteriors(model, seqs), hmm._smoother(model, d).smoothed),
+        (cj.filtered_posteriors(model, seqs), hmm._forward(model, d).filtered),
+        (cj.viterbi(model, seqs), hmm._viterbi(model, d)),
+        (cj.sample_states(model, seqs, key), hmm._sample_posterior(model, d, jax.random.split(key, len(seqs)))),
+        (cj.monitor_features(model, seqs), features_of(model, None, d, "thesis")),
+    ]
+    for got, want in pairs:
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
+def test_other_batch_sizes_in_one_bucket_reuse_the_scoring_program(fitted):
+    model, seqs = fitted
+    longest_first = sorted(seqs, key=len, reverse=True)  # every batch below has the same T_max
+    for first, second in ((longest_first[:9], longest_first[:10]), (longest_first, seqs + seqs[:1])):  # buckets 10 and 12
+        cj.log_likelihood(model, first)
+        before = hmm._log_likelihood._cache_size()
+        assert cj.log_likelihood(model, second).shape == (len(second),)
+        assert hmm._log_likelihood._cache_size() == before
+
+
+def _changed(config, name):
+    """config with field ``name`` set to another value of its type (not validated: scoring must not read it)."""
+    value = getattr(config, name)
+    if isinstance(value, bool):
+        new = not value
+    elif isinstance(value, int):
+        new = value + 1
+    elif isinstance(value, float):
+        new = 2.0 * value + 0.1
+    elif name == "init":
+        new = "kmeans" if value == "segments" else "segments"
+    elif name == "capacity":
+        new = "fixed" if value == "auto" else "auto"
+    elif name == "capacity_levels":
+        new = value[:2]
+    else:
+        raise AssertionError(f"no other value for {name}={value!r}")
+    out = copy.copy(config)
+    object.__setattr__(out, name, new)
+    return out
+
+
+def _program(fn, *args):
+    """The traced program of fn(*args): its text and its constants."""
+    closed = jax.make_jaxpr(fn)(*args)
+    return str(closed.jaxpr), [np.asarray(c) for c in closed.consts]
+
+
+@pytest.mark.parametrize("config", [cj.GaussianHMMConfig(3), cj.CFlowHMMConfig(3, **SMALL_FLOW), cj.GenHMMConfig(2, num_components=2, **SMALL_FLOW)],
+                         ids=["gaussian", "cflow", "genhmm"])
+def test_training_fields_are_read_by_no_scoring_function(config):
+    # The programs of log_prob, sample and select_states traced with each fitting-only field changed are
+    # the same programs (same operations, same constants): scoring cannot depend on those fields.
+    model = em.fit(config.replace(max_iters=2), _sequences(num=6), key=1)
+    x = np.random.default_rng(2).normal(size=(7, 3)).astype(np.float32)
+    family = family_of(model.config)
+    key, states = jax.random.PRNGKey(0), jax.numpy.arange(7) % 2
+
+    def programs(cfg):
+        return [
+            _program(lambda m, x: hmm.emission_log_likes(m, x), model.replace(config=cfg), x),
+            _program(lambda p, k, s: family.sample(cfg, p, k, s), model.emission, key, states),
+            _program(lambda p: family.select_states(cfg, p, 1), model.emission),
+        ]
+
+    want = programs(model.config)
+    for name in type(config).TRAINING_FIELDS:
+        changed = _changed(model.config, name)
+        assert changed != model.config
+        for (text, consts), (want_text, want_consts) in zip(programs(changed), want):
+            assert text == want_text, name
+            assert len(consts) == len(want_consts) and all(np.array_equal(a, b) for a, b in zip(consts, want_consts)), name
+    if not isinstance(config, cj.GaussianHMMConfig):  # the check can fail: a field the flows read changes the program
+        other = copy.copy(model.config)
+        object.__setattr__(other, "activation", "relu")
+        assert programs(other)[0][0] != want[0][0]
+
+
+def test_a_changed_tol_or_fit_info_compiles_no_new_scoring_program(fitted):
+    model, seqs = fitted
+    cj.log_likelihood(model, seqs)
+    cj.monitor_features(model, seqs)
+    before = (hmm._log_likelihood._cache_size(), features_of._cache_size())
+    other = model.replace(config=model.config.replace(tol=0.5, max_iters=7, pseudo_count=0.3), info=None)
+    np.testing.assert_array_equal(np.asarray(cj.log_likelihood(other, seqs)), np.asarray(cj.log_likelihood(model, seqs)))
+    cj.monitor_features(other, seqs)
+    assert (hmm._log_likelihood._cache_size(), features_of._cache_size()) == before
+
+
+@pytest.mark.parametrize("changes", [dict(tol=1e-1), dict(tol=0.0, max_iters=30), dict(window=3, patience=2, tol=1e-2)])
+def test_the_stopping_rule_is_traced_and_gives_the_fit_of_its_own_program(changes):
+    seqs = _sequences(seed=4)
+    cj.fit(cj.GaussianHMMConfig(num_states=3, max_iters=30), seqs, key=0)
+    before = em._run_em_jit._cache_size()
+    config = cj.GaussianHMMConfig(num_states=3, max_iters=30, **{k: v for k, v in changes.items() if k != "max_iters"})
+    fitted = cj.fit(config, seqs, key=0)
+    assert em._run_em_jit._cache_size() == before  # same program for every tol, window and patience
+    assert fitted.config == config
+    # the program with the rule as constants of its own config: the same fit
+    model, z = em.starting_model(config, cj.Demos.from_sequences(seqs), jax.random.PRNGKey(0), None)
+    d = cj.Demos.from_sequences(seqs)
+    own = em._run_em_jit(model, z, d.lengths, jax.random.split(jax.random.PRNGKey(0))[1])
+    assert int(own.info.iterations) == int(fitted.info.iterations) and bool(own.info.converged) == bool(fitted.info.converged)
+    np.testing.assert_array_equal(np.asarray(own.info.trace), np.asarray(fitted.info.trace))
+    np.testing.assert_array_equal(np.asarray(own.log_transition), np.asarray(fitted.log_transition))
