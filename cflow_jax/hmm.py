@@ -7,6 +7,7 @@ takes data in the user's own units.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -161,15 +162,21 @@ def scoring_model(model: HMM) -> HMM:
     """The model as the scoring programs see it: the config's fitting-only settings
     (``TRAINING_FIELDS``) at their defaults and no FitInfo, so that models which differ only
     in how they were fitted share one compiled program. Scores are unchanged."""
-    return model.replace(config=model.config.canonical(model.config.TRAINING_FIELDS), info=None)
+    return model.replace(config=_scoring_config(model.config), info=None)
+
+
+@functools.lru_cache(maxsize=256)
+def _scoring_config(config: HMMConfig) -> HMMConfig:
+    return config.canonical(config.TRAINING_FIELDS)
 
 
 def _scored(fn, model: HMM, demos, per_step: bool = False, pad_steps: bool = True):
     """fn(model, demos) on the checked demos padded to bucket shapes (``data.buckets``; T_max
     only with pad_steps), cut back to (R,) or, with per_step, (R, T_max) leading axes."""
-    demos = _checked(model, demos)
+    demos = as_demos(demos)
+    check_feature_dim(model.num_features, demos)
     r, t = demos.x.shape[:2]
-    out = fn(scoring_model(model), pad_to_buckets(demos, steps=pad_steps))
+    out = fn(scoring_model(model), pad_to_buckets(demos, steps=pad_steps, dtype=model.shift.dtype))
     if out.shape[0] == r and (not per_step or out.shape[1] == t):
         return out
     return out[:r, :t] if per_step else out[:r]

@@ -186,7 +186,7 @@ def features_of(model: HMM, progress: ProgressModel | None, demos: Demos, featur
 
 def bucketed_features(model: HMM, progress, demos: Demos, feature_set: str) -> Array:
     """features_of on prepared demos padded to bucket shapes (``data.buckets``), cut back to (R, F)."""
-    out = features_of(scoring_model(model), progress, pad_to_buckets(demos), feature_set)
+    out = features_of(scoring_model(model), progress, pad_to_buckets(demos, dtype=model.shift.dtype), feature_set)
     return out if out.shape[0] == len(demos) else out[: len(demos)]
 
 

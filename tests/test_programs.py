@@ -161,3 +161,12 @@ def test_the_stopping_rule_is_traced_and_gives_the_fit_of_its_own_program(change
     assert int(own.info.iterations) == int(fitted.info.iterations) and bool(own.info.converged) == bool(fitted.info.converged)
     np.testing.assert_array_equal(np.asarray(own.info.trace), np.asarray(fitted.info.trace))
     np.testing.assert_array_equal(np.asarray(own.log_transition), np.asarray(fitted.log_transition))
+
+
+def test_large_batches_keep_their_own_shape():
+    from cflow_jax.data.buckets import MAX_PADDED_ELEMENTS
+
+    small = cj.Demos.from_sequences(np.ones((9, 9, 2)))
+    large = cj.Demos.from_sequences(np.ones((MAX_PADDED_ELEMENTS // (9 * 4) + 1, 9, 4)))
+    assert pad_to_buckets(small).x.shape == (10, 10, 2)
+    assert pad_to_buckets(large).x.shape == large.x.shape

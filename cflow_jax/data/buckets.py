@@ -7,15 +7,22 @@ next *bucket* (``bucket``: every integer up to 8, then four sizes per doubling: 
 keyframes are zeros past each length (masked, as in any padded batch); padded sequences
 are one keyframe of zeros whose results are dropped. Each sequence is scored on its own
 (vmap), so the kept results equal those of the unpadded call.
+
+Only batches of at most ``MAX_PADDED_ELEMENTS`` values (R x T_max x D, e.g. 100 x 50 x 8) are
+padded: there a call costs about a millisecond and a new program about a second of
+compilation. Larger batches keep their own shape (and program), because on CPU their run
+time grows with the padding (up to 1.56x) and they are usually scored in one fixed shape.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from cflow_jax.data.demos import Demos
 
 EXACT_UP_TO = 8
+MAX_PADDED_ELEMENTS = 1 << 17
 
 
 def bucket(n: int) -> int:
@@ -27,14 +34,16 @@ def bucket(n: int) -> int:
     return -(-n // step) * step
 
 
-def pad_to_buckets(demos: Demos, steps: bool = True) -> Demos:
-    """Demos (R, T_max, D) -> Demos (bucket(R), bucket(T_max), D), the input when it is already a bucket shape.
+def pad_to_buckets(demos: Demos, steps: bool = True, dtype=None) -> Demos:
+    """Demos (R, T_max, D) -> Demos (bucket(R), bucket(T_max), D) as device arrays of ``dtype``
+    (default: x's). Padded on the host (one copy; the batch is already there after input checks).
 
     steps=False pads R only (for draws whose random keys are split over the T_max steps)."""
-    r, t, _ = demos.x.shape
+    x, lengths = np.asarray(demos.x), np.asarray(demos.lengths, np.int32)
+    r, t, d = x.shape
     rb, tb = bucket(r), (bucket(t) if steps else t)
-    if (rb, tb) == (r, t):
-        return demos
-    x = jnp.pad(demos.x, ((0, rb - r), (0, tb - t), (0, 0)))
-    lengths = jnp.concatenate([demos.lengths, jnp.ones((rb - r,), demos.lengths.dtype)])
-    return Demos(x=x, lengths=lengths)
+    if (rb, tb) != (r, t) and rb * tb * d <= MAX_PADDED_ELEMENTS:
+        padded = np.zeros((rb, tb, d), x.dtype)
+        padded[:r, :t] = x
+        x, lengths = padded, np.concatenate([lengths, np.ones(rb - r, np.int32)])
+    return Demos(x=jnp.asarray(x, dtype or x.dtype), lengths=jnp.asarray(lengths))

@@ -13,6 +13,9 @@ every n of a repeat). Models, each a procedure from the target training successe
   cflow target only   a C-FlowHMM fitted on the target alone (capacity chosen on held-out
                       demos where there are two, else its own level)
   hmm source only, cflow source only   the source models unchanged
+  hmm pooled, cflow pooled   the multi-object pooling: one model fitted on the source's
+                      training demos and the target's together (C-FlowHMM capacity chosen
+                      by demo over both)
 
 Monitors (2-D, logistic on the thesis' two features, the target's near-misses as
 negatives), every model the same way:
@@ -48,10 +51,12 @@ from cflow_jax.experiments.monitoring import _progress
 from cflow_jax.experiments.monitoring_report import interval
 from cflow_jax.experiments.store import ResultStore, markdown_table, write_json
 
-MODELS = ("state traversal", "cflow state traversal", "hmm fine-tuned", "cflow fine-tuned", "hmm target only", "cflow target only", "hmm source only", "cflow source only")
+MODELS = ("state traversal", "cflow state traversal", "hmm fine-tuned", "cflow fine-tuned", "hmm target only", "cflow target only",
+          "hmm source only", "cflow source only", "hmm pooled", "cflow pooled")
 MONITORS = ("cross-fit", "in-sample")
 COMPARISONS = (("state traversal", "hmm target only"), ("cflow state traversal", "cflow target only"),
-               ("cflow fine-tuned", "cflow target only"), ("hmm fine-tuned", "hmm target only"))
+               ("cflow fine-tuned", "cflow target only"), ("hmm fine-tuned", "hmm target only"),
+               ("hmm pooled", "hmm target only"), ("cflow pooled", "cflow target only"))
 """Paired differences the summary reports (same units, cross-fitted F1): transferred - target only."""
 TUNE_PAIRS = (("Multi_Models_1", "Multi_Models_2"), ("Multi_Models_3", "Multi_Models_4"))
 ONE_DEMO_FOLDS = 3
@@ -99,13 +104,16 @@ def _draw_ids(ids: np.ndarray) -> np.ndarray:
 
 def _source_kind(name: str) -> str | None:
     """The source model a procedure starts from ("hmm", "cflow"), None for target-only ones."""
-    if "target only" in name:
+    if "target only" in name or name.endswith("pooled"):
         return None
     return "hmm" if name == "state traversal" else name.split()[0]
 
 
-def procedures(name: str, sources: dict, protocol: TransferProtocol, key):
-    """(training successes Demos, their demo ids) -> model, for one of MODELS."""
+def procedures(name: str, sources: dict, protocol: TransferProtocol, key, source_demos=None):
+    """(training successes Demos, their demo ids) -> model, for one of MODELS.
+
+    sources: {"hmm" | "cflow": source model}; source_demos: (Demos, demo ids) of the source's
+    training successes (the pooled models)."""
     import cflow_jax as cj
 
     traversal = dict(protocol.traversal)
@@ -118,6 +126,14 @@ def procedures(name: str, sources: dict, protocol: TransferProtocol, key):
         return lambda train, ids: sources[name.split()[0]]
     kind = name.split()[0]
     cfg = model_config(kind, protocol.num_states)
+    if name.endswith("pooled"):
+        src, src_ids = source_demos
+
+        def pooled(train, ids):  # target demo ids offset past the source's: every demo its own group
+            groups = np.r_[np.asarray(src_ids), np.asarray(ids) + LASA_NUM_DEMOS] if cfg.chooses_capacity else None
+            return cj.fit(cfg, src.concatenate(train), key=key, groups=groups)
+
+        return pooled
 
     def target_only(train, ids):
         with warnings.catch_warnings():
@@ -177,7 +193,8 @@ def run_unit(source: str, target: str, repeat: int, protocol: TransferProtocol) 
         train = _subset(target_data, order[:n])
         row = {}
         for name in protocol.models:
-            row[name] = _evaluate(procedures(name, sources, protocol, fit_key), train, test)
+            procedure = procedures(name, sources, protocol, fit_key, (src_train.success, src_train.success_ids))
+            row[name] = _evaluate(procedure, train, test)
             if name.endswith("state traversal"):  # every "new" traversal event adds one state
                 row[name]["opened"] = row[name]["states"] - int(np.sum(np.asarray(sources[_source_kind(name)].state_mask)))
         out[n] = row
