@@ -17,6 +17,10 @@ the gap between the two is what a shifted threshold costs) and the ROC AUC.
     PYTHONPATH=. JAX_PLATFORMS=cpu .venv/bin/python benchmarks/monitor_heldout.py --part shift
     ... --part kfree      # monitors over K = 3..7 and the K-free monitor (Gaussian HMM)
     ... --part alarm      # online alarms: false alarms on successes, detection delay
+    ... --part prior --shapes Sshape WShape Zshape PShape Khamesh
+                          # the Gaussian HMM's covariance prior: fixed values and one chosen by
+                          # leave-one-demo-out likelihood (PRIORS fixed from the CShape/Sine/NShape
+                          # probe; report on shapes that probe never saw)
 """
 
 from __future__ import annotations
@@ -206,6 +210,47 @@ def part_alarm(args):
     table(rows, ("kind", "family", "alarm"), "online alarms: false-alarm rate on test successes, detection rate and delay (keyframes after the departure) on test near-misses")
 
 
+PRIORS = (1.0, 0.3, 0.1, 0.03)
+
+
+def choose_prior(cfg, train, ids, key):
+    """The covariance prior with the best leave-one-demo-out log-likelihood per keyframe, and the curve."""
+    curve = []
+    for prior in PRIORS:
+        c = cfg.replace(covariance_prior=prior)
+        held = []
+        for d in np.unique(ids):
+            m = cj.fit(c, train[np.flatnonzero(ids != d)], key)
+            test = train[np.flatnonzero(ids == d)]
+            held.append(float(np.sum(np.asarray(cj.log_likelihood(m, test))) / float(np.sum(np.asarray(test.lengths)))))
+        curve.append(np.mean(held))
+    return PRIORS[int(np.argmax(curve))], curve
+
+
+def part_prior(args):
+    rows, chosen = [], []
+    for kind, cfg, shape, family, seed, u in units(args):
+        if kind != "gaussian":
+            continue
+        key = jax.random.PRNGKey(seed)
+        best, _ = choose_prior(cfg, u["train_pos"], u["train_ids"], key)
+        chosen.append(best)
+        for name, prior in [(f"prior {p}", p) for p in PRIORS] + [("prior chosen", best)]:
+            model = cj.fit(cfg.replace(covariance_prior=prior), u["train_pos"], key)
+            mon = cj.fit_monitor(model, u["train_pos"], u["train_neg"], groups=(u["train_ids"], u["train_ids"]), key=key)
+            rows.append(dict(kind=kind, shape=shape, family=family, seed=seed, monitor=name, **_test_eval(mon, u)))
+    table(rows, ("kind", "monitor"), "Gaussian HMM covariance prior: fold-model monitor, thesis features (mean over shapes x families x repeats)")
+    table(rows, ("family", "monitor"), "per family")
+    by_unit = {}
+    for r in rows:
+        by_unit.setdefault((r["shape"], r["family"], r["seed"]), {})[r["monitor"]] = r
+    for metric in ("f1", "auc"):
+        diff = np.array([u["prior chosen"][metric] - u["prior 1.0"][metric] for u in by_unit.values()])
+        half = 2.045 * diff.std(ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else float("nan")
+        print(f"\nchosen - default (1.0) {metric}: {diff.mean():+.3f} +- {half:.3f} (95 % t, {len(diff)} units)")
+    print("chosen priors:", {p: chosen.count(p) for p in PRIORS})
+
+
 def table(rows, by, title, monitors=None):
     print(f"\n## {title}\n")
     metric_keys = [k for k in rows[0] if isinstance(rows[0][k], float) and k not in by]
@@ -223,12 +268,12 @@ def table(rows, by, title, monitors=None):
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser()
-    p.add_argument("--part", choices=("shift", "kfree", "alarm"), required=True)
+    p.add_argument("--part", choices=("shift", "kfree", "alarm", "prior"), required=True)
     p.add_argument("--shapes", nargs="+", default=list(SHAPES))
     p.add_argument("--families", nargs="+", default=list(FAMILIES))
     p.add_argument("--kinds", nargs="+", default=["gaussian", "cflow"])
     p.add_argument("--repeats", type=int, default=2)
     args = p.parse_args()
     START = time.time()
-    {"shift": part_shift, "kfree": part_kfree, "alarm": part_alarm}[args.part](args)
+    {"shift": part_shift, "kfree": part_kfree, "alarm": part_alarm, "prior": part_prior}[args.part](args)
     print(f"\n{time.time() - START:.0f}s")

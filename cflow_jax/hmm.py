@@ -152,12 +152,6 @@ def _sample_posterior(model, demos, keys):
     return _batched(one, model, demos, keys)
 
 
-def _checked(model: HMM, demos) -> Demos:
-    demos = as_demos(demos)
-    check_feature_dim(model.num_features, demos)
-    return Demos(x=jnp.asarray(demos.x, model.shift.dtype), lengths=demos.lengths)
-
-
 def scoring_model(model: HMM) -> HMM:
     """The model as the scoring programs see it: the config's fitting-only settings
     (``TRAINING_FIELDS``) at their defaults and no FitInfo, so that models which differ only
