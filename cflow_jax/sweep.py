@@ -12,6 +12,12 @@ last member stops and freezes every member from the iteration its own criterion 
 With ``devices``, the member axis is split over a 1-D ``jax.sharding.Mesh`` (``shard_map``:
 each device runs its own members' loop, no communication between iterations); the
 member count is padded to a multiple of the device count.
+
+Flow sweeps on CPU run the same compiled program one member at a time instead
+(``strategy="loop"``): a batch of flows costs the sum of its members on CPU and waits for
+the slowest, while one member at a time stops on its own criterion; the program is still
+compiled once (K_max slots, masked), where fitting the members with ``cj.fit`` compiles
+one program per K.
 """
 
 from __future__ import annotations
@@ -72,6 +78,7 @@ def sweep(
     devices: Sequence[Any] | None = None,
     progress: bool = False,
     groups=None,
+    strategy: str | None = None,
 ) -> SweepResult:
     """Fits one model per (K, seed) pair by one compiled, vmapped program.
 
@@ -87,6 +94,9 @@ def sweep(
     groups: (R,) demonstration ids for flow configs with capacity="auto": every member then
         chooses its capacity as ``cj.fit`` does (``cflow_jax.capacity``; one compiled member
         program looped over members on CPU, members batched on accelerators; devices unused).
+    strategy: "vmap" (all members as one batched program) or "loop" (the same program, one
+        member at a time); default ``default_strategy(cfg, devices)``: "loop" for flow
+        kinds on CPU without devices, else "vmap". Both give the same members.
     Returns a SweepResult; ``res.model(num_states=K, seed=s)`` is one member as an ordinary model.
     """
     if not isinstance(cfg, HMMConfig):
@@ -97,6 +107,11 @@ def sweep(
     warn_identical_seeds(cfg, seeds)
     for k in num_states:
         check_num_states(k, demos)
+    strategy = default_strategy(cfg, devices) if strategy is None else strategy
+    if strategy not in ("vmap", "loop"):
+        raise ValueError(f"strategy must be 'vmap' or 'loop'; got {strategy!r}")
+    if strategy == "loop" and devices is not None:
+        raise ValueError("strategy='loop' runs on the default device; pass devices=None or strategy='vmap'")
     release_if_crowded()
     k_max = max(num_states)
     config = cfg.replace(num_states=k_max)
@@ -142,7 +157,9 @@ def sweep(
     members = put(members, member_sharding)
     shared = put(jax.device_get(shared), shared_sharding)
 
-    if not progress:
+    if strategy == "loop":
+        model, train, held = _one_at_a_time(config, members, shared, count, progress)
+    elif not progress:
         model, train, held = compiled(config, "all", mesh)(members, shared)
     else:
         chunk = max(1, math.ceil(config.max_iters / 20))
@@ -176,6 +193,25 @@ def sweep(
         num_states=num_states,
         seeds=seeds,
     )
+
+
+def default_strategy(cfg: HMMConfig, devices=None) -> str:
+    """"loop" for flow kinds on CPU without devices (measured: 14 C-FlowHMMs, K = 3..9 x 2
+    seeds, 29 s against 44 s batched and 60 s with cj.fit one by one), else "vmap"."""
+    flow = not isinstance(cfg, GaussianHMMConfig)
+    return "loop" if flow and devices is None and jax.default_backend() == "cpu" else "vmap"
+
+
+def _one_at_a_time(config: HMMConfig, members: dict, shared: dict, count: int, progress: bool):
+    """The "all" program run on one member at a time; results stacked as the batched program returns them."""
+    fn = compiled(config, "all", None)
+    outs = []
+    with progress_bar(count, enabled=progress, desc=f"sweep {type(config).__name__} x{count}") as bar:
+        for i in range(count):
+            outs.append(to_host(fn({k: v[i : i + 1] for k, v in members.items()}, shared)))
+            if bar is not None:
+                bar.update(1)
+    return jax.tree_util.tree_map(lambda *leaves: np.concatenate(leaves), *outs)
 
 
 def _auto_capacity_sweep(config: HMMConfig, demos: Demos, num_states, seeds, held_out, groups, progress: bool) -> SweepResult:

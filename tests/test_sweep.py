@@ -211,3 +211,25 @@ def test_sharded_sweep_equals_single_device():
     assert got["shape"] == [3, 2]
     assert got["iters"] == got["iters_one"]
     assert got["diff"] < 1e-9, got
+
+
+def test_flow_sweeps_loop_over_members_on_cpu_and_both_strategies_agree(x64, rng):
+    from cflow_jax.sweep import default_strategy
+
+    seqs = ramp_sequences(rng, count=6)
+    cfg = small_config(cj.CFlowHMMConfig).replace(max_iters=6, capacity="fixed")
+    assert default_strategy(cfg) == "loop" and default_strategy(cj.GaussianHMMConfig(num_states=3)) == "vmap"
+    assert default_strategy(cfg, devices=jax.devices()) == "vmap"
+    kw = dict(num_states=[2, 3], seeds=[0, 1], held_out=seqs[:2])
+    loop, batched = cj.sweep(cfg, seqs, strategy="loop", **kw), cj.sweep(cfg, seqs, strategy="vmap", **kw)
+    np.testing.assert_array_equal(np.asarray(loop.iterations), np.asarray(batched.iterations))
+    assert_trees_close(loop.models, batched.models, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(loop.held_out_log_likelihood), np.asarray(batched.held_out_log_likelihood), rtol=1e-9)
+    alone = cj.fit(cfg.replace(num_states=2), seqs, key=jax.random.PRNGKey(1))  # a member is still its own fit
+    member = loop.model(num_states=2, seed=1)
+    np.testing.assert_allclose(cj.log_likelihood(member, seqs), cj.log_likelihood(alone, seqs), rtol=1e-6)
+    assert int(member.info.iterations) == int(alone.info.iterations)
+    with pytest.raises(ValueError, match="strategy must be"):
+        cj.sweep(cfg, seqs, strategy="threads", **kw)
+    with pytest.raises(ValueError, match="default device"):
+        cj.sweep(cfg, seqs, strategy="loop", devices=jax.devices(), **kw)
