@@ -20,7 +20,6 @@ beside hmmlearn and dynamax; tracing vs compile time; and the HiddenMarkovModels
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -44,7 +43,6 @@ def _gauss_data(n=200):
 
 def _call(task):
     """(the first call to time, as a thunk) for one task; data and untimed set-up done here."""
-    import jax
     import numpy as np
 
     import cflow_jax as cj

@@ -47,6 +47,7 @@ class StoppingRule(NamedTuple):
 
 
 def stopping_rule(config: HMMConfig, dtype) -> StoppingRule:
+    """The config's tol, window and patience as arrays (tol in the trace's dtype)."""
     return StoppingRule(jnp.asarray(config.tol, dtype), jnp.asarray(config.window, jnp.int32), jnp.asarray(config.patience, jnp.int32))
 
 
@@ -160,6 +161,8 @@ def run_em_program(model: HMM, z: Array, lengths: Array, key, freeze: tuple = ()
     program = model.replace(config=config.canonical(config.STOPPING_FIELDS))
     fitted = _run_em_jit(program, z, lengths, key, freeze=freeze, progress=progress, rule=stopping_rule(config, z.dtype))
     return fitted.replace(config=config)
+
+
 _em_init_jit = jax.jit(em_init)
 _em_continue_jit = jax.jit(em_continue, static_argnames=("freeze", "progress"))
 

@@ -80,7 +80,7 @@ def sweep(
     groups=None,
     strategy: str | None = None,
 ) -> SweepResult:
-    """Fits one model per (K, seed) pair by one compiled, vmapped program.
+    """Fits one model per (K, seed) pair by one compiled program (vmapped over the members, or run one member at a time).
 
     cfg: the model kind and its EM settings (its num_states is ignored).
     demos: training Demos or a list of (T_i, D) arrays; the standardisation is fitted on

@@ -7,7 +7,7 @@ import copy
 import jax
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 import cflow_jax as cj
