@@ -3,9 +3,10 @@
 From a ``cj.sweep`` result (or a {K: model} mapping), every K gets its own monitor
 (``fit_monitor``; with ``groups``, cross-fitted on fold models of that K), and
 
-``combine="ensemble"`` (default)  the decision is the mean of the members' decisions;
-``combine="select"``              the member with the best cross-fitted training macro-F1
-                                  (ties: the smallest K) decides alone.
+``combine="ensemble"``  the decision is the mean of the members' decisions;
+``combine="select"``    the member with the best cross-fitted training macro-F1
+                        (ties: the smallest K) decides alone;
+``combine="auto"``      (default) "ensemble" for Gaussian HMMs, "select" for the flow kinds.
 
 With a sweep, the fold models of every K come from one sweep per fold (``cj.sweep`` over
 the fold's training positives: one compiled program per fold, not one fit per (fold, K)),
@@ -14,8 +15,12 @@ each member with the seed chosen for that K.
 Measured (``benchmarks/monitor_heldout.py --part kfree``, held-out LASA near-misses, K = 3..7,
 cross-fitted "2d" thesis monitors): Gaussian HMM (18 units) ensemble 0.668, select 0.641,
 the best single K (K=5, chosen on the test labels) 0.671 macro-F1; C-FlowHMM (6 units)
-ensemble 0.562, select 0.630, best single K 0.623. Neither rule beats the best K
-everywhere; the ensemble is the default because it never depends on one noisy choice.
+ensemble 0.562, select 0.630, best single K 0.623 (shapes CShape, Sine, NShape). Checked on
+shapes those figures never saw (Sshape, WShape, Zshape, PShape, Khamesh x 3 families, 15
+units): Gaussian HMM ensemble 0.676, select 0.676, best K 0.683; C-FlowHMM ensemble 0.607,
+select 0.644, best K 0.670 (predictive features: Gaussian 0.667 / 0.662 / 0.666, C-FlowHMM
+0.644 / 0.678 / 0.668). On both sets the ensemble is the better rule for the Gaussian HMM and
+"select" for the C-FlowHMM, whose decisions at the poorer K drag an average down: hence "auto".
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import numpy as np
 from flax import struct
 
 from cflow_jax import monitor_crossfit
+from cflow_jax.emissions.gaussian import GaussianHMMConfig
 from cflow_jax._validation import as_demos
 from cflow_jax.hmm import HMM
 from cflow_jax.fitted_monitor import Monitor
@@ -39,6 +45,12 @@ Array = jax.Array
 __all__ = ["KFreeMonitor", "fit_kfree_monitor", "is_model_collection"]
 
 COMBINE = ("ensemble", "select")
+AUTO = "auto"
+
+
+def default_combine(model) -> str:
+    """The combine rule ``combine="auto"`` gives a model kind: "ensemble" for Gaussian HMMs, else "select"."""
+    return "ensemble" if isinstance(model.config, GaussianHMMConfig) else "select"
 
 
 @struct.dataclass
@@ -119,7 +131,7 @@ def fit_kfree_monitor(
     negatives="reversed",
     features: str = "2d",
     groups=None,
-    combine: str = "ensemble",
+    combine: str = AUTO,
     seeds=None,
     num_folds: int | None = None,
     l2: float = DEFAULT_L2,
@@ -135,17 +147,19 @@ def fit_kfree_monitor(
     seeds: with a sweep, the seed used for each K: an int, a {K: seed} dict, or None (the
         seed with the best training log-likelihood for that K). Fold models of K are
         refitted with PRNGKey(seed of K), as the member itself was.
-    combine: "ensemble" or "select".
+    combine: "ensemble", "select" or "auto" (``default_combine`` of the members' kind).
     The other arguments are those of ``fit_monitor``; with ``groups`` every member is
     cross-fitted on the same folds.
     """
     from cflow_jax.sweep import SweepResult, sweep
 
-    if combine not in COMBINE:
-        raise ValueError(f"combine must be one of {COMBINE}; got {combine!r}")
+    if combine not in COMBINE + (AUTO,):
+        raise ValueError(f"combine must be one of {COMBINE + (AUTO,)}; got {combine!r}")
     if not is_model_collection(models) or len(models.num_states if isinstance(models, SweepResult) else models) == 0:
         raise ValueError("models must be a cj.sweep result, a non-empty {K: model} dict or a list of models")
     by_k, seed_of = _members(models, seeds)
+    if combine == AUTO:
+        combine = default_combine(next(iter(by_k.values())))
     positives = as_demos(positives)
     if cross_fit == "auto":
         cross_fit = _auto_cross_fit(groups)
