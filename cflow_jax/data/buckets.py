@@ -36,14 +36,14 @@ def bucket(n: int) -> int:
 
 def pad_to_buckets(demos: Demos, steps: bool = True, dtype=None) -> Demos:
     """Demos (R, T_max, D) -> Demos (bucket(R), bucket(T_max), D) as device arrays of ``dtype``
-    (default: x's). Padded on the host (one copy; the batch is already there after input checks).
+    (default: x's); padded on the host (one copy), unchanged when already a bucket shape or too large.
 
     steps=False pads R only (for draws whose random keys are split over the T_max steps)."""
-    x, lengths = np.asarray(demos.x), np.asarray(demos.lengths, np.int32)
-    r, t, d = x.shape
+    r, t, d = demos.x.shape
     rb, tb = bucket(r), (bucket(t) if steps else t)
-    if (rb, tb) != (r, t) and rb * tb * d <= MAX_PADDED_ELEMENTS:
-        padded = np.zeros((rb, tb, d), x.dtype)
-        padded[:r, :t] = x
-        x, lengths = padded, np.concatenate([lengths, np.ones(rb - r, np.int32)])
-    return Demos(x=jnp.asarray(x, dtype or x.dtype), lengths=jnp.asarray(lengths))
+    if (rb, tb) == (r, t) or rb * tb * d > MAX_PADDED_ELEMENTS:
+        return Demos(x=jnp.asarray(demos.x, dtype), lengths=jnp.asarray(demos.lengths))
+    x = np.zeros((rb, tb, d), np.asarray(demos.x).dtype)
+    x[:r, :t] = np.asarray(demos.x)
+    lengths = np.concatenate([np.asarray(demos.lengths, np.int32), np.ones(rb - r, np.int32)])
+    return Demos(x=jnp.asarray(x, dtype), lengths=jnp.asarray(lengths))
