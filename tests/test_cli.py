@@ -308,6 +308,9 @@ def test_experiment_transfer_tiny(tmp_path, capsys):
     stt = summary["by_n"]["1"]["state traversal"]
     assert stt["states"]["mean"] == transferred.num_states
     assert test_f1(cj.fit_monitor(transferred, train_s, train_nm, features="2d", cross_fit=False)) == pytest.approx(stt["in-sample f1"]["mean"], abs=1e-9)
+    pooled = cj.fit(cj.GaussianHMMConfig(num_states=3), src_train.success.concatenate(train_s), key=0)  # multi-object pooling
+    pooled_f1 = test_f1(cj.fit_monitor(pooled, train_s, train_nm, features="2d", cross_fit=False))
+    assert pooled_f1 == pytest.approx(summary["by_n"]["1"]["hmm pooled"]["in-sample f1"]["mean"], abs=1e-9)
     # one demo: the experiment cross-fits over its keyframe draws, 3 folds
     hmm = cj.fit(cj.GaussianHMMConfig(num_states=3), train_s, key=0)
     mon = cj.fit_monitor(hmm, train_s, train_nm, features="2d", groups=(np.arange(len(train_s)), np.arange(len(train_nm))), num_folds=3)
