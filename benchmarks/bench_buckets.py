@@ -25,6 +25,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--repeats", type=int, default=25)
     args = p.parse_args()
+    os.environ["CFLOW_JAX_CACHE_DIR"] = "off"  # a new shape compiles (not loaded from an earlier run's cache)
     import jax
     import numpy as np
 
