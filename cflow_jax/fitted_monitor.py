@@ -13,8 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from cflow_jax._validation import as_demos
 from cflow_jax.hmm import HMM
-from cflow_jax.monitoring_features import bucketed_features, monitor_features, needs_progress, prepare
+from cflow_jax.monitoring_features import bucketed_features, monitor_features, needs_progress
 
 Array = jax.Array
 
@@ -132,7 +133,7 @@ class Monitor:
         """
         model, demos = self._model_and_demos(args)
         if self.predict_with == "folds":
-            demos = prepare(model, demos)
+            demos = as_demos(demos)  # checked once for every fold model
             per_fold = [bucketed_features(m, p, demos, self.feature_set) for m, p in zip(self.fold_models, self.fold_progress)]
             return jnp.mean(jnp.stack(per_fold), axis=0)
         f = monitor_features(model, demos, self.feature_set, self.progress)

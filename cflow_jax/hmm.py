@@ -164,9 +164,10 @@ def _scoring_config(config: HMMConfig) -> HMMConfig:
     return config.canonical(config.TRAINING_FIELDS)
 
 
-def _scored(fn, model: HMM, demos, per_step: bool = False, pad_steps: bool = True):
-    """fn(model, demos) on the checked demos padded to bucket shapes (``data.buckets``; T_max
-    only with pad_steps), cut back to (R,) or, with per_step, (R, T_max) leading axes."""
+def score_batched(fn, model: HMM, demos, per_step: bool = False, pad_steps: bool = True):
+    """fn(scoring_model(model), demos) on the checked demos padded to bucket shapes
+    (``data.buckets``; T_max only with pad_steps), cut back to (R,) or, with per_step,
+    (R, T_max) leading axes. What every public scoring function runs through."""
     demos = as_demos(demos)
     check_feature_dim(model.num_features, demos)
     r, t = demos.x.shape[:2]
@@ -178,17 +179,17 @@ def _scored(fn, model: HMM, demos, per_step: bool = False, pad_steps: bool = Tru
 
 def log_likelihood(model: HMM, demos) -> Array:
     """Forward log p(x_{1:T}) of each demo. Demos (R, T_max, D) -> (R,)."""
-    return _scored(_log_likelihood, model, demos)
+    return score_batched(_log_likelihood, model, demos)
 
 
 def posteriors(model: HMM, demos) -> Array:
     """Smoothed p(s_t = k | x). -> (R, T_max, K), zero rows past each length."""
-    return _scored(lambda m, d: _smoother(m, d).smoothed, model, demos, per_step=True)
+    return score_batched(lambda m, d: _smoother(m, d).smoothed, model, demos, per_step=True)
 
 
 def filtered_posteriors(model: HMM, demos) -> Array:
     """Filtered p(s_t = k | x_{1:t}). -> (R, T_max, K); rows past a length repeat the last."""
-    return _scored(lambda m, d: _forward(m, d).filtered, model, demos, per_step=True)
+    return score_batched(lambda m, d: _forward(m, d).filtered, model, demos, per_step=True)
 
 
 def terminal_probability(model: HMM, demos) -> Array:
@@ -205,24 +206,25 @@ def log_terminal_probability(model: HMM, demos) -> Array:
 
     -inf only where every state with positive end probability is impossible at T.
     """
-    return _scored(_log_terminal_probability, model, demos)
+    return score_batched(_log_terminal_probability, model, demos)
 
 
 def viterbi(model: HMM, demos) -> Array:
     """Most likely state paths. -> (R, T_max) int32, -1 past each length."""
-    return _scored(_viterbi, model, demos, per_step=True)
+    return score_batched(_viterbi, model, demos, per_step=True)
 
 
 def sample_states(model: HMM, demos, key) -> Array:
     """One state path per demo drawn from p(s | x). -> (R, T_max) int32, -1 past each length.
 
     key: an int seed or a PRNGKey."""
-    keys = jax.random.split(as_key(key), len(as_demos(demos)))
+    demos = as_demos(demos)
+    keys = jax.random.split(as_key(key), len(demos))
 
     def draw(m, padded):  # padded sequences get copies of the first key; their paths are dropped
         return _sample_posterior(m, padded, jnp.concatenate([keys, jnp.broadcast_to(keys[:1], (len(padded) - len(keys),) + keys.shape[1:])]))
 
-    return _scored(draw, model, demos, per_step=True, pad_steps=False)  # its keys split over T_max
+    return score_batched(draw, model, demos, per_step=True, pad_steps=False)  # its keys split over T_max
 
 
 def _sample_chain(model: HMM, key, num_sequences: int, length: int) -> Array:

@@ -34,9 +34,8 @@ from flax import struct
 
 from cflow_jax import inference
 from cflow_jax._validation import as_demos, check_feature_dim
-from cflow_jax.data.buckets import pad_to_buckets
 from cflow_jax.data.demos import Demos
-from cflow_jax.hmm import HMM, emission_log_likes, scoring_model
+from cflow_jax.hmm import HMM, emission_log_likes, score_batched, scoring_model
 
 Array = jax.Array
 
@@ -184,15 +183,14 @@ def features_of(model: HMM, progress: ProgressModel | None, demos: Demos, featur
     return jnp.take_along_axis(prefix, (demos.lengths - 1)[:, None, None], axis=1)[:, 0]
 
 
-def bucketed_features(model: HMM, progress, demos: Demos, feature_set: str) -> Array:
-    """features_of on prepared demos padded to bucket shapes (``data.buckets``), cut back to (R, F)."""
-    out = features_of(scoring_model(model), progress, pad_to_buckets(demos, dtype=model.shift.dtype), feature_set)
-    return out if out.shape[0] == len(demos) else out[: len(demos)]
+def bucketed_features(model: HMM, progress, demos, feature_set: str) -> Array:
+    """features_of through ``hmm.score_batched`` (checked, padded to bucket shapes, cut back). -> (R, F)."""
+    return score_batched(lambda m, d: features_of(m, progress, d, feature_set), model, demos)
 
 
 def numpy_features(model: HMM, progress, demos, feature_set: str) -> np.ndarray:
     """features_of on checked input, as float64 numpy. -> (R, F)."""
-    return np.asarray(bucketed_features(model, progress, prepare(model, demos), feature_set), np.float64)
+    return np.asarray(bucketed_features(model, progress, demos, feature_set), np.float64)
 
 
 def monitor_features(model: HMM, demos, feature_set: str = "thesis", progress=None) -> Array:
@@ -206,7 +204,6 @@ def monitor_features(model: HMM, demos, feature_set: str = "thesis", progress=No
     training positives (a Monitor does) to score new executions.
     """
     check_feature_set(feature_set)
-    demos = prepare(model, demos)
     if needs_progress(feature_set) and progress is None:
         progress = fit_progress(model, demos)
     return bucketed_features(model, progress, demos, feature_set)

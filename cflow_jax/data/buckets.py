@@ -43,7 +43,8 @@ def pad_to_buckets(demos: Demos, steps: bool = True, dtype=None) -> Demos:
     rb, tb = bucket(r), (bucket(t) if steps else t)
     if (rb, tb) == (r, t) or rb * tb * d > MAX_PADDED_ELEMENTS:
         return Demos(x=jnp.asarray(demos.x, dtype), lengths=jnp.asarray(demos.lengths))
-    x = np.zeros((rb, tb, d), np.asarray(demos.x).dtype)
-    x[:r, :t] = np.asarray(demos.x)
+    source = np.asarray(demos.x)
+    x = np.zeros((rb, tb, d), source.dtype)
+    x[:r, :t] = source
     lengths = np.concatenate([np.asarray(demos.lengths, np.int32), np.ones(rb - r, np.int32)])
     return Demos(x=jnp.asarray(x, dtype), lengths=jnp.asarray(lengths))
