@@ -71,6 +71,7 @@ def run_monitor(args, model) -> int:
             positives,
             negatives,
             features=args.features,
+            feature_set=args.feature_set,
             cross_fit=cross_fit,
             groups=(pos_groups, neg_groups) if cross_fit else None,
             num_folds=args.num_folds if cross_fit else None,
@@ -84,7 +85,7 @@ def run_monitor(args, model) -> int:
     verdict = margin >= 0
     num_neg = len(positives) if isinstance(negatives, str) else len(negatives)
     mode = f"cross-fitted, {int(mon.info.num_refits)} refits over {num_groups} demonstration groups" if cross_fit else "in-sample"
-    print(f"{args.features} monitor fitted on {len(positives)} successes and {num_neg} failures of {source}: {mode}")
+    print(f"{args.features} monitor on the {args.feature_set!r} features fitted on {len(positives)} successes and {num_neg} failures of {source}: {mode}")
     if args.save:
         cj.save(mon, args.save, overwrite=args.overwrite)
         print(f"monitor saved to {args.save} (cflow-jax score --monitor {args.save} --data FILE)")

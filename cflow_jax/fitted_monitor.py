@@ -15,7 +15,7 @@ from flax import struct
 
 from cflow_jax._validation import as_demos
 from cflow_jax.hmm import HMM
-from cflow_jax.monitoring_features import bucketed_features, monitor_features, needs_progress
+from cflow_jax.monitoring_features import bucketed_features, monitor_features, needs_reference
 
 Array = jax.Array
 
@@ -62,8 +62,9 @@ class Monitor:
     info: MonitorFitInfo, or None.
     feature_set: the features it classifies ("thesis" or "predictive").
     model: the model it was fitted for (None from ``fit_monitor_from_features``).
-    progress: ProgressModel of ``model`` (None unless the feature set needs it).
-    fold_models, fold_progress: the cross-fitting fold models and their ProgressModels (or None).
+    reference: the Reference of ``model`` (what its feature set fitted on the training
+        positives; None for "thesis").
+    fold_models, fold_reference: the cross-fitting fold models and their References (or None).
     predict_with: "full" (score with ``model``), "folds" (average the fold models'
         decisions) or "calibrated" (``model``'s features minus ``calibration``).
     calibration: (F,) shift for "calibrated", or None.
@@ -78,9 +79,9 @@ class Monitor:
     info: Any = None
     feature_set: str = struct.field(pytree_node=False, default="thesis")
     model: Any = None
-    progress: Any = None
+    reference: Any = None
     fold_models: Any = None
-    fold_progress: Any = None
+    fold_reference: Any = None
     predict_with: str = struct.field(pytree_node=False, default="full")
     calibration: Any = None
     alarm_level: Any = None
@@ -112,7 +113,7 @@ class Monitor:
             model = self.model
         elif not isinstance(model, HMM):
             raise ValueError(f"model must be a fitted HMM; got {type(model).__name__}")
-        if not own and (self.predict_with != "full" or needs_progress(self.feature_set)):
+        if not own and (self.predict_with != "full" or needs_reference(self.feature_set)):
             raise ValueError(
                 f"this monitor (predict_with={self.predict_with!r}, feature_set={self.feature_set!r}) is "
                 "bound to the model it was fitted for: call it with the demos only"
@@ -122,7 +123,7 @@ class Monitor:
     def features(self, *args) -> Array:
         """Features of the model it scores with, uncalibrated: (demos) or (model, demos) -> (R, F)."""
         model, demos = self._model_and_demos(args)
-        return monitor_features(model, demos, self.feature_set, self.progress)
+        return monitor_features(model, demos, self.feature_set, self.reference)
 
     def scoring_features(self, *args) -> Array:
         """The features its decision is made on. -> (R, F).
@@ -134,9 +135,9 @@ class Monitor:
         model, demos = self._model_and_demos(args)
         if self.predict_with == "folds":
             demos = as_demos(demos)  # checked once for every fold model
-            per_fold = [bucketed_features(m, p, demos, self.feature_set) for m, p in zip(self.fold_models, self.fold_progress)]
+            per_fold = [bucketed_features(m, p, demos, self.feature_set) for m, p in zip(self.fold_models, self.fold_reference)]
             return jnp.mean(jnp.stack(per_fold), axis=0)
-        f = monitor_features(model, demos, self.feature_set, self.progress)
+        f = monitor_features(model, demos, self.feature_set, self.reference)
         return f - self.calibration if self.predict_with == "calibrated" else f
 
     def decision_function(self, *args) -> Array:

@@ -4,7 +4,7 @@ A monitor checkpoint is a directory::
 
     path/
       cflow_jax.json   format, kind "monitor" or "kfree_monitor", the monitor's settings
-      rule.npz         the linear rule, calibration, alarm level, progress expectations, fit info
+      rule.npz         the linear rule, calibration, alarm level, progress expectations and goal Gaussians, fit info
       model/           its model, a model checkpoint (``cj.save``)
       fold_0/ ...      its fold models, when it predicts with them
       member_K/ ...    (K-free monitor) one monitor checkpoint per K
@@ -26,7 +26,7 @@ from cflow_jax.checkpoint_codec import FORMAT, META_FILE, VERSION
 from cflow_jax._atomic_dir import atomic_directory
 from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
 from cflow_jax.kfree import KFreeMonitor
-from cflow_jax.monitoring_features import ProgressModel
+from cflow_jax.monitoring_features import GoalModel, ProgressModel, Reference
 
 __all__ = ["is_monitor", "is_monitor_checkpoint", "load_monitor", "save_monitor"]
 
@@ -54,10 +54,12 @@ def _write(mon: Monitor, directory: Path) -> dict:
     if mon.model is None:
         raise ValueError("this monitor holds no model (fitted from features): fit it with cj.fit_monitor to save it")
     arrays = {name: np.asarray(getattr(mon, name)) for name in _RULE if getattr(mon, name) is not None}
-    progress = [mon.progress] + list(mon.fold_progress or ())
-    for i, p in enumerate(progress):
-        if p is not None:
-            arrays[f"progress_{i}_mean"], arrays[f"progress_{i}_spread"] = np.asarray(p.mean), np.asarray(p.spread)
+    references = [mon.reference] + list(mon.fold_reference or ())
+    for i, ref in enumerate(references):
+        if ref is not None and ref.progress is not None:
+            arrays[f"progress_{i}_mean"], arrays[f"progress_{i}_spread"] = np.asarray(ref.progress.mean), np.asarray(ref.progress.spread)
+        if ref is not None and ref.goal is not None:
+            arrays[f"goal_{i}_mean"], arrays[f"goal_{i}_scale_tril"] = np.asarray(ref.goal.mean), np.asarray(ref.goal.scale_tril)
     meta = {"kind": "monitor", "classifier": mon.kind, "feature_set": mon.feature_set, "predict_with": mon.predict_with,
             "num_folds": len(mon.fold_models or ()), "info": None}
     if mon.info is not None:
@@ -75,10 +77,13 @@ def _read(directory: Path, meta: dict) -> Monitor:
     with np.load(directory / "rule.npz") as f:
         arrays = {k: jnp.asarray(f[k]) for k in f.files}
 
-    def progress(i):
-        if f"progress_{i}_mean" not in arrays:
-            return None
-        return ProgressModel(arrays[f"progress_{i}_mean"], arrays[f"progress_{i}_spread"])
+    def reference(i):
+        progress = goal = None
+        if f"progress_{i}_mean" in arrays:
+            progress = ProgressModel(arrays[f"progress_{i}_mean"], arrays[f"progress_{i}_spread"])
+        if f"goal_{i}_mean" in arrays:
+            goal = GoalModel(arrays[f"goal_{i}_mean"], arrays[f"goal_{i}_scale_tril"])
+        return None if progress is None and goal is None else Reference(progress=progress, goal=goal)
 
     folds = tuple(checkpoint_io.load_tree(directory / f"fold_{i}") for i in range(meta["num_folds"])) or None
     info = None
@@ -87,8 +92,8 @@ def _read(directory: Path, meta: dict) -> Monitor:
                               num_refits=meta["info"]["num_refits"], train_macro_f1=meta["info"]["train_macro_f1"])
     return Monitor(
         kind=meta["classifier"], **{name: arrays.get(name) for name in _RULE}, info=info,
-        feature_set=meta["feature_set"], model=checkpoint_io.load_tree(directory / "model"), progress=progress(0),
-        fold_models=folds, fold_progress=None if folds is None else tuple(progress(i + 1) for i in range(len(folds))),
+        feature_set=meta["feature_set"], model=checkpoint_io.load_tree(directory / "model"), reference=reference(0),
+        fold_models=folds, fold_reference=None if folds is None else tuple(reference(i + 1) for i in range(len(folds))),
         predict_with=meta["predict_with"],
     )
 

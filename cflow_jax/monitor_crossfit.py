@@ -14,7 +14,7 @@ from typing import NamedTuple
 import numpy as np
 
 from cflow_jax import training
-from cflow_jax.monitoring_features import fit_progress, needs_progress, numpy_features
+from cflow_jax.monitoring_features import fit_reference, numpy_features
 
 __all__ = ["CrossFit", "assign_folds", "check_ids", "cross_fit", "fold_assignment", "resolve_groups"]
 
@@ -27,7 +27,7 @@ class CrossFit(NamedTuple):
         whose demo id no positive has (no fold held them out: every fold model is out of sample).
     pos_fold, neg_fold: (R_pos,), (R_neg,) int fold of each sequence (-1: none).
     models: tuple of the fold models (fold f trained without fold f's positives).
-    progress: tuple of their ProgressModels (None entries for a set without them).
+    reference: tuple of their References (None entries for a set without one).
     train_folds: tuple of (R_pos,) bool masks, the positives each fold model was trained on.
     """
 
@@ -36,7 +36,7 @@ class CrossFit(NamedTuple):
     pos_fold: np.ndarray
     neg_fold: np.ndarray
     models: tuple
-    progress: tuple
+    reference: tuple
     train_folds: tuple
 
 
@@ -102,7 +102,7 @@ def cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, fe
     pos_fold, neg_fold = assign_folds(pos_ids, neg_ids, num_folds)
     num_folds = int(pos_fold.max()) + 1
     pos_f = neg_f = None
-    models, progresses, train_folds = [], [], []
+    models, references, train_folds = [], [], []
     for fold in range(num_folds):
         held_pos = np.flatnonzero(pos_fold == fold)
         held_neg = np.flatnonzero(neg_fold == fold)
@@ -112,32 +112,32 @@ def cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, fe
             refit = training.fit(config, train, key) if fit_fold is None else fit_fold(fold, train)
         except ValueError as e:
             raise ValueError(f"cross-fitting: refitting without fold {fold} failed: {e}") from e
-        progress = fit_progress(refit, train) if needs_progress(feature_set) else None
-        f_pos = numpy_features(refit, progress, positives[held_pos], feature_set)
+        reference = fit_reference(refit, train, feature_set)
+        f_pos = numpy_features(refit, reference, positives[held_pos], feature_set)
         if pos_f is None:
             pos_f = np.full((len(positives), f_pos.shape[1]), np.nan)
             neg_f = np.full((len(negatives), f_pos.shape[1]), np.nan)
         pos_f[held_pos] = f_pos
         if held_neg.size:
-            neg_f[held_neg] = numpy_features(refit, progress, negatives[held_neg], feature_set)
+            neg_f[held_neg] = numpy_features(refit, reference, negatives[held_neg], feature_set)
         models.append(refit)
-        progresses.append(progress)
+        references.append(reference)
         train_folds.append(in_train)
-    return CrossFit(pos_f, neg_f, pos_fold, neg_fold, tuple(models), tuple(progresses), tuple(train_folds))
+    return CrossFit(pos_f, neg_f, pos_fold, neg_fold, tuple(models), tuple(references), tuple(train_folds))
 
 
-def calibration_shift(model, progress, positives, cf: CrossFit, feature_set: str) -> np.ndarray:
+def calibration_shift(model, reference, positives, cf: CrossFit, feature_set: str) -> np.ndarray:
     """(F,) mean of (full model's features - fold model's features) over every (positive, fold
     model trained on it) pair: how the two kinds of model differ on data both have seen."""
-    full = numpy_features(model, progress, positives, feature_set)
+    full = numpy_features(model, reference, positives, feature_set)
     diffs = [
         full[m] - numpy_features(fm, fp, positives[np.flatnonzero(m)], feature_set)
-        for fm, fp, m in zip(cf.models, cf.progress, cf.train_folds)
+        for fm, fp, m in zip(cf.models, cf.reference, cf.train_folds)
     ]
     return np.concatenate(diffs).mean(axis=0)
 
 
-def score_unseen(neg_f, cf: CrossFit, negatives, model, progress, feature_set: str, predict_with: str, shift) -> None:
+def score_unseen(neg_f, cf: CrossFit, negatives, model, reference, feature_set: str, predict_with: str, shift) -> None:
     """Fills the rows of negatives no fold held out (out of sample for every model) in place,
     as the monitor will score a new execution."""
     unseen = np.flatnonzero(cf.neg_fold < 0)
@@ -145,6 +145,6 @@ def score_unseen(neg_f, cf: CrossFit, negatives, model, progress, feature_set: s
         return
     demos = negatives[unseen]
     if predict_with == "folds":
-        neg_f[unseen] = np.mean([numpy_features(m, p, demos, feature_set) for m, p in zip(cf.models, cf.progress)], axis=0)
+        neg_f[unseen] = np.mean([numpy_features(m, p, demos, feature_set) for m, p in zip(cf.models, cf.reference)], axis=0)
     else:
-        neg_f[unseen] = numpy_features(model, progress, demos, feature_set) - (0.0 if shift is None else shift)
+        neg_f[unseen] = numpy_features(model, reference, demos, feature_set) - (0.0 if shift is None else shift)

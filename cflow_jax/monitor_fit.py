@@ -25,7 +25,7 @@ from cflow_jax.monitoring_features import (
     FEATURE_SETS,
     check_feature_set,
     features_core,
-    fit_progress,
+    fit_reference,
     monitor_features,
     needs_progress,
     numpy_features,
@@ -55,8 +55,8 @@ def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", 
     """The classifier of ``fit_monitor`` fitted on given features. (R_pos, F), (R_neg, F) -> Monitor.
 
     Use it with features computed elsewhere (cached, or from ``monitor_features``).
-    feature_set: the set the columns come from (default: "thesis" for F = 2, else
-    "predictive"); it must match F.
+    feature_set: the set the columns come from (default: the one set with F columns:
+    "thesis" 2, "goal" 3, "predictive" 5, "all" 6); it must match F.
     """
     _check_kind(features, l2)
     pos_f = np.asarray(pos_features, np.float64)
@@ -65,7 +65,8 @@ def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", 
         if f.ndim != 2 or f.shape[0] == 0 or f.shape[1] != pos_f.shape[-1]:
             raise ValueError(f"{name} features must have shape (R, F) with R >= 1 and one F for both; got {f.shape}")
     if feature_set is None:
-        feature_set = "thesis" if pos_f.shape[1] == 2 else "predictive"
+        sized = [name for name, columns in FEATURE_SETS.items() if len(columns) == pos_f.shape[1]]
+        feature_set = sized[0] if len(sized) == 1 else "thesis"  # no set of this size: the check below says so
     if len(FEATURE_SETS[check_feature_set(feature_set)]) != pos_f.shape[1]:
         raise ValueError(f"feature_set {feature_set!r} has {len(FEATURE_SETS[feature_set])} features; got {pos_f.shape[1]} columns")
     train_features = np.concatenate([pos_f, neg_f])
@@ -124,13 +125,13 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         cross_fit = _auto_cross_fit(groups)
     elif not isinstance(cross_fit, bool):
         raise ValueError(f"cross_fit must be True, False or 'auto'; got {cross_fit!r}")
-    progress = fit_progress(model, positives) if needs_progress(feature_set) else None
+    reference = fit_reference(model, positives, feature_set)
     extra = {}
     if not cross_fit:
         if num_folds is not None:
             raise ValueError("num_folds is only used with cross_fit=True")
-        pos_f = numpy_features(model, progress, positives, feature_set)
-        neg_f = numpy_features(model, progress, negatives, feature_set)
+        pos_f = numpy_features(model, reference, positives, feature_set)
+        neg_f = numpy_features(model, reference, negatives, feature_set)
         folds = np.full(len(positives) + len(negatives), -1)
         num_refits = 0
     else:
@@ -139,12 +140,12 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         config = model.config if refit_config is None else refit_config
         cf = monitor_crossfit.cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, feature_set, fold_fitter)
         pos_f, neg_f = cf.pos_features, cf.neg_features
-        extra = dict(predict_with=predict_with, fold_models=cf.models, fold_progress=cf.progress)
+        extra = dict(predict_with=predict_with, fold_models=cf.models, fold_reference=cf.reference)
         shift = None
         if predict_with == "calibrated":
-            shift = monitor_crossfit.calibration_shift(model, progress, positives, cf, feature_set)
+            shift = monitor_crossfit.calibration_shift(model, reference, positives, cf, feature_set)
             extra["calibration"] = jnp.asarray(shift, model.shift.dtype)
-        monitor_crossfit.score_unseen(neg_f, cf, negatives, model, progress, feature_set, predict_with, shift)
+        monitor_crossfit.score_unseen(neg_f, cf, negatives, model, reference, feature_set, predict_with, shift)
         folds = np.concatenate([cf.pos_fold, cf.neg_fold])
         num_refits = len(cf.models)
 
@@ -155,4 +156,4 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         extra["alarm_level"] = jnp.asarray(np.quantile(pos_f[:, column], alarm_false_rate), model.shift.dtype)
     mon = fit_monitor_from_features(pos_f, neg_f, features=features, l2=l2, dtype=model.shift.dtype, feature_set=feature_set)
     info = mon.info.replace(folds=jnp.asarray(folds, jnp.int32), num_refits=int(num_refits))
-    return mon.replace(info=info, model=model, progress=progress, **extra)
+    return mon.replace(info=info, model=model, reference=reference, **extra)

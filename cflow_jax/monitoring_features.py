@@ -13,6 +13,10 @@ thesis column):
     min_t c_t                                        the worst keyframe
     c_T                                              the last keyframe (the goal itself)
     min_t (c_t - E_t) / S_t                          progress-aware deviation
+``"goal"``, the thesis' two and the goal log-likelihood (beyond the thesis):
+    log N(x_T; goal)                                 how likely the last keyframe is as the end
+                                                     of a success
+``"all"``, the five predictive columns and the goal log-likelihood.
 
 The progress-aware deviation follows Park et al. (ICRA 2016, "Multimodal execution
 monitoring for anomaly detection during robot manipulation"): how likely a keyframe should
@@ -21,6 +25,13 @@ predictive log-likelihood mu_k and a spread sigma_k, fitted on the training posi
 (``fit_progress``); keyframe t is judged against E_t = sum_k b_t(k) mu_k and
 S_t^2 = sum_k b_t(k) sigma_k^2, with b_t = p(s_t | x_{1:t-1}) the belief before x_t is seen
 (so a keyframe that leaves the path cannot move the belief that judges it).
+
+The goal log-likelihood scores where an execution ends: the training positives' last
+keyframes get one full-covariance Gaussian in the model's standardised units (``fit_goal``;
+shrunk toward the identity with ``GOAL_PRIOR_COUNT`` pseudo-observations, as the Gaussian
+HMM's covariance prior is), and every keyframe is scored under it, so a prefix's column is
+its own last keyframe's. The HMM's end states spread over the last stretch of the path; this
+density sees only the ends. A ``Reference`` holds what a feature set fits on positives.
 """
 
 from __future__ import annotations
@@ -41,21 +52,28 @@ Array = jax.Array
 
 __all__ = [
     "FEATURE_SETS",
+    "GoalModel",
     "ProgressModel",
+    "Reference",
     "check_feature_set",
     "feature_names",
     "features_of",
     "features_core",
+    "fit_goal",
     "fit_progress",
+    "fit_reference",
     "log_forward_batch",
     "monitor_features",
     "prefix_features_of",
 ]
 
 _THESIS = ("log_likelihood_per_keyframe", "log_terminal_probability")
+_PREDICTIVE = _THESIS + ("min_predictive_log_likelihood", "last_predictive_log_likelihood", "progress_deviation")
 FEATURE_SETS: dict[str, tuple[str, ...]] = {
     "thesis": _THESIS,
-    "predictive": _THESIS + ("min_predictive_log_likelihood", "last_predictive_log_likelihood", "progress_deviation"),
+    "predictive": _PREDICTIVE,
+    "goal": _THESIS + ("goal_log_likelihood",),
+    "all": _PREDICTIVE + ("goal_log_likelihood",),
 }
 """Column names of every feature set."""
 
@@ -65,6 +83,9 @@ training positive barely visits borrow the pooled mean and spread)."""
 
 MIN_SPREAD = 1e-2
 """Floor of sigma_k (nats): a state whose training keyframes all score alike still has a spread."""
+
+GOAL_PRIOR_COUNT = 1.0
+"""Pseudo-observations of an identity covariance (standardised units) in the goal Gaussian."""
 
 
 def check_feature_set(feature_set) -> str:
@@ -82,6 +103,15 @@ def needs_progress(feature_set: str) -> bool:
     return "progress_deviation" in FEATURE_SETS[feature_set]
 
 
+def needs_goal(feature_set: str) -> bool:
+    return "goal_log_likelihood" in FEATURE_SETS[feature_set]
+
+
+def needs_reference(feature_set: str) -> bool:
+    """Whether the set has columns fitted on training positives (a Reference)."""
+    return needs_progress(feature_set) or needs_goal(feature_set)
+
+
 @struct.dataclass
 class ProgressModel:
     """Expected predictive log-likelihood of a keyframe per hidden state of one model.
@@ -91,6 +121,25 @@ class ProgressModel:
 
     mean: Array
     spread: Array
+
+
+@struct.dataclass
+class GoalModel:
+    """A Gaussian of the last keyframe of a success, in the model's standardised units.
+
+    mean: (D,); scale_tril: (D, D) lower Cholesky factor of the covariance.
+    """
+
+    mean: Array
+    scale_tril: Array
+
+
+@struct.dataclass
+class Reference:
+    """What a feature set fits on the training positives of one model (None parts unused)."""
+
+    progress: ProgressModel | None = None
+    goal: GoalModel | None = None
 
 
 def prepare(model: HMM, demos) -> Demos:
@@ -140,18 +189,55 @@ def fit_progress(model: HMM, positives) -> ProgressModel:
     return _fit_progress(scoring_model(model), prepare(model, positives))
 
 
+@jax.jit
+def _fit_goal(model: HMM, demos: Demos) -> GoalModel:
+    last = jnp.take_along_axis(demos.x, (demos.lengths - 1)[:, None, None], axis=1)[:, 0]
+    z = (last - model.shift) / model.scale  # (R, D)
+    n = z.shape[0]
+    mean = jnp.mean(z, axis=0)
+    centred = z - mean
+    eye = jnp.eye(z.shape[1], dtype=z.dtype)
+    cov = (centred.T @ centred + GOAL_PRIOR_COUNT * eye) / (n + GOAL_PRIOR_COUNT)
+    return GoalModel(mean=mean, scale_tril=jnp.linalg.cholesky(cov))
+
+
+def fit_goal(model: HMM, positives) -> GoalModel:
+    """The goal Gaussian of the positives' last keyframes (R, D), standardised by the model:
+    mean and covariance (S + GOAL_PRIOR_COUNT I) / (R + GOAL_PRIOR_COUNT), S the scatter
+    about the mean. positives: Demos (R, T_max, D) or a list of (T_i, D) arrays. -> GoalModel."""
+    return _fit_goal(scoring_model(model), prepare(model, positives))
+
+
+def fit_reference(model: HMM, positives, feature_set: str) -> Reference | None:
+    """The Reference a feature set needs, fitted on positives (None for "thesis")."""
+    if not needs_reference(check_feature_set(feature_set)):
+        return None
+    return Reference(
+        progress=fit_progress(model, positives) if needs_progress(feature_set) else None,
+        goal=fit_goal(model, positives) if needs_goal(feature_set) else None,
+    )
+
+
+def _goal_log_likelihood(model: HMM, goal: GoalModel, x: Array) -> Array:
+    """log N(x; goal) in data units for every keyframe. (R, T, D) -> (R, T)."""
+    z = (x - model.shift) / model.scale - goal.mean
+    w = jax.scipy.linalg.solve_triangular(goal.scale_tril, jnp.moveaxis(z, -1, 0).reshape(z.shape[-1], -1), lower=True)
+    maha = jnp.sum(w**2, axis=0).reshape(z.shape[:-1])
+    log_det = jnp.sum(jnp.log(jnp.diagonal(goal.scale_tril))) + jnp.sum(jnp.log(model.scale))
+    return -0.5 * maha - log_det - 0.5 * z.shape[-1] * jnp.log(2 * jnp.pi)
+
+
 def _cummin(a: Array) -> Array:
     return jax.lax.cummin(a, axis=1)
 
 
 @partial(jax.jit, static_argnames="feature_set")
-def prefix_features_of(model: HMM, progress: ProgressModel | None, demos: Demos, feature_set: str = "thesis") -> Array:
+def prefix_features_of(model: HMM, reference: Reference | None, demos: Demos, feature_set: str = "thesis") -> Array:
     """The features of every prefix x_{1:t}. Demos (R, T_max, D) -> (R, T_max, F).
 
     Row t (0-based) equals ``features_of`` of the demo truncated to t + 1 keyframes; rows
     past a length repeat the last valid one. Pure and jittable (no input checks), so it
-    vmaps over stacked models. ``progress`` may be None for a set without the
-    progress-aware deviation.
+    vmaps over stacked models. ``reference`` may be None for "thesis".
     """
     fwd = log_forward_batch(model, demos)
     c = fwd.log_normalizers
@@ -161,52 +247,58 @@ def prefix_features_of(model: HMM, progress: ProgressModel | None, demos: Demos,
         jnp.cumsum(c, axis=1) / steps,
         jax.nn.logsumexp(fwd.log_filtered + model.log_end, axis=-1),
     ]
-    if feature_set == "predictive":
+    last_index = (demos.lengths - 1)[:, None]
+    if needs_progress(feature_set):
+        progress = reference.progress
         big = jnp.asarray(jnp.inf, c.dtype)
-        last = jnp.take_along_axis(c, (demos.lengths - 1)[:, None], axis=1)
         belief = jnp.exp(fwd.log_predicted)
         expected = belief @ progress.mean
         spread = jnp.sqrt(belief @ progress.spread**2)
         z = (c - expected) / spread
         columns += [
             _cummin(jnp.where(valid, c, big)),
-            jnp.where(valid, c, last),
+            jnp.where(valid, c, jnp.take_along_axis(c, last_index, axis=1)),
             _cummin(jnp.where(valid, z, big)),
         ]
+    if needs_goal(feature_set):
+        g = _goal_log_likelihood(model, reference.goal, demos.x)
+        columns.append(jnp.where(valid, g, jnp.take_along_axis(g, last_index, axis=1)))
     return jnp.stack(columns, axis=-1)
 
 
 @partial(jax.jit, static_argnames="feature_set")
-def features_of(model: HMM, progress: ProgressModel | None, demos: Demos, feature_set: str = "thesis") -> Array:
+def features_of(model: HMM, reference: Reference | None, demos: Demos, feature_set: str = "thesis") -> Array:
     """The features of each whole demo. Demos (R, T_max, D) -> (R, F); pure and jittable."""
-    prefix = prefix_features_of(model, progress, demos, feature_set)
+    prefix = prefix_features_of(model, reference, demos, feature_set)
     return jnp.take_along_axis(prefix, (demos.lengths - 1)[:, None, None], axis=1)[:, 0]
 
 
-def bucketed_features(model: HMM, progress, demos, feature_set: str) -> Array:
+def bucketed_features(model: HMM, reference, demos, feature_set: str) -> Array:
     """features_of through ``hmm.score_batched`` (checked, padded to bucket shapes, cut back). -> (R, F)."""
-    return score_batched(lambda m, d: features_of(m, progress, d, feature_set), model, demos)
+    return score_batched(lambda m, d: features_of(m, reference, d, feature_set), model, demos)
 
 
-def numpy_features(model: HMM, progress, demos, feature_set: str) -> np.ndarray:
+def numpy_features(model: HMM, reference, demos, feature_set: str) -> np.ndarray:
     """features_of on checked input, as float64 numpy. -> (R, F)."""
-    return np.asarray(bucketed_features(model, progress, demos, feature_set), np.float64)
+    return np.asarray(bucketed_features(model, reference, demos, feature_set), np.float64)
 
 
-def monitor_features(model: HMM, demos, feature_set: str = "thesis", progress=None) -> Array:
+def monitor_features(model: HMM, demos, feature_set: str = "thesis", reference=None) -> Array:
     """The monitoring features of each demo. Demos (R, T_max, D) -> (R, F).
 
     feature_set "thesis" (F = 2): log p(x_{1:T}) / T and the log terminal probability
     log sum_k p(s_T = k | x) end_k (log space: float32 equals float64 to 1e-3 relative
     down to -700). "predictive" (F = 5) adds the min and last predictive log-likelihood and
-    the progress-aware deviation, whose per-state expectations ``progress`` (a
-    ProgressModel) default to ``fit_progress(model, demos)``: pass the one fitted on the
-    training positives (a Monitor does) to score new executions.
+    the progress-aware deviation; "goal" (F = 3) adds the goal log-likelihood of the last
+    keyframe to the thesis' two; "all" (F = 6) is "predictive" and the goal. What those fit
+    on positives (a ``Reference``: per-state expectations, the goal Gaussian) defaults to
+    ``fit_reference(model, demos, feature_set)``: pass the one fitted on the training
+    positives (a Monitor does) to score new executions.
     """
     check_feature_set(feature_set)
-    if needs_progress(feature_set) and progress is None:
-        progress = fit_progress(model, demos)
-    return bucketed_features(model, progress, demos, feature_set)
+    if needs_reference(feature_set) and reference is None:
+        reference = fit_reference(model, demos, feature_set)
+    return bucketed_features(model, reference, demos, feature_set)
 
 
 @jax.jit

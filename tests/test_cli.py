@@ -145,6 +145,7 @@ def test_model_choices_are_checked_by_argparse_and_match_the_experiments(demo_fi
 
     assert set(cli.MODEL_KINDS) == set(models.MODEL_KINDS) and cli.REFERENCE_KINDS == models.REFERENCE_KINDS
     assert cli.NEAR_MISS_FAMILIES == cj.datasets.NEAR_MISS_FAMILIES
+    assert cli.FEATURE_SETS == tuple(cj.monitor.FEATURE_SETS)
     with pytest.raises(SystemExit) as err:
         _fit_cli(demo_files, demo_files / "pos.npz", "m", "--model", "gmm")
     assert err.value.code == 2 and "invalid choice: 'gmm'" in capsys.readouterr().err

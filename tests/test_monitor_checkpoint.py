@@ -1,5 +1,6 @@
 """A monitor saves and loads with its models (cj.save / cj.load)."""
 
+import chex
 import jax
 import numpy as np
 import pytest
@@ -19,13 +20,15 @@ def data():
     return dict(train=train, ids=ids, nm=nm, nm_ids=nm_ids, test=test, model=model)
 
 
-@pytest.mark.parametrize("predict_with", ["folds", "calibrated"])
-def test_monitor_round_trip(data, tmp_path, predict_with):
+@pytest.mark.parametrize("predict_with, feature_set", [("folds", "all"), ("calibrated", "predictive"), ("full", "goal")])
+def test_monitor_round_trip(data, tmp_path, predict_with, feature_set):
     mon = cj.fit_monitor(data["model"], data["train"], data["nm"], groups=(data["ids"], data["nm_ids"]),
-                         feature_set="predictive", predict_with=predict_with)
+                         feature_set=feature_set, predict_with=predict_with)
     cj.save(mon, tmp_path / "mon")
     back = cj.load(tmp_path / "mon")
-    assert isinstance(back, cj.Monitor) and back.predict_with == predict_with and back.feature_set == "predictive"
+    assert isinstance(back, cj.Monitor) and back.predict_with == predict_with and back.feature_set == feature_set
+    chex.assert_trees_all_equal(back.reference, mon.reference)
+    chex.assert_trees_all_equal(back.fold_reference, mon.fold_reference)
     assert len(back.fold_models) == len(mon.fold_models) == 3
     np.testing.assert_array_equal(np.asarray(back.decision_function(data["test"])), np.asarray(mon.decision_function(data["test"])))
     np.testing.assert_array_equal(np.asarray(back.info.features), np.asarray(mon.info.features))

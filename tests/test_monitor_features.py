@@ -48,7 +48,7 @@ def test_progress_model_by_hand(data):
 def test_predictive_columns_by_hand(data):
     model, train, test = data["model"], data["train"], data["test_nm"]
     progress = mf.fit_progress(model, train)
-    f = np.asarray(cj.monitor_features(model, test, "predictive", progress))
+    f = np.asarray(cj.monitor_features(model, test, "predictive", mf.Reference(progress=progress)))
     assert f.shape == (len(test), len(FEATURE_SETS["predictive"])) == (len(test), 5)
     thesis = np.asarray(cj.monitor_features(model, test))
     np.testing.assert_allclose(f[:, :2], thesis, rtol=1e-6)
@@ -67,9 +67,9 @@ def test_progress_deviation_flags_a_detour(data):
         s = s.copy()
         s[len(s) // 2] += [0.0, 1.0]  # one keyframe leaves the path mid-course
         detoured.append(s)
-    progress = mf.fit_progress(model, train)
-    ok = np.asarray(cj.monitor_features(model, test, "predictive", progress))[:, 4]
-    bad = np.asarray(cj.monitor_features(model, detoured, "predictive", progress))[:, 4]
+    reference = mf.fit_reference(model, train, "predictive")
+    ok = np.asarray(cj.monitor_features(model, test, "predictive", reference))[:, 4]
+    bad = np.asarray(cj.monitor_features(model, detoured, "predictive", reference))[:, 4]
     assert np.all(bad <= ok + 1e-5) and np.mean(bad < ok) >= 0.75 and bad.mean() < ok.mean() - 3.0
 
 
@@ -79,9 +79,9 @@ class FeatureJitTest(chex.TestCase):
         rng = np.random.default_rng(3)
         train, _ = skill(rng, [0, 1])
         model = cj.fit(CONFIG, train, jax.random.PRNGKey(0))
-        progress = mf.fit_progress(model, train)
         demos = mf.prepare(model, train)
         for fs in FEATURE_SETS:
+            progress = mf.fit_reference(model, train, fs)
             f = self.variant(mf.features_of, static_argnames="feature_set")(model, progress, demos, feature_set=fs)
             p = self.variant(mf.prefix_features_of, static_argnames="feature_set")(model, progress, demos, feature_set=fs)
             chex.assert_shape(f, (len(train), len(FEATURE_SETS[fs])))
@@ -109,7 +109,7 @@ def test_online_prefix_features_equal_offline_features_of_the_prefix(data, featu
         np.testing.assert_allclose(feats[rows, t - 1], np.asarray(mon.scoring_features(prefix)), rtol=1e-4, atol=1e-4)
         np.testing.assert_allclose(np.asarray(res.decision)[rows, t - 1], np.asarray(mon.decision_function(prefix)), rtol=1e-4, atol=1e-4)
     if predict_with in ("in-sample", "full"):  # the model's own features, as monitor_features gives them
-        whole = np.asarray(cj.monitor_features(model, demos, feature_set, mon.progress))
+        whole = np.asarray(cj.monitor_features(model, demos, feature_set, mon.reference))
         np.testing.assert_allclose(feats[np.arange(len(demos)), lengths - 1], whole, rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(np.asarray(res.final_success), np.asarray(mon.predict(demos)))
     # the two-argument form with its own model is the same monitor
@@ -120,9 +120,10 @@ def test_predictive_monitor_fits_and_stores_its_expectations(data):
     model = data["model"]
     mon = cj.fit_monitor(model, data["train"], data["nm"], feature_set="predictive", groups=(data["ids"], data["nm_ids"]))
     assert mon.feature_set == "predictive" and mon.weights.shape == (5,) and mon.info.features.shape[1] == 5
-    for m, p in zip(mon.fold_models, mon.fold_progress):  # each fold model's expectations fitted on its own positives
-        chex.assert_shape([p.mean, p.spread], (m.num_states,))
-    np.testing.assert_allclose(np.asarray(mon.progress.mean), np.asarray(mf.fit_progress(model, data["train"]).mean), rtol=1e-6)
+    for m, ref in zip(mon.fold_models, mon.fold_reference):  # each fold model's expectations fitted on its own positives
+        chex.assert_shape([ref.progress.mean, ref.progress.spread], (m.num_states,))
+        assert ref.goal is None
+    np.testing.assert_allclose(np.asarray(mon.reference.progress.mean), np.asarray(mf.fit_progress(model, data["train"]).mean), rtol=1e-6)
     test, test_nm = data["test"], data["test_nm"]
     y = np.r_[np.ones(len(test), bool), np.zeros(len(test_nm), bool)]
     pred = np.r_[np.asarray(mon.predict(test)), np.asarray(mon.predict(test_nm))]
@@ -141,3 +142,42 @@ def test_feature_set_errors(data):
     other = cj.fit(CONFIG, train, jax.random.PRNGKey(1))
     with pytest.raises(ValueError, match="bound to the model"):
         mon.predict(other, train)  # its expectations belong to its own model's states
+
+
+def test_goal_gaussian_and_column_by_hand(data):
+    from scipy.stats import multivariate_normal
+
+    model, train, test = data["model"], data["train"], data["test_nm"]
+    shift, scale = np.asarray(model.shift, np.float64), np.asarray(model.scale, np.float64)
+    ends = np.stack([s[-1] for s in train.to_sequences()]).astype(np.float64)
+    z = (ends - shift) / scale
+    mu = z.mean(0)
+    cov = ((z - mu).T @ (z - mu) + mf.GOAL_PRIOR_COUNT * np.eye(z.shape[1])) / (len(z) + mf.GOAL_PRIOR_COUNT)
+    goal = mf.fit_goal(model, train)
+    chex.assert_shape([goal.mean, goal.scale_tril], [(2,), (2, 2)])
+    np.testing.assert_allclose(np.asarray(goal.mean), mu, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(goal.scale_tril) @ np.asarray(goal.scale_tril).T, cov, rtol=1e-4, atol=1e-6)
+    f = np.asarray(cj.monitor_features(model, test, "all", mf.fit_reference(model, train, "all")))
+    assert f.shape == (len(test), 6)
+    density = multivariate_normal(shift + scale * mu, np.diag(scale) @ cov @ np.diag(scale))  # the goal in data units
+    want = [density.logpdf(s[-1]) for s in test.to_sequences()]
+    np.testing.assert_allclose(f[:, 5], want, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(f[:, :5], np.asarray(cj.monitor_features(model, test, "predictive", mf.fit_reference(model, train, "predictive"))), rtol=1e-6)
+    g = np.asarray(cj.monitor_features(model, test, "goal", mf.fit_reference(model, train, "goal")))
+    np.testing.assert_allclose(g, f[:, [0, 1, 5]], rtol=1e-6)
+
+
+def test_goal_column_flags_an_execution_that_ends_beside_the_goal(data):
+    model, train, test = data["model"], data["train"], data["test"]
+    offset = []
+    for s in test.to_sequences():
+        s = s.copy()
+        s[-1] += [0.3, -0.3]  # the last keyframe beside the goal; the path itself unchanged
+        offset.append(s)
+    reference = mf.fit_reference(model, train, "goal")
+    ok = np.asarray(cj.monitor_features(model, test, "goal", reference))
+    bad = np.asarray(cj.monitor_features(model, offset, "goal", reference))
+    assert np.all(bad[:, 2] < ok[:, 2]) and bad[:, 2].max() < ok[:, 2].min()  # the goal column separates them all
+    y = np.r_[np.ones(len(ok), bool), np.zeros(len(bad), bool)]
+    assert cj.metrics.roc_auc(y, np.r_[ok[:, 2], bad[:, 2]]) == 1.0
+    assert cj.metrics.roc_auc(y, np.r_[ok[:, :2].sum(1), bad[:, :2].sum(1)]) < 1.0  # the thesis' two do not

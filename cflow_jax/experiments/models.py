@@ -86,22 +86,22 @@ class FittedOverK:
     """
 
     def __init__(self, models: dict, sweep=None, feature_set: str = "thesis", train=None):
-        from cflow_jax.monitoring_features import fit_progress, needs_progress
+        from cflow_jax.monitoring_features import fit_reference, needs_reference
 
         self.models = models
         self.sweep = sweep
         self.feature_set = feature_set
-        self.progress = None
-        if needs_progress(feature_set):
-            self.progress = {k: None if m is None else fit_progress(m, train) for k, m in models.items()}
+        self.reference = None
+        if needs_reference(feature_set):
+            self.reference = {k: None if m is None else fit_reference(m, train, feature_set) for k, m in models.items()}
 
     def features(self, demos) -> dict:
         """{K: (R, F) monitoring features, or None for a failed fit}."""
         from cflow_jax.monitor import features_core, monitor_features
         from cflow_jax.monitoring_features import numpy_features
 
-        if self.progress is not None:
-            return {k: None if m is None else numpy_features(m, self.progress[k], demos, self.feature_set) for k, m in self.models.items()}
+        if self.reference is not None:
+            return {k: None if m is None else numpy_features(m, self.reference[k], demos, self.feature_set) for k, m in self.models.items()}
         if self.sweep is None:
             return {k: None if m is None else np.asarray(monitor_features(m, demos), np.float64) for k, m in self.models.items()}
         # Every member at once: the padded members share shapes, so one compiled program
