@@ -237,8 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-states", nargs="+", type=int, help="values of K")
     p.add_argument("--repeats", type=int)
     p.add_argument("--no-cross-fit", action="store_true", help="skip the cross-fitted monitors")
-    p.add_argument("--feature-set", choices=FEATURE_SETS,
-                   help="monitoring: the thesis' two features (default), with the predictive ones, the goal one, or all")
+    p.add_argument("--feature-set", choices=FEATURE_SETS + ("auto",),
+                   help="monitoring: the thesis' two features (default), with the predictive ones, the goal one, all, "
+                   "or 'auto' (each cross-fitted monitor chooses its set on out-of-fold training features)")
     p.add_argument("--families", nargs="+", choices=NEAR_MISS_FAMILIES, metavar="FAMILY",
                    help=f"monitoring: near-miss families to report (default all: {' '.join(NEAR_MISS_FAMILIES)})")
     p.add_argument("--pairs", nargs="+", help="transfer: SOURCE:TARGET shape pairs")
@@ -276,9 +277,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--positives", help="successful training demos (instead of --train)")
     p.add_argument("--negatives", help="failed training demos, or 'reversed' for the reversed positives")
     p.add_argument("--features", choices=("2d", "1d"), default="2d")
-    p.add_argument("--feature-set", choices=FEATURE_SETS, default="thesis",
+    p.add_argument("--feature-set", choices=FEATURE_SETS + ("auto",), default="thesis",
                    help="monitoring features: the thesis' two (default), 'predictive' (+3 that localise a "
-                   "deviation), 'goal' (+ the goal log-likelihood of the last keyframe) or 'all'")
+                   "deviation), 'goal' (+ the goal log-likelihood of the last keyframe), 'all', or 'auto' "
+                   "(the set that scores best on cross-fitted folds)")
     p.add_argument("--no-cross-fit", action="store_true", help="fit the classifier on in-sample features")
     p.add_argument("--num-folds", type=int, help="cross-fit folds (default: leave one demonstration out)")
     p.add_argument("--seed", type=int, default=0, help="key of the cross-fit refits: the model's own fit --seed")

@@ -33,6 +33,8 @@ class MonitorFitInfo:
         (no cross-fitting, or a negative whose demo id no positive has).
     num_refits: number of models refitted for cross-fitting (0 without).
     train_macro_f1: macro-F1 of the monitor on its training features.
+    feature_scores: with feature_set="auto", {candidate set: (nested macro-F1, nested ROC
+        AUC)} the choice was made on (``cflow_jax.monitor_feature_choice``); else None.
     """
 
     features: Array
@@ -40,6 +42,7 @@ class MonitorFitInfo:
     folds: Array
     num_refits: int = struct.field(pytree_node=False, default=0)
     train_macro_f1: float = struct.field(pytree_node=False, default=float("nan"))
+    feature_scores: Any = struct.field(pytree_node=False, default=None)
 
 
 def _same_model(a: HMM, b: HMM) -> bool:
@@ -60,7 +63,7 @@ class Monitor:
         decision = ((f - feature_mean) / feature_scale) @ weights + bias; success iff decision >= 0.
         For "1d" weights = (1, 1), mean 0, scale 1 and bias = -threshold.
     info: MonitorFitInfo, or None.
-    feature_set: the features it classifies ("thesis" or "predictive").
+    feature_set: the features it classifies (a name of ``FEATURE_SETS``).
     model: the model it was fitted for (None from ``fit_monitor_from_features``).
     reference: the Reference of ``model`` (what its feature set fitted on the training
         positives; None for "thesis").
@@ -68,7 +71,7 @@ class Monitor:
     predict_with: "full" (score with ``model``), "folds" (average the fold models'
         decisions) or "calibrated" (``model``'s features minus ``calibration``).
     calibration: (F,) shift for "calibrated", or None.
-    alarm_level: () level of the online deviation alarm (feature_set "predictive"), or None.
+    alarm_level: () level of the online deviation alarm ("predictive" or "all"), or None.
     """
 
     kind: str = struct.field(pytree_node=False)

@@ -1,8 +1,8 @@
 """Goal-model monitoring: is an execution a success or a near-miss? (thesis 3.3, 4.4.2)
 
 A fitted goal model (any kind: Gaussian HMM, GenHMM, C-FlowHMM) turns a demonstration into
-a few features (``cflow_jax.monitoring_features``: the thesis' two, or the "predictive"
-set that also localises a deviation), and a classifier (``cflow_jax.monitor_classifier``:
+a few features (``cflow_jax.monitoring_features``: the thesis' two, the "predictive"
+set that also localises a deviation, the "goal" set that also scores where it ends, or "all"), and a classifier (``cflow_jax.monitor_classifier``:
 "1d" threshold on the thesis score, "2d" logistic regression on any number of features)
 fitted on training positives (successes) vs training negatives (near-misses, or the
 time-reversed positives) labels new executions. The Monitor holds the model it was fitted
@@ -94,10 +94,14 @@ def fit_monitor(
         the model itself was fitted with so that refits differ from it only in their data.
     refit_config: config of the refits (default ``model.config``).
     l2: L2 penalty of the "2d" classifier.
-    feature_set: "thesis" (2 features) or "predictive" (5; see ``monitor_features``).
+    feature_set: "thesis" (2 features), "predictive" (5), "goal" (3), "all" (6; see
+        ``monitor_features``) or "auto": the set whose classifier scores best on cross-fitted
+        folds it was not fitted on (``cflow_jax.monitor_feature_choice``; needs cross-fitting
+        and features="2d"; ``monitor.feature_set`` is the chosen one, ``monitor.info.feature_scores``
+        the scores).
     predict_with: with cross-fitting, "folds" (default), "full" or "calibrated" (module
         docstring); ignored without cross-fitting (the model itself scores).
-    alarm_false_rate: with feature_set "predictive", the online deviation alarm's level is
+    alarm_false_rate: with feature_set "predictive" or "all", the online deviation alarm's level is
         this quantile of the training positives' (out-of-fold) worst progress deviation.
     fold_fitter: optional (fold index, training positives) -> model, used for the fold
         models instead of ``cj.fit(refit_config, train, key)`` (e.g. sweep members).

@@ -65,12 +65,17 @@ def _write(mon: Monitor, directory: Path) -> dict:
     if mon.info is not None:
         for name in ("features", "labels", "folds"):
             arrays[f"info_{name}"] = np.asarray(getattr(mon.info, name))
-        meta["info"] = {"num_refits": mon.info.num_refits, "train_macro_f1": mon.info.train_macro_f1}
+        meta["info"] = {"num_refits": mon.info.num_refits, "train_macro_f1": mon.info.train_macro_f1,
+                        "feature_scores": mon.info.feature_scores}
     np.savez(directory / "rule.npz", **arrays)
     checkpoint_io.save_tree(mon.model, directory / "model")
     for i, m in enumerate(mon.fold_models or ()):
         checkpoint_io.save_tree(m, directory / f"fold_{i}")
     return meta
+
+
+def _scores(stored):
+    return None if stored is None else {name: tuple(v) for name, v in stored.items()}
 
 
 def _read(directory: Path, meta: dict) -> Monitor:
@@ -89,7 +94,8 @@ def _read(directory: Path, meta: dict) -> Monitor:
     info = None
     if meta["info"] is not None:
         info = MonitorFitInfo(arrays["info_features"], arrays["info_labels"], arrays["info_folds"],
-                              num_refits=meta["info"]["num_refits"], train_macro_f1=meta["info"]["train_macro_f1"])
+                              num_refits=meta["info"]["num_refits"], train_macro_f1=meta["info"]["train_macro_f1"],
+                              feature_scores=_scores(meta["info"].get("feature_scores")))
     return Monitor(
         kind=meta["classifier"], **{name: arrays.get(name) for name in _RULE}, info=info,
         feature_set=meta["feature_set"], model=checkpoint_io.load_tree(directory / "model"), reference=reference(0),

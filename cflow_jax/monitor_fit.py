@@ -21,6 +21,7 @@ from cflow_jax._validation import as_demos, as_key, check_feature_dim
 from cflow_jax.data.demos import Demos
 from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
 from cflow_jax.monitor_classifier import DEFAULT_L2, KINDS, fit_rule
+from cflow_jax.monitor_feature_choice import AUTO, choose_feature_set, columns, restrict_reference
 from cflow_jax.monitoring_features import (
     FEATURE_SETS,
     check_feature_set,
@@ -108,7 +109,11 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
                       l2: float, feature_set: str, predict_with: str, alarm_false_rate: float, fold_fitter) -> Monitor:
     """``cj.fit_monitor`` for one fitted HMM ``model`` (the arguments: ``cflow_jax.monitor.fit_monitor``)."""
     _check_kind(features, l2)
-    check_feature_set(feature_set)
+    auto = feature_set == AUTO
+    if auto and features != "2d":
+        raise ValueError("feature_set='auto' chooses among the features of the '2d' classifier: use features='2d'")
+    if not auto:
+        check_feature_set(feature_set)
     if predict_with not in PREDICT_WITH:
         raise ValueError(f"predict_with must be one of {PREDICT_WITH}; got {predict_with!r}")
     positives = as_demos(positives)
@@ -125,29 +130,47 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         cross_fit = _auto_cross_fit(groups)
     elif not isinstance(cross_fit, bool):
         raise ValueError(f"cross_fit must be True, False or 'auto'; got {cross_fit!r}")
-    reference = fit_reference(model, positives, feature_set)
+    if auto and not cross_fit:
+        raise ValueError(
+            "feature_set='auto' chooses the features on cross-fitted folds: pass groups=(pos_ids, neg_ids) "
+            "naming two or more training demonstrations (and keep cross_fit on), or name a feature set"
+        )
+    computed = "all" if auto else feature_set
+    reference = fit_reference(model, positives, computed)
     extra = {}
     if not cross_fit:
         if num_folds is not None:
             raise ValueError("num_folds is only used with cross_fit=True")
-        pos_f = numpy_features(model, reference, positives, feature_set)
-        neg_f = numpy_features(model, reference, negatives, feature_set)
+        pos_f = numpy_features(model, reference, positives, computed)
+        neg_f = numpy_features(model, reference, negatives, computed)
         folds = np.full(len(positives) + len(negatives), -1)
         num_refits = 0
     else:
         pos_ids, neg_ids = monitor_crossfit.resolve_groups(groups, len(positives), len(negatives), reversed_mode)
         key = as_key(key)
         config = model.config if refit_config is None else refit_config
-        cf = monitor_crossfit.cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, feature_set, fold_fitter)
+        cf = monitor_crossfit.cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, computed, fold_fitter)
         pos_f, neg_f = cf.pos_features, cf.neg_features
         extra = dict(predict_with=predict_with, fold_models=cf.models, fold_reference=cf.reference)
         shift = None
         if predict_with == "calibrated":
-            shift = monitor_crossfit.calibration_shift(model, reference, positives, cf, feature_set)
+            shift = monitor_crossfit.calibration_shift(model, reference, positives, cf, computed)
             extra["calibration"] = jnp.asarray(shift, model.shift.dtype)
-        monitor_crossfit.score_unseen(neg_f, cf, negatives, model, reference, feature_set, predict_with, shift)
+        monitor_crossfit.score_unseen(neg_f, cf, negatives, model, reference, computed, predict_with, shift)
         folds = np.concatenate([cf.pos_fold, cf.neg_fold])
         num_refits = len(cf.models)
+
+    choice = None
+    if auto:
+        labels = np.r_[np.ones(len(pos_f), bool), np.zeros(len(neg_f), bool)]
+        choice = choose_feature_set(np.concatenate([pos_f, neg_f]), labels, folds, l2, model.shift.dtype)
+        feature_set = choice.chosen
+        kept = columns(feature_set)
+        pos_f, neg_f = pos_f[:, kept], neg_f[:, kept]
+        reference = restrict_reference(reference, feature_set)
+        extra["fold_reference"] = tuple(restrict_reference(r, feature_set) for r in extra["fold_reference"])
+        if "calibration" in extra:
+            extra["calibration"] = extra["calibration"][jnp.asarray(kept)]
 
     if needs_progress(feature_set):
         if not 0.0 <= alarm_false_rate <= 1.0:
@@ -155,5 +178,6 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         column = FEATURE_SETS[feature_set].index("progress_deviation")
         extra["alarm_level"] = jnp.asarray(np.quantile(pos_f[:, column], alarm_false_rate), model.shift.dtype)
     mon = fit_monitor_from_features(pos_f, neg_f, features=features, l2=l2, dtype=model.shift.dtype, feature_set=feature_set)
-    info = mon.info.replace(folds=jnp.asarray(folds, jnp.int32), num_refits=int(num_refits))
+    info = mon.info.replace(folds=jnp.asarray(folds, jnp.int32), num_refits=int(num_refits),
+                            feature_scores=None if choice is None else choice.scores)
     return mon.replace(info=info, model=model, reference=reference, **extra)

@@ -8,7 +8,7 @@ failure) fires early on successes too. Two alarms one can act on:
 * ``settled_alarm``: the first keyframe after which the verdict never recovers (-1 when the
   execution ends as a success). It needs the whole execution, so it localises a failure
   after the fact: where the execution left the success path for good.
-* ``deviation_alarm`` (feature_set="predictive"): fires at the first keyframe t whose
+* ``deviation_alarm`` (feature_set "predictive" or "all"): fires at the first keyframe t whose
   progress-aware deviation (c_t - E_t) / S_t falls below the monitor's ``alarm_level``,
   fitted on the out-of-fold training positives (their ``alarm_false_rate`` quantile of the
   worst deviation): a keyframe far less likely than keyframes at that point of the task are.

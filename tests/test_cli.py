@@ -68,10 +68,12 @@ def test_fit_of_a_flow_chooses_its_capacity_over_the_files_demonstrations(demo_f
 def test_a_saved_monitor_scores_new_files(demo_files, capsys):
     d = demo_files
     assert _fit_cli(d, d / "train.csv", "m") == 0
-    args = ["monitor", "--model", str(d / "m"), "--train", str(d / "train.csv"), "--test", str(d / "test.csv"), "--save", str(d / "mon")]
+    args = ["monitor", "--model", str(d / "m"), "--train", str(d / "train.csv"), "--test", str(d / "test.csv"), "--save", str(d / "mon"),
+            "--feature-set", "goal"]
     assert main(args) == 0
     rows, _, head = _monitor_rows(capsys.readouterr().out)
-    assert head[-1].startswith(f"monitor saved to {d / 'mon'}")
+    assert head[-1].startswith(f"monitor saved to {d / 'mon'}") and any("'goal' features" in line for line in head)
+    assert cj.load(d / "mon").feature_set == "goal"
     with pytest.raises(SystemExit, match="already exists"):
         main(args)  # refused before fitting
     capsys.readouterr()

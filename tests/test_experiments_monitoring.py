@@ -141,3 +141,17 @@ def test_predictive_feature_set_runs_a_unit_and_the_1d_monitor_keeps_the_thesis_
     # "1d" thresholds the sum of the first two features, so it equals the thesis-set run's.
     thesis = run_unit("Angle", "hmm", 0, MonitoringProtocol(**{**protocol.__dict__, "feature_set": "thesis"}))
     assert rec["detour/reversed/1d/in-sample/f1"] == pytest.approx(thesis[3]["detour/reversed/1d/in-sample/f1"], abs=1e-9)
+
+
+def test_auto_feature_set_equals_a_run_with_the_chosen_set():
+    from cflow_jax.experiments.monitoring import run_unit
+
+    base = dict(shapes=("Angle",), models=("hmm",), num_states=(3,), repeats=1, near_miss_families=("end_offset",))
+    auto = run_unit("Angle", "hmm", 0, MonitoringProtocol(**base, feature_set="auto"))[3]
+    flags = {name: auto[f"end_offset/nm/2d/set_{name}"] for name in ("thesis", "goal", "predictive", "all")}
+    assert sorted(flags.values()) == [0.0, 0.0, 0.0, 1.0]
+    chosen = max(flags, key=flags.get)
+    named = run_unit("Angle", "hmm", 0, MonitoringProtocol(**base, feature_set=chosen))[3]
+    for variant in ("in-sample", "cross-fit", "cross-fit-folds"):
+        for s in ("f1", "auc"):
+            assert auto[f"end_offset/nm/2d/{variant}/{s}"] == pytest.approx(named[f"end_offset/nm/2d/{variant}/{s}"], abs=1e-6)

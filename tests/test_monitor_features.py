@@ -92,7 +92,7 @@ class FeatureJitTest(chex.TestCase):
             np.testing.assert_allclose(last, np.asarray(f), rtol=1e-6)
 
 
-@pytest.mark.parametrize("feature_set", list(FEATURE_SETS))
+@pytest.mark.parametrize("feature_set", ["thesis", "all"])  # "all" holds every column of "predictive" and "goal" (tested above)
 @pytest.mark.parametrize("predict_with", ["in-sample", "folds", "full", "calibrated"])
 def test_online_prefix_features_equal_offline_features_of_the_prefix(data, feature_set, predict_with):
     model = data["model"]

@@ -81,8 +81,8 @@ class FittedOverK:
     """One model per K of one kind on one training set, scored in one program per data set.
 
     models: {K: HMM or None (a failed fit)}; sweep: the SweepResult behind them (our kinds).
-    feature_set: "thesis" (2 features) or "predictive" (5; the progress expectations are
-    fitted on ``train``, the demos the models were fitted on).
+    feature_set: a name of FEATURE_SETS; a set's Reference (progress expectations, goal
+    Gaussian) is fitted on ``train``, the demos the models were fitted on.
     """
 
     def __init__(self, models: dict, sweep=None, feature_set: str = "thesis", train=None):

@@ -27,6 +27,11 @@ smaller K): out-of-fold for the cross-fitted variants, in-sample for the thesis'
 
 A model that failed to fit (features None or not finite) is a monitor that calls every
 sequence a success (constant decisions 1).
+
+With ``choose`` (the "auto" feature set) the features hold every column of "all"; each 2-D
+monitor keeps the columns of the set ``choose_feature_set`` picks on the out-of-fold
+training features (one choice per K and negatives, used by all three variants), and the
+metric ``.../set_<name>`` is 1 for the chosen set (its mean: how often it was chosen).
 """
 
 from __future__ import annotations
@@ -37,6 +42,8 @@ import numpy as np
 
 from cflow_jax import metrics
 from cflow_jax.monitor import fit_monitor_from_features
+from cflow_jax.monitor_classifier import DEFAULT_L2
+from cflow_jax.monitor_feature_choice import CANDIDATES, choose_feature_set, columns
 
 VARIANTS = ("in-sample", "cross-fit", "cross-fit-folds")
 NEGATIVES = ("nm", "reversed")
@@ -111,7 +118,29 @@ def k_free(by_k: dict, y_true: np.ndarray) -> dict:
     }
 
 
-def evaluate_family(family: str, full: dict, oof: dict | None, folds: list, num_states: Sequence[int], num_test: tuple[int, int]) -> dict:
+def _chosen_columns(oof: dict | None, folds: list, neg_name: str, k) -> tuple[str, list[int] | None]:
+    """The set "auto" picks for one (negatives, K) from its out-of-fold training features."""
+    pos, neg = (None, None) if oof is None else (oof["pos"][k], oof[neg_name][k])
+    if not _usable(pos, neg):
+        return "thesis", None
+    fold_ids = np.concatenate([np.full(len(f[name][k]), i) for name in ("pos", neg_name) for i, f in enumerate(folds)])
+    labels = np.r_[np.ones(len(pos), bool), np.zeros(len(neg), bool)]
+    try:
+        chosen = choose_feature_set(np.concatenate([pos, neg]), labels, fold_ids, l2=DEFAULT_L2, dtype=None).chosen
+    except ValueError:
+        chosen = "thesis"
+    return chosen, columns(chosen)
+
+
+def _select(source: dict, cols) -> dict:
+    """source with every feature array cut to ``cols`` (None: unchanged)."""
+    if cols is None:
+        return source
+    return {name: {k: None if f is None else f[:, cols] for k, f in by_k.items()} for name, by_k in source.items()}
+
+
+def evaluate_family(family: str, full: dict, oof: dict | None, folds: list, num_states: Sequence[int], num_test: tuple[int, int],
+                    choose: bool = False) -> dict:
     """Every monitor of one near-miss family: {row: {metric name: value}}, rows = each K and K_FREE.
 
     full / oof: {name: {K: (R, 2) features or None}} with names "pos", "reversed",
@@ -133,12 +162,19 @@ def evaluate_family(family: str, full: dict, oof: dict | None, folds: list, num_
         for feat in FEATURES:
             by_variant: dict = {v: {} for v in VARIANTS}
             for k in num_states:
-                full_test = [test_set(full, k)]
-                by_variant["in-sample"][k] = monitor_decisions(full["pos"][k], full[neg_name][k], full_test, feat, n)
-                if oof is not None:
-                    by_variant["cross-fit"][k] = monitor_decisions(oof["pos"][k], oof[neg_name][k], full_test, feat, n)
-                    fold_tests = [test_set(f, k) for f in folds]
-                    by_variant["cross-fit-folds"][k] = monitor_decisions(oof["pos"][k], oof[neg_name][k], fold_tests, feat, n)
+                full_k, oof_k, folds_k = full, oof, folds
+                if choose:
+                    chosen, cols = _chosen_columns(oof, folds, neg_name, k) if feat == "2d" else ("thesis", columns("thesis"))
+                    full_k, folds_k = _select(full, cols), [_select(f, cols) for f in folds]
+                    oof_k = None if oof is None else _select(oof, cols)
+                    for name in CANDIDATES:
+                        rows[k][f"{family}/{neg}/{feat}/set_{name}"] = float(name == chosen)
+                full_test = [test_set(full_k, k)]
+                by_variant["in-sample"][k] = monitor_decisions(full_k["pos"][k], full_k[neg_name][k], full_test, feat, n)
+                if oof_k is not None:
+                    by_variant["cross-fit"][k] = monitor_decisions(oof_k["pos"][k], oof_k[neg_name][k], full_test, feat, n)
+                    fold_tests = [test_set(f, k) for f in folds_k]
+                    by_variant["cross-fit-folds"][k] = monitor_decisions(oof_k["pos"][k], oof_k[neg_name][k], fold_tests, feat, n)
             for variant, by_k in by_variant.items():
                 if not by_k:
                     continue

@@ -26,6 +26,7 @@ import numpy as np
 from cflow_jax.data.lasa import lasa_keyframes, train_test_split
 from cflow_jax.data.near_miss import NEAR_MISS_FAMILIES, check_family, check_velocity
 from cflow_jax.monitor_crossfit import assign_folds
+from cflow_jax.monitor_feature_choice import AUTO
 from cflow_jax.monitoring_features import check_feature_set
 from cflow_jax.experiments.models import check_kinds, chooses_capacity, fit_over_k
 from cflow_jax.experiments.monitor_eval import K_FREE, evaluate_family
@@ -53,7 +54,10 @@ class MonitoringProtocol:
     base at its fixed setting), every near-miss family. FULL_PROTOCOL: 11 shapes, K = 3..9,
     5 repeats, every model kind (GenHMM-2 and -5 too).
     velocity: "finite_difference" (default) or "stored" (LASA's stored velocity, 0 at
-    every success's end). feature_set: the monitors' features, "thesis" or "predictive".
+    every success's end). feature_set: the monitors' features (a name of
+    ``cflow_jax.monitoring_features.FEATURE_SETS``), or "auto": every column is computed and each
+    2-D cross-fitted monitor chooses its set as ``cj.fit_monitor(feature_set="auto")`` does, on
+    the out-of-fold training features; its in-sample monitor uses the same choice.
     """
 
     shapes: tuple = ("Angle", "Multi_Models_1")
@@ -79,7 +83,8 @@ class MonitoringProtocol:
         for family in families:
             check_family(family)
         check_velocity(self.velocity)
-        check_feature_set(self.feature_set)
+        if self.feature_set != AUTO:
+            check_feature_set(self.feature_set)
 
 
 FULL_PROTOCOL = MonitoringProtocol(
@@ -130,7 +135,8 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
     num_states = tuple(protocol.num_states)
 
     t0 = time.perf_counter()
-    fitted = fit_over_k(kind, train.success, num_states, seed=repeat, progress=progress, groups=train.success_ids, feature_set=protocol.feature_set)
+    computed = "all" if protocol.feature_set == AUTO else protocol.feature_set
+    fitted = fit_over_k(kind, train.success, num_states, seed=repeat, progress=progress, groups=train.success_ids, feature_set=computed)
     fit_seconds = time.perf_counter() - t0
     test_nm = {f: splits[f][1].near_miss for f in families}
     full = _feature_sets(fitted, train.success, {f: splits[f][0].near_miss for f in families}, test.success, test_nm)
@@ -144,7 +150,7 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
             keep = pos_fold != fold
             # Flow folds refit the capacity level the full model chose (one demo cannot choose one).
             like = fitted.models if chooses_capacity(kind) else None
-            fold_fitted = fit_over_k(kind, train.success[keep], num_states, seed=repeat, like=like, feature_set=protocol.feature_set)
+            fold_fitted = fit_over_k(kind, train.success[keep], num_states, seed=repeat, like=like, feature_set=computed)
             held_nm = {f: splits[f][0].near_miss[nm_fold[f] == fold] for f in families}
             folds.append(_feature_sets(fold_fitted, train.success[~keep], held_nm, test.success, test_nm))
         oof = _out_of_fold(folds, num_states)
@@ -170,7 +176,7 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
         records[row] = {"failed": bool(all(fitted.models[k] is None for k in num_states))}
     for family in families:
         num_test = (len(test.success), len(test_nm[family]))
-        for row, values in evaluate_family(family, full, oof, folds, num_states, num_test).items():
+        for row, values in evaluate_family(family, full, oof, folds, num_states, num_test, choose=protocol.feature_set == AUTO).items():
             records[row].update(values)
     return records
 

@@ -1,0 +1,92 @@
+"""Choosing a monitor's feature set from its own training data (``feature_set="auto"``).
+
+Beyond the thesis. A feature that does not separate a kind of failure still gets a weight
+in the classifier, fitted on a few demonstrations, and costs F1 (on held-out LASA shapes the
+goal column lifted truncations and cost detours: README, Monitoring). So "auto" cross-fits
+the monitor once on every column ("all") and scores each candidate set's classifier on
+out-of-fold features it was not fitted on: for every fold f, the candidate's classifier is
+fitted on the features of the other folds' sequences and decides fold f's (nested
+cross-validation: the fold models of the cross-fit serve every candidate, nothing is
+refitted). The candidate with the best pooled macro-F1, then ROC AUC, wins; a tie keeps the
+smaller set (the order of ``CANDIDATES``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from cflow_jax import metrics
+from cflow_jax.monitor_classifier import fit_rule
+from cflow_jax.monitoring_features import FEATURE_SETS, Reference, needs_goal, needs_progress
+
+__all__ = ["AUTO", "CANDIDATES", "FeatureChoice", "choose_feature_set", "columns", "restrict_reference"]
+
+AUTO = "auto"
+CANDIDATES: tuple[str, ...] = ("thesis", "goal", "predictive", "all")
+"""The sets "auto" chooses among, smallest first (a tie keeps the earlier)."""
+
+
+class FeatureChoice(NamedTuple):
+    """chosen: the winning set; scores: {set: (nested macro-F1, nested ROC AUC)}."""
+
+    chosen: str
+    scores: dict
+
+
+def columns(name: str) -> list[int]:
+    """The positions of a set's columns among the columns of "all"."""
+    every = FEATURE_SETS["all"]
+    return [every.index(c) for c in FEATURE_SETS[name]]
+
+
+def _nested_decisions(features: np.ndarray, labels: np.ndarray, folds: np.ndarray, l2: float, dtype) -> np.ndarray:
+    """(N,) decision of each held-out row by a classifier fitted without its fold (NaN: not held)."""
+    out = np.full(len(labels), np.nan)
+    for fold in np.unique(folds[folds >= 0]):
+        held = folds == fold
+        train = ~held
+        if labels[train].all() or not labels[train].any():
+            continue  # the other folds lack a class: this fold cannot be judged
+        rule = fit_rule("2d", features[train], labels[train], l2, dtype)
+        z = (features[held] - np.asarray(rule.mean, np.float64)) / np.asarray(rule.scale, np.float64)
+        out[held] = z @ np.asarray(rule.weights, np.float64) + float(rule.bias)
+    return out
+
+
+def choose_feature_set(features: np.ndarray, labels: np.ndarray, folds: np.ndarray, l2: float, dtype) -> FeatureChoice:
+    """The candidate set whose classifier scores best on folds it was not fitted on.
+
+    features: (N, 6) out-of-fold features of every column of "all"; labels: (N,) bool
+    (True = success); folds: (N,) int fold of each row (-1: held by no fold, always used for
+    fitting). Needs rows of both classes in at least two folds.
+    """
+    features = np.asarray(features, np.float64)
+    labels = np.asarray(labels, bool)
+    folds = np.asarray(folds)
+    if features.shape[1] != len(FEATURE_SETS["all"]):
+        raise ValueError(f"choose_feature_set needs the {len(FEATURE_SETS['all'])} columns of 'all'; got {features.shape[1]}")
+    scores = {}
+    for name in CANDIDATES:
+        d = _nested_decisions(features[:, columns(name)], labels, folds, l2, dtype)
+        judged = np.isfinite(d)
+        y = labels[judged]
+        if not (y.any() and not y.all()):
+            raise ValueError(
+                "feature_set='auto' needs successes and failures in at least two demonstration folds: "
+                "pass groups that give both classes to two or more demonstrations, or name a feature set"
+            )
+        scores[name] = (metrics.macro_f1(y, d[judged] >= 0), metrics.roc_auc(y, d[judged]))
+    chosen = max(CANDIDATES, key=lambda n: (*scores[n], -CANDIDATES.index(n)))
+    return FeatureChoice(chosen, scores)
+
+
+def restrict_reference(reference: Reference | None, name: str) -> Reference | None:
+    """The parts of a Reference fitted for "all" that set ``name`` uses (None for "thesis")."""
+    if reference is None or not (needs_progress(name) or needs_goal(name)):
+        return None
+    return Reference(
+        progress=reference.progress if needs_progress(name) else None,
+        goal=reference.goal if needs_goal(name) else None,
+    )

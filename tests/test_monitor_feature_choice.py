@@ -1,0 +1,70 @@
+"""feature_set="auto": the monitor chooses its feature set by nested cross-validation."""
+
+import chex
+import jax
+import numpy as np
+import pytest
+
+import cflow_jax as cj
+from cflow_jax.monitor_feature_choice import CANDIDATES, choose_feature_set, columns
+from cflow_jax.monitoring_features import FEATURE_SETS
+from test_monitor import CONFIG, skill_sets
+
+
+def _features(rng, informative: list[int], n=24):
+    """(2n, 6) noise features of 2 folds; the informative columns separate the classes."""
+    labels = np.r_[np.ones(n, bool), np.zeros(n, bool)]
+    f = rng.normal(size=(2 * n, 6))
+    f[:, informative] += np.where(labels, 4.0, -4.0)[:, None]
+    folds = np.tile(np.r_[np.zeros(n // 2, int), np.ones(n // 2, int)], 2)
+    return f, labels, folds
+
+
+def test_columns_name_every_set_inside_all():
+    for name in CANDIDATES:
+        assert [FEATURE_SETS["all"][i] for i in columns(name)] == list(FEATURE_SETS[name])
+
+
+@pytest.mark.parametrize("informative, want", [([5], "goal"), ([0, 1], "thesis"), ([4], "predictive")])
+def test_the_set_holding_the_separating_column_wins_and_ties_keep_the_smaller(informative, want):
+    f, y, folds = _features(np.random.default_rng(0), informative)
+    choice = choose_feature_set(f, y, folds, l2=1e-2, dtype=None)
+    assert choice.chosen == want and set(choice.scores) == set(CANDIDATES)
+    assert choice.scores[want][0] == 1.0  # every held-out row right
+    assert choice.scores["thesis"][0] < 1.0 or want == "thesis"
+
+
+def test_choice_needs_two_folds_with_both_classes():
+    f, y, _ = _features(np.random.default_rng(1), [5])
+    with pytest.raises(ValueError, match="at least two demonstration folds"):
+        choose_feature_set(f, y, np.zeros(len(y), int), l2=1e-2, dtype=None)
+    with pytest.raises(ValueError, match="columns of 'all'"):
+        choose_feature_set(f[:, :5], y, np.zeros(len(y), int), l2=1e-2, dtype=None)
+
+
+@pytest.fixture(scope="module")
+def data():
+    d = skill_sets(5)
+    return {**d, "model": cj.fit(CONFIG, d["train"], jax.random.PRNGKey(0))}
+
+
+def test_auto_monitor_is_the_monitor_of_the_chosen_set(data, tmp_path):
+    groups = (data["ids"], data["nm_ids"])
+    mon = cj.fit_monitor(data["model"], data["train"], data["nm"], groups=groups, feature_set="auto")
+    assert mon.feature_set in CANDIDATES and set(mon.info.feature_scores) == set(CANDIDATES)
+    best = max(mon.info.feature_scores.values())
+    assert mon.info.feature_scores[mon.feature_set] == best
+    named = cj.fit_monitor(data["model"], data["train"], data["nm"], groups=groups, feature_set=mon.feature_set)
+    test = data["test"].concatenate(data["test_nm"])
+    np.testing.assert_allclose(np.asarray(mon.decision_function(test)), np.asarray(named.decision_function(test)), rtol=1e-5, atol=1e-5)
+    chex.assert_trees_all_close(mon.reference, named.reference)
+    cj.save(mon, tmp_path / "mon")
+    back = cj.load(tmp_path / "mon")
+    assert back.feature_set == mon.feature_set and back.info.feature_scores == mon.info.feature_scores
+
+
+def test_auto_errors_say_what_to_pass(data):
+    with pytest.raises(ValueError, match="cross-fitted folds: pass groups"):
+        cj.fit_monitor(data["model"], data["train"], data["nm"], feature_set="auto")
+    with pytest.raises(ValueError, match="features='2d'"):
+        cj.fit_monitor(data["model"], data["train"], data["nm"], groups=(data["ids"], data["nm_ids"]), feature_set="auto", features="1d")
