@@ -9,17 +9,19 @@ non-finite steps skipped).
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import jax
 import jax.numpy as jnp
-import optax
 from jax import lax
 from jax.flatten_util import ravel_pytree
 
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.emissions.coupling import ACTIVATIONS
 from cflow_jax.emissions.flow_capacity import DEFAULT_LEVELS, check_levels
+
+if TYPE_CHECKING:
+    import optax
 
 Array = jax.Array
 
@@ -128,6 +130,8 @@ def optimizer(config: FlowTrainingConfig, decay_mask: Array | None = None, weigh
     ``optax.adamw`` (scale_by_adam, decoupled decay, step size); one vector instead of a
     pytree of small leaves keeps the optimiser at a handful of kernels per step.
     """
+    import optax  # here, not at import: a Gaussian HMM never loads it (~0.09 s of start-up)
+
     lr = config.learning_rate
     if config.lr_half_life > 0:
         lr = optax.exponential_decay(

@@ -119,7 +119,8 @@ def k_free(by_k: dict, y_true: np.ndarray) -> dict:
 
 
 def _chosen_columns(oof: dict | None, folds: list, neg_name: str, k) -> tuple[str, list[int] | None]:
-    """The set "auto" picks for one (negatives, K) from its out-of-fold training features."""
+    """The set "auto" picks for one (negatives, K) from its out-of-fold training features
+    ("thesis" when the features are unusable or no two folds hold both classes)."""
     pos, neg = (None, None) if oof is None else (oof["pos"][k], oof[neg_name][k])
     if not _usable(pos, neg):
         return "thesis", None

@@ -1,0 +1,101 @@
+"""Paired comparison of monitoring runs that differ in one setting (e.g. the feature set).
+
+Runs of ``cflow-jax experiment monitoring`` with the same shapes, models, K, repeats and seed
+fit the same models on the same splits (every key is derived from the protocol), so their
+units pair up. For each model kind and near-miss family this prints, for one monitor
+variant: each run's macro-F1 (mean over K, then over units, with the 95 % t interval over
+units), its ROC AUC, and the paired difference to the baseline run (mean ± 95 % t interval
+over units; an interval that holds 0 is a tie), and in every run the paired difference of two
+model kinds (``--models``, default cflow - hmm). With ``--per-k`` also the mean F1 at every K.
+
+    .venv/bin/python benchmarks/compare_monitoring_runs.py thesis=results/a goal=results/b auto=results/c \
+        --baseline thesis --variant cross-fit-folds
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from cflow_jax.experiments.monitoring_report import interval
+from cflow_jax.monitor_feature_choice import CANDIDATES
+
+FAMILIES = ("truncation", "end_offset", "detour", "time_warp")
+
+
+def load(directory: Path) -> list[dict]:
+    with open(directory / "results.jsonl") as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def per_unit(records: list[dict], metric: str) -> dict:
+    """{(model, shape, repeat): {K: value}} of one metric over the integer-K rows."""
+    out: dict = defaultdict(dict)
+    for r in records:
+        k = r["key"]["K"]
+        if isinstance(k, int) and r.get(metric) is not None:
+            out[(r["key"]["model"], r["key"]["shape"], r["key"]["repeat"])][k] = r[metric]
+    return out
+
+
+def _fmt(iv: dict) -> str:
+    return f"{iv['mean']:.3f}" + ("" if iv["ci95"] is None else f" ± {iv['ci95']:.3f}")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", help="NAME=DIRECTORY of each run")
+    p.add_argument("--baseline", help="the run the others are paired against (default: the first)")
+    p.add_argument("--variant", default="cross-fit-folds", choices=("in-sample", "cross-fit", "cross-fit-folds"))
+    p.add_argument("--negatives", default="nm", choices=("nm", "reversed"))
+    p.add_argument("--per-k", action="store_true", help="also the mean F1 at every K")
+    p.add_argument("--models", nargs=2, metavar=("A", "B"), default=("cflow", "hmm"),
+                   help="also the paired difference A - B of two model kinds in every run (default cflow hmm)")
+    args = p.parse_args(argv)
+    runs = dict(item.split("=", 1) for item in args.runs)
+    records = {name: load(Path(d)) for name, d in runs.items()}
+    baseline = args.baseline or next(iter(runs))
+    print(f"monitor: {args.variant}, {args.negatives} negatives, 2-D; intervals: 95 % t over units; baseline {baseline}")
+    for family in FAMILIES:
+        prefix = f"{family}/{args.negatives}/2d/{args.variant}"
+        f1 = {n: per_unit(r, f"{prefix}/f1") for n, r in records.items()}
+        auc = {n: per_unit(r, f"{prefix}/auc") for n, r in records.items()}
+        if not f1[baseline]:
+            continue
+        print(f"\n## {family}\n")
+        print("| model | run | units | macro-F1 | ROC AUC | F1 - baseline (paired) |" + (" F1 per K |" if args.per_k else ""))
+        print("|---|---|---|---|---|---|" + ("---|" if args.per_k else ""))
+        for model in sorted({u[0] for u in f1[baseline]}):
+            for name in runs:
+                units = sorted(u for u in f1[name] if u[0] == model and u in f1[baseline])
+                if not units:
+                    continue
+                mine = [np.mean(list(f1[name][u].values())) for u in units]
+                base = [np.mean(list(f1[baseline][u].values())) for u in units]
+                aucs = [np.mean(list(auc[name][u].values())) for u in units]
+                diff = "-" if name == baseline else _fmt(interval(np.subtract(mine, base)))
+                row = f"| {model} | {name} | {len(units)} | {_fmt(interval(mine))} | {_fmt(interval(aucs))} | {diff} |"
+                if args.per_k:
+                    ks = sorted({k for u in units for k in f1[name][u]})
+                    row += " " + " / ".join(f"{np.mean([f1[name][u][k] for u in units if k in f1[name][u]]):.2f}" for k in ks) + " |"
+                print(row)
+        a, b = args.models
+        for name in runs:
+            pairs = sorted({u[1:] for u in f1[name] if u[0] == a} & {u[1:] for u in f1[name] if u[0] == b})
+            if pairs:
+                d = [np.mean(list(f1[name][(a, *u)].values())) - np.mean(list(f1[name][(b, *u)].values())) for u in pairs]
+                print(f"\n{name}: F1 {a} - {b}, paired over {len(pairs)} units: {_fmt(interval(d))}", end="")
+        print()
+        for name, recs in records.items():  # runs with feature_set "auto" record the set each monitor chose
+            rows = [x for x in recs if isinstance(x["key"]["K"], int) and f"{prefix.rsplit('/', 1)[0]}/set_thesis" in x]
+            if rows:
+                counts = {s: int(sum(x[f"{prefix.rsplit('/', 1)[0]}/set_{s}"] for x in rows)) for s in CANDIDATES}
+                print(f"\n{name}: sets chosen by its {len(rows)} (unit, K) monitors: " + ", ".join(f"{s} {c}" for s, c in counts.items()))
+
+
+if __name__ == "__main__":
+    main()
