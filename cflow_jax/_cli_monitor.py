@@ -85,7 +85,7 @@ def run_monitor(args, model) -> int:
     verdict = margin >= 0
     num_neg = len(positives) if isinstance(negatives, str) else len(negatives)
     mode = f"cross-fitted, {int(mon.info.num_refits)} refits over {num_groups} demonstration groups" if cross_fit else "in-sample"
-    chosen = " (chosen on cross-fitted folds)" if args.feature_set == "auto" else ""
+    chosen = " (chosen on cross-fitted folds)" if mon.info.feature_scores is not None else ""
     print(f"{args.features} monitor on the {mon.feature_set!r} features{chosen} fitted on {len(positives)} successes and {num_neg} failures of {source}: {mode}")
     if args.save:
         cj.save(mon, args.save, overwrite=args.overwrite)

@@ -277,10 +277,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--positives", help="successful training demos (instead of --train)")
     p.add_argument("--negatives", help="failed training demos, or 'reversed' for the reversed positives")
     p.add_argument("--features", choices=("2d", "1d"), default="2d")
-    p.add_argument("--feature-set", choices=FEATURE_SETS + ("auto",), default="thesis",
-                   help="monitoring features: the thesis' two (default), 'predictive' (+3 that localise a "
-                   "deviation), 'goal' (+ the goal log-likelihood of the last keyframe), 'all', or 'auto' "
-                   "(the set that scores best on cross-fitted folds)")
+    p.add_argument("--feature-set", choices=FEATURE_SETS + ("auto",),
+                   help="monitoring features: the thesis' two, 'predictive' (+3 that localise a deviation), "
+                   "'goal' (+ the goal log-likelihood of the last keyframe), 'all', or 'auto' (the set that "
+                   "scores best on cross-fitted folds; the default when cross-fitted, else 'thesis')")
     p.add_argument("--no-cross-fit", action="store_true", help="fit the classifier on in-sample features")
     p.add_argument("--num-folds", type=int, help="cross-fit folds (default: leave one demonstration out)")
     p.add_argument("--seed", type=int, default=0, help="key of the cross-fit refits: the model's own fit --seed")

@@ -135,7 +135,7 @@ def fit_kfree_monitor(
     seeds=None,
     num_folds: int | None = None,
     l2: float = DEFAULT_L2,
-    feature_set: str = "thesis",
+    feature_set: str | None = None,
     predict_with: str = "folds",
     alarm_false_rate: float = 0.05,
     cross_fit: bool | str = "auto",

@@ -69,7 +69,7 @@ def fit_monitor(
     key=None,
     refit_config=None,
     l2: float = DEFAULT_L2,
-    feature_set: str = "thesis",
+    feature_set: str | None = None,
     predict_with: str = "folds",
     alarm_false_rate: float = 0.05,
     fold_fitter=None,
@@ -98,7 +98,9 @@ def fit_monitor(
         ``monitor_features``) or "auto": the set whose classifier scores best on cross-fitted
         folds it was not fitted on (``cflow_jax.monitor_feature_choice``; needs cross-fitting
         and features="2d"; ``monitor.feature_set`` is the chosen one, ``monitor.info.feature_scores``
-        the scores).
+        the scores). Default None: "auto" for a cross-fitted "2d" monitor, else "thesis" (and
+        "thesis" where "auto" cannot choose: no two folds hold both successes and failures,
+        e.g. negatives from demonstrations no positive comes from).
     predict_with: with cross-fitting, "folds" (default), "full" or "calibrated" (module
         docstring); ignored without cross-fitting (the model itself scores).
     alarm_false_rate: with feature_set "predictive" or "all", the online deviation alarm's level is

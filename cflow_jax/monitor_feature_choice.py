@@ -69,7 +69,11 @@ def choose_feature_set(features: np.ndarray, labels: np.ndarray, folds: np.ndarr
         raise ValueError(f"choose_feature_set needs the {len(FEATURE_SETS['all'])} columns of 'all'; got {features.shape[1]}")
     scores = {}
     for name in CANDIDATES:
-        d = _nested_decisions(features[:, columns(name)], labels, folds, l2, dtype)
+        # Columns outside the set are zeroed, not dropped: a zero column gets weight 0 and
+        # changes nothing else, and one width compiles one classifier program per fold size.
+        mask = np.zeros(features.shape[1])
+        mask[columns(name)] = 1.0
+        d = _nested_decisions(features * mask, labels, folds, l2, dtype)
         judged = np.isfinite(d)
         y = labels[judged]
         if not (y.any() and not y.all()):

@@ -109,10 +109,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
                       l2: float, feature_set: str, predict_with: str, alarm_false_rate: float, fold_fitter) -> Monitor:
     """``cj.fit_monitor`` for one fitted HMM ``model`` (the arguments: ``cflow_jax.monitor.fit_monitor``)."""
     _check_kind(features, l2)
-    auto = feature_set == AUTO
-    if auto and features != "2d":
-        raise ValueError("feature_set='auto' chooses among the features of the '2d' classifier: use features='2d'")
-    if not auto:
+    if feature_set not in (None, AUTO):
         check_feature_set(feature_set)
     if predict_with not in PREDICT_WITH:
         raise ValueError(f"predict_with must be one of {PREDICT_WITH}; got {predict_with!r}")
@@ -130,6 +127,12 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         cross_fit = _auto_cross_fit(groups)
     elif not isinstance(cross_fit, bool):
         raise ValueError(f"cross_fit must be True, False or 'auto'; got {cross_fit!r}")
+    default_set = feature_set is None
+    if default_set:  # choose the set where the data allow it
+        feature_set = AUTO if cross_fit and features == "2d" else "thesis"
+    auto = feature_set == AUTO
+    if auto and features != "2d":
+        raise ValueError("feature_set='auto' chooses among the features of the '2d' classifier: use features='2d'")
     if auto and not cross_fit:
         raise ValueError(
             "feature_set='auto' chooses the features on cross-fitted folds: pass groups=(pos_ids, neg_ids) "
@@ -163,8 +166,13 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
     choice = None
     if auto:
         labels = np.r_[np.ones(len(pos_f), bool), np.zeros(len(neg_f), bool)]
-        choice = choose_feature_set(np.concatenate([pos_f, neg_f]), labels, folds, l2, model.shift.dtype)
-        feature_set = choice.chosen
+        try:
+            choice = choose_feature_set(np.concatenate([pos_f, neg_f]), labels, folds, l2, model.shift.dtype)
+            feature_set = choice.chosen
+        except ValueError:
+            if not default_set:
+                raise
+            feature_set = "thesis"  # by default, where no two folds hold both classes: the thesis' set
         kept = columns(feature_set)
         pos_f, neg_f = pos_f[:, kept], neg_f[:, kept]
         reference = restrict_reference(reference, feature_set)

@@ -197,12 +197,13 @@ plt.show()
 # each fold model and averages their decisions (`predict_with="folds"`; `"full"` scores with the original
 # model). `groups=(pos_ids, neg_ids)` gives the demonstration id of every sequence so that a fold never
 # splits a demonstration (here 2 training demos → 2 folds → 2 refits). The plot shows the classifier's
-# boundary in the feature plane of the training features.
+# boundary in the feature plane of the training features (`feature_set="thesis"`: the two features the
+# plane has; a cross-fitted monitor otherwise chooses its features, below).
 
 # %%
 model = models["C-FlowHMM"]
 t0 = time.perf_counter()
-mon_cf = cj.fit_monitor(model, train.success, train.near_miss, features="2d",
+mon_cf = cj.fit_monitor(model, train.success, train.near_miss, features="2d", feature_set="thesis",
                         cross_fit=True, groups=(train.success_ids, train.near_miss_ids), key=key)
 f1_cf = cj.metrics.macro_f1(y_true, np.asarray(mon_cf.predict(model, test_batch)))
 print(f"{mon_cf.info.num_refits} refits in {time.perf_counter() - t0:.1f} s")
@@ -222,6 +223,24 @@ plt.show()
 # per fold; it matters most for flexible models (flows, many states), whose in-sample scores are the
 # most optimistic.
 #
+# ## Choosing the features
+#
+# Beyond the thesis' two features, `feature_set="goal"` adds the **goal log-likelihood**: how likely
+# the execution's last keyframe is under a Gaussian of where the training successes ended;
+# `"predictive"` adds three that localise a deviation along the way, `"all"` both. A feature that does
+# not separate this kind of failure still gets a weight fitted on two demonstrations, so
+# `feature_set="auto"` (the default of a cross-fitted monitor) chooses: it cross-fits once on every
+# column and scores each candidate set's classifier on the out-of-fold features of a demonstration it
+# was not fitted on (no extra refits).
+
+# %%
+mon_auto = cj.fit_monitor(model, train.success, train.near_miss, groups=(train.success_ids, train.near_miss_ids), key=key)
+f1_auto = cj.metrics.macro_f1(y_true, np.asarray(mon_auto.predict(test_batch)))
+for name, (nested_f1, nested_auc) in mon_auto.info.feature_scores.items():
+    print(f"{name:>10}: nested macro-F1 {nested_f1:.3f}, AUC {nested_auc:.3f}")
+print(f"chosen: {mon_auto.feature_set!r}; test macro-F1 {f1_auto:.3f} (thesis features, cross-fitted: {f1_cf:.3f})")
+
+# %% [markdown]
 # ## Online monitoring
 #
 # `cj.monitor_online(model, monitor, demos)` runs one forward pass and applies the monitor to **every

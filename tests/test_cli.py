@@ -316,7 +316,7 @@ def test_experiment_transfer_tiny(tmp_path, capsys):
     assert pooled_f1 == pytest.approx(summary["by_n"]["1"]["hmm pooled"]["in-sample f1"]["mean"], abs=1e-9)
     # one demo: the experiment cross-fits over its keyframe draws, 3 folds
     hmm = cj.fit(cj.GaussianHMMConfig(num_states=3), train_s, key=0)
-    mon = cj.fit_monitor(hmm, train_s, train_nm, features="2d", groups=(np.arange(len(train_s)), np.arange(len(train_nm))), num_folds=3)
+    mon = cj.fit_monitor(hmm, train_s, train_nm, features="2d", feature_set="thesis", groups=(np.arange(len(train_s)), np.arange(len(train_nm))), num_folds=3)
     assert mon.info.num_refits == 3
     assert test_f1(mon) == pytest.approx(summary["by_n"]["1"]["hmm target only"]["cross-fit f1"]["mean"], abs=1e-9)
     assert (out / "table.md").exists() and (out / "transfer_cross-fit.png").exists() and (out / "transfer_in-sample.png").exists()

@@ -153,7 +153,7 @@ def test_cross_fit_uses_out_of_fold_models(data, monkeypatch):
         return real_fit(config, demos, key, **kw)
 
     monkeypatch.setattr(cflow_jax.training, "fit", counting_fit)
-    mon = cj.fit_monitor(model, train, nm, features="2d", cross_fit=True, groups=(ids, nm_ids), key=jax.random.PRNGKey(0))
+    mon = cj.fit_monitor(model, train, nm, features="2d", feature_set="thesis", cross_fit=True, groups=(ids, nm_ids), key=jax.random.PRNGKey(0))
     assert len(calls) == 3 == mon.info.num_refits  # leave-one-demo-out over 3 demo ids
     assert calls == [int(np.sum(ids != d)) for d in (0, 1, 2)]  # each refit sees the other demos only
 
@@ -179,7 +179,7 @@ def test_cross_fit_uses_out_of_fold_models(data, monkeypatch):
     by_hand = np.mean([np.asarray(mon.decide(cj.monitor_features(m, test))) for m in mon.fold_models], axis=0)
     np.testing.assert_allclose(np.asarray(mon.decision_function(test)), by_hand, rtol=1e-5, atol=1e-5)
     # predict_with="full" predicts with the original model
-    full = cj.fit_monitor(model, train, nm, cross_fit=True, groups=(ids, nm_ids), predict_with="full")
+    full = cj.fit_monitor(model, train, nm, cross_fit=True, groups=(ids, nm_ids), predict_with="full", feature_set="thesis")
     np.testing.assert_allclose(np.asarray(full.decision_function(model, test)), np.asarray(full.decide(cj.monitor_features(model, test))), rtol=1e-6)
 
 
@@ -202,6 +202,10 @@ def test_cross_fit_negatives_of_unseen_demos(data):
     model, train, ids = data["model"], data["train"], data["ids"]
     extra_nm, extra_ids = skill(np.random.default_rng(5), [7], per_demo=2, near_miss=True)
     mon = cj.fit_monitor(model, train, extra_nm, cross_fit=True, groups=(ids, extra_ids), num_folds=2, predict_with="full")
+    # no fold holds a negative: the default cannot choose its features and keeps the thesis' two ...
+    assert mon.feature_set == "thesis" and mon.info.feature_scores is None and mon.reference is None
+    with pytest.raises(ValueError, match="at least two demonstration folds"):  # ... which "auto" asked by name says
+        cj.fit_monitor(model, train, extra_nm, groups=(ids, extra_ids), num_folds=2, feature_set="auto")
     np.testing.assert_array_equal(np.asarray(mon.info.folds)[len(train) :], -1)
     np.testing.assert_allclose(np.asarray(mon.info.features)[len(train) :], np.asarray(cj.monitor_features(model, extra_nm)), rtol=1e-5)
     # a monitor that predicts with its fold models scores them as it will score a new execution

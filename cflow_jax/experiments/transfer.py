@@ -163,7 +163,7 @@ def _evaluate(procedure, train: LasaKeyframes, test: LasaKeyframes) -> dict:
     out = {}
     for monitor in MONITORS:
         crossed = monitor == "cross-fit"
-        mon = cj.fit_monitor(model, train.success, train.near_miss, features="2d", cross_fit=crossed,
+        mon = cj.fit_monitor(model, train.success, train.near_miss, features="2d", cross_fit=crossed, feature_set="thesis",
                              groups=(pos_ids, neg_ids) if crossed else None, num_folds=num_folds if crossed else None,
                              fold_fitter=fold_fitter if crossed else None)
         d = np.r_[np.asarray(mon.decision_function(test.success), np.float64), np.asarray(mon.decision_function(test.near_miss), np.float64)]
