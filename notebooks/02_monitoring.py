@@ -236,8 +236,8 @@ plt.show()
 # %%
 mon_auto = cj.fit_monitor(model, train.success, train.near_miss, groups=(train.success_ids, train.near_miss_ids), key=key)
 f1_auto = cj.metrics.macro_f1(y_true, np.asarray(mon_auto.predict(test_batch)))
-for name, (nested_f1, nested_auc) in mon_auto.info.feature_scores.items():
-    print(f"{name:>10}: nested macro-F1 {nested_f1:.3f}, AUC {nested_auc:.3f}")
+for candidate, (nested_f1, nested_auc) in mon_auto.info.feature_scores.items():
+    print(f"{candidate:>10}: nested macro-F1 {nested_f1:.3f}, AUC {nested_auc:.3f}")
 print(f"chosen: {mon_auto.feature_set!r}; test macro-F1 {f1_auto:.3f} (thesis features, cross-fitted: {f1_cf:.3f})")
 
 # %% [markdown]

@@ -28,21 +28,24 @@ def test_monitor_holds_its_fold_models_and_averages_their_decisions(data, kind):
         by_hand = cj.fit(CONFIG, train[np.flatnonzero(ids != held_out)], jax.random.PRNGKey(0))
         np.testing.assert_allclose(np.asarray(cj.log_likelihood(mon.fold_models[fold], test)),
                                    np.asarray(cj.log_likelihood(by_hand, test)), rtol=1e-5)
-    decisions = [np.asarray(mon.decide(cj.monitor_features(m, test))) for m in mon.fold_models]
+    fs = mon.feature_set  # "thesis" for "1d"; the set the cross-fitted "2d" monitor chose
+    decisions = [np.asarray(mon.decide(cj.monitor_features(m, test, fs, r))) for m, r in zip(mon.fold_models, mon.fold_reference)]
     mean = np.mean(decisions, axis=0)
     np.testing.assert_allclose(np.asarray(mon.decision_function(test)), mean, rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(np.asarray(mon.predict(test)), mean >= 0)
     # ... which is not what the full model would say
-    assert not np.allclose(mean, np.asarray(mon.decide(cj.monitor_features(model, test))), atol=1e-2)
+    assert not np.allclose(mean, np.asarray(mon.decide(cj.monitor_features(model, test, fs, mon.reference))), atol=1e-2)
 
 
 def test_calibrated_monitor_shifts_the_full_models_features(data):
     model, train, ids, test = data["model"], data["train"], data["ids"], data["test"]
     mon = cj.fit_monitor(model, train, data["nm"], groups=(ids, data["nm_ids"]), predict_with="calibrated")
-    full = np.asarray(cj.monitor_features(model, train))
-    diffs = [full[ids != d] - np.asarray(cj.monitor_features(m, train[np.flatnonzero(ids != d)])) for d, m in zip((0, 1, 2), mon.fold_models)]
+    fs = mon.feature_set
+    full = np.asarray(cj.monitor_features(model, train, fs, mon.reference))
+    diffs = [full[ids != d] - np.asarray(cj.monitor_features(m, train[np.flatnonzero(ids != d)], fs, r))
+             for d, m, r in zip((0, 1, 2), mon.fold_models, mon.fold_reference)]
     np.testing.assert_allclose(np.asarray(mon.calibration), np.concatenate(diffs).mean(0), rtol=1e-4, atol=1e-5)
-    expected = mon.decide(np.asarray(cj.monitor_features(model, test)) - np.asarray(mon.calibration))
+    expected = mon.decide(np.asarray(cj.monitor_features(model, test, fs, mon.reference)) - np.asarray(mon.calibration))
     np.testing.assert_allclose(np.asarray(mon.decision_function(test)), np.asarray(expected), rtol=1e-5, atol=1e-5)
 
 
