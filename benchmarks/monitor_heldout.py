@@ -237,7 +237,7 @@ def part_prior(args):
         chosen.append(best)
         for name, prior in [(f"prior {p}", p) for p in PRIORS] + [("prior chosen", best)]:
             model = cj.fit(cfg.replace(covariance_prior=prior), u["train_pos"], key)
-            mon = cj.fit_monitor(model, u["train_pos"], u["train_neg"], groups=(u["train_ids"], u["train_ids"]), key=key)
+            mon = cj.fit_monitor(model, u["train_pos"], u["train_neg"], groups=(u["train_ids"], u["train_ids"]), key=key, feature_set="thesis")
             rows.append(dict(kind=kind, shape=shape, family=family, seed=seed, monitor=name, **_test_eval(mon, u)))
     table(rows, ("kind", "monitor"), "Gaussian HMM covariance prior: fold-model monitor, thesis features (mean over shapes x families x repeats)")
     table(rows, ("family", "monitor"), "per family")
