@@ -203,12 +203,16 @@ def test_monitor_group_column_and_in_sample_option(demo_files, capsys):
     capsys.readouterr()
     args = ["monitor", "--model", str(d / "m"), "--train", str(d / "grouped.csv"), "--test", str(d / "test.csv")]
     assert main(args) == 0
-    assert "over 4 demonstration groups" in capsys.readouterr().out
-    assert main(args + ["--no-cross-fit"]) == 0
-    rows, _, head = _monitor_rows(capsys.readouterr().out)
-    assert head[-1].endswith("in-sample")
+    out = capsys.readouterr().out
+    assert "over 4 demonstration groups" in out
+    # cross-fitted, the CLI chooses the feature set as the API does by default
     model = cj.load(d / "m")
     pos, neg = np.flatnonzero(labels == 1), np.flatnonzero(labels == 0)
+    api = cj.fit_monitor(model, demos[pos], demos[neg], groups=(groups[pos], groups[neg]), key=0)
+    assert api.info.feature_scores is not None and f"{api.feature_set!r} features (chosen on cross-fitted folds)" in out
+    assert main(args + ["--no-cross-fit"]) == 0
+    rows, _, head = _monitor_rows(capsys.readouterr().out)
+    assert head[-1].endswith("in-sample") and "'thesis' features fitted" in head[-1]
     mon = cj.fit_monitor(model, demos[pos], demos[neg], cross_fit=False)
     expected = np.asarray(mon.decide(cj.monitor_features(model, cj.load_csv(d / "test.csv")[0])))
     np.testing.assert_allclose([float(r[3]) for r in rows], expected, atol=1e-3)
