@@ -29,7 +29,7 @@ CANDIDATES: tuple[str, ...] = ("thesis", "goal", "predictive", "all")
 
 
 class FeatureChoice(NamedTuple):
-    """chosen: the winning set; scores: {set: (nested macro-F1, nested ROC AUC)}."""
+    """chosen: the winning set; scores: {set: (nested macro-F1, nested ROC AUC)}, None for a fallback."""
 
     chosen: str
     scores: dict
@@ -55,12 +55,14 @@ def _nested_decisions(features: np.ndarray, labels: np.ndarray, folds: np.ndarra
     return out
 
 
-def choose_feature_set(features: np.ndarray, labels: np.ndarray, folds: np.ndarray, l2: float, dtype) -> FeatureChoice:
+def choose_feature_set(features: np.ndarray, labels: np.ndarray, folds: np.ndarray, l2: float, dtype,
+                       fallback: str | None = None) -> FeatureChoice:
     """The candidate set whose classifier scores best on folds it was not fitted on.
 
     features: (N, 6) out-of-fold features of every column of "all"; labels: (N,) bool
     (True = success); folds: (N,) int fold of each row (-1: held by no fold, always used for
-    fitting). Needs rows of both classes in at least two folds.
+    fitting). Needs rows of both classes in at least two folds; where they are missing,
+    ``fallback`` (a set name) is returned with scores None, or a ValueError without one.
     """
     features = np.asarray(features, np.float64)
     labels = np.asarray(labels, bool)
@@ -77,6 +79,8 @@ def choose_feature_set(features: np.ndarray, labels: np.ndarray, folds: np.ndarr
         judged = np.isfinite(d)
         y = labels[judged]
         if not (y.any() and not y.all()):
+            if fallback is not None:
+                return FeatureChoice(fallback, None)
             raise ValueError(
                 "feature_set='auto' needs successes and failures in at least two demonstration folds: "
                 "pass groups that give both classes to two or more demonstrations, or name a feature set"

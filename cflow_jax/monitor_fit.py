@@ -166,13 +166,10 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
     choice = None
     if auto:
         labels = np.r_[np.ones(len(pos_f), bool), np.zeros(len(neg_f), bool)]
-        try:
-            choice = choose_feature_set(np.concatenate([pos_f, neg_f]), labels, folds, l2, model.shift.dtype)
-            feature_set = choice.chosen
-        except ValueError:
-            if not default_set:
-                raise
-            feature_set = "thesis"  # by default, where no two folds hold both classes: the thesis' set
+        # By default, where no two folds hold both classes: the thesis' set.
+        choice = choose_feature_set(np.concatenate([pos_f, neg_f]), labels, folds, l2, model.shift.dtype,
+                                    fallback="thesis" if default_set else None)
+        feature_set = choice.chosen
         kept = columns(feature_set)
         pos_f, neg_f = pos_f[:, kept], neg_f[:, kept]
         reference = restrict_reference(reference, feature_set)

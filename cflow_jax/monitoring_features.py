@@ -46,6 +46,7 @@ from flax import struct
 from cflow_jax import inference
 from cflow_jax._validation import as_demos, check_feature_dim
 from cflow_jax.data.demos import Demos
+from cflow_jax.emissions.gaussian import GaussianParams, gaussian_log_prob, weighted_moments
 from cflow_jax.hmm import HMM, emission_log_likes, score_batched, scoring_model
 
 Array = jax.Array
@@ -193,12 +194,10 @@ def fit_progress(model: HMM, positives) -> ProgressModel:
 def _fit_goal(model: HMM, demos: Demos) -> GoalModel:
     last = jnp.take_along_axis(demos.x, (demos.lengths - 1)[:, None, None], axis=1)[:, 0]
     z = (last - model.shift) / model.scale  # (R, D)
-    n = z.shape[0]
-    mean = jnp.mean(z, axis=0)
-    centred = z - mean
-    eye = jnp.eye(z.shape[1], dtype=z.dtype)
-    cov = (centred.T @ centred + GOAL_PRIOR_COUNT * eye) / (n + GOAL_PRIOR_COUNT)
-    return GoalModel(mean=mean, scale_tril=jnp.linalg.cholesky(cov))
+    d = z.shape[1]
+    unused = GaussianParams(means=jnp.zeros((1, d), z.dtype), scale_trils=jnp.eye(d, dtype=z.dtype)[None])  # every end is "reached"
+    one = weighted_moments(z, jnp.ones((z.shape[0], 1), z.dtype), 0.0, GOAL_PRIOR_COUNT, unused)  # the Gaussian HMM's M-step, K = 1
+    return GoalModel(mean=one.means[0], scale_tril=one.scale_trils[0])
 
 
 def fit_goal(model: HMM, positives) -> GoalModel:
@@ -220,11 +219,8 @@ def fit_reference(model: HMM, positives, feature_set: str) -> Reference | None:
 
 def _goal_log_likelihood(model: HMM, goal: GoalModel, x: Array) -> Array:
     """log N(x; goal) in data units for every keyframe. (R, T, D) -> (R, T)."""
-    z = (x - model.shift) / model.scale - goal.mean
-    w = jax.scipy.linalg.solve_triangular(goal.scale_tril, jnp.moveaxis(z, -1, 0).reshape(z.shape[-1], -1), lower=True)
-    maha = jnp.sum(w**2, axis=0).reshape(z.shape[:-1])
-    log_det = jnp.sum(jnp.log(jnp.diagonal(goal.scale_tril))) + jnp.sum(jnp.log(model.scale))
-    return -0.5 * maha - log_det - 0.5 * z.shape[-1] * jnp.log(2 * jnp.pi)
+    z = (x - model.shift) / model.scale
+    return gaussian_log_prob(goal.mean[None], goal.scale_tril[None], z)[..., 0] - jnp.sum(jnp.log(model.scale))
 
 
 def _cummin(a: Array) -> Array:

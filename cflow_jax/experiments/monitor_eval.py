@@ -126,18 +126,13 @@ def _chosen_columns(oof: dict | None, folds: list, neg_name: str, k) -> tuple[st
         return "thesis", None
     fold_ids = np.concatenate([np.full(len(f[name][k]), i) for name in ("pos", neg_name) for i, f in enumerate(folds)])
     labels = np.r_[np.ones(len(pos), bool), np.zeros(len(neg), bool)]
-    try:
-        chosen = choose_feature_set(np.concatenate([pos, neg]), labels, fold_ids, l2=DEFAULT_L2, dtype=None).chosen
-    except ValueError:
-        chosen = "thesis"
+    chosen = choose_feature_set(np.concatenate([pos, neg]), labels, fold_ids, l2=DEFAULT_L2, dtype=None, fallback="thesis").chosen
     return chosen, columns(chosen)
 
 
-def _select(source: dict, cols) -> dict:
-    """source with every feature array cut to ``cols`` (None: unchanged)."""
-    if cols is None:
-        return source
-    return {name: {k: None if f is None else f[:, cols] for k, f in by_k.items()} for name, by_k in source.items()}
+def _select(source: dict, k, cols) -> dict:
+    """{name: {k: K's features cut to ``cols``}} of source (cols None: uncut)."""
+    return {name: {k: f if f is None or cols is None else f[:, cols]} for name, by_k in source.items() for f in (by_k[k],)}
 
 
 def evaluate_family(family: str, full: dict, oof: dict | None, folds: list, num_states: Sequence[int], num_test: tuple[int, int],
@@ -166,8 +161,8 @@ def evaluate_family(family: str, full: dict, oof: dict | None, folds: list, num_
                 full_k, oof_k, folds_k = full, oof, folds
                 if choose:
                     chosen, cols = _chosen_columns(oof, folds, neg_name, k) if feat == "2d" else ("thesis", columns("thesis"))
-                    full_k, folds_k = _select(full, cols), [_select(f, cols) for f in folds]
-                    oof_k = None if oof is None else _select(oof, cols)
+                    full_k, folds_k = _select(full, k, cols), [_select(f, k, cols) for f in folds]
+                    oof_k = None if oof is None else _select(oof, k, cols)
                     for name in CANDIDATES:
                         rows[k][f"{family}/{neg}/{feat}/set_{name}"] = float(name == chosen)
                 full_test = [test_set(full_k, k)]
