@@ -7,6 +7,8 @@ monitored the same way (cross-fitted 2-D monitor). Prints mean cross-fitted macr
 
     .venv/bin/python benchmarks/tune_transfer.py                     # floors x transitions
     .venv/bin/python benchmarks/tune_transfer.py --coverage 0.999 0.99999 --floors 0.5 0.75
+    .venv/bin/python benchmarks/tune_transfer.py --transitions drop --floors 0.5 0.75 0.9 \
+        --coverage 0.99 0.999 0.99999 --alpha 0.1 0.3
 """
 
 from __future__ import annotations
@@ -23,15 +25,16 @@ def main(argv=None) -> None:
     parser.add_argument("--floors", nargs="+", type=float, default=[0.0, 0.25, 0.5, 0.75])
     parser.add_argument("--transitions", nargs="+", default=["drop", "mix"])
     parser.add_argument("--coverage", nargs="+", type=float, default=[0.99])
+    parser.add_argument("--alpha", nargs="+", type=float, default=[0.3])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--out")
     args = parser.parse_args(argv)
     results = {}
     for floor in args.floors:
         for trans in args.transitions:
-            for cov in args.coverage:
-                name = f"floor {floor} transitions {trans} coverage {cov}"
-                kw = (("covariance_floor", floor), ("transitions", trans), ("coverage", cov))
+            for cov, alpha in ((c, a) for c in args.coverage for a in args.alpha):
+                name = f"floor {floor} transitions {trans} coverage {cov} alpha {alpha}"
+                kw = (("covariance_floor", floor), ("transitions", trans), ("coverage", cov), ("alpha", alpha))
                 protocol = transfer.TransferProtocol(pairs=transfer.TUNE_PAIRS, repeats=args.repeats,
                                                      models=("state traversal", "hmm target only"), traversal=kw)
                 started = time.perf_counter()

@@ -183,6 +183,8 @@ def _experiment(args) -> int:
             changes["pairs"] = tuple(tuple(p.split(":")) for p in args.pairs)
         if args.target_demos:
             changes["target_demos"] = tuple(args.target_demos)
+        if args.models:
+            changes["models"] = tuple(args.models)
         try:
             protocol = dataclasses.replace(protocol, **changes)
         except ValueError as e:
@@ -232,8 +234,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output folder (default results/NAME)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run, skipping finished work")
     p.add_argument("--shapes", nargs="+", help="LASA shapes; pool several as A+B")
-    p.add_argument("--models", nargs="+", choices=MODEL_KINDS + REFERENCE_KINDS, metavar="KIND",
-                   help=f"model kinds among {', '.join(MODEL_KINDS + REFERENCE_KINDS)}")
+    p.add_argument("--models", nargs="+", metavar="KIND",
+                   help=f"monitoring: model kinds among {', '.join(MODEL_KINDS + REFERENCE_KINDS)}; transfer: rows of "
+                   "the table, e.g. 'state traversal' 'hmm target only' (default all)")
     p.add_argument("--num-states", nargs="+", type=int, help="values of K")
     p.add_argument("--repeats", type=int)
     p.add_argument("--no-cross-fit", action="store_true", help="skip the cross-fitted monitors")

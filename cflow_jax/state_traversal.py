@@ -14,10 +14,12 @@ import numpy as np
 
 __all__ = ["DEFAULT_COVARIANCE_FLOOR", "DEFAULT_COVERAGE", "TraversalResult", "default_log_prob_threshold", "traverse_states"]
 
-DEFAULT_COVERAGE = 0.99
-"""Coverage of the default State Traversal threshold (see ``default_log_prob_threshold``)."""
+DEFAULT_COVERAGE = 0.99999
+"""Coverage of the default State Traversal threshold (see ``default_log_prob_threshold``):
+a keyframe within the 99.999 % contour of the broadest source state (Mahalanobis radius 5.3
+in D = 4) is explained by a state; chosen with DEFAULT_COVARIANCE_FLOOR on the tuning pairs."""
 
-DEFAULT_COVARIANCE_FLOOR = 0.5
+DEFAULT_COVARIANCE_FLOOR = 0.75
 """Default floor of a traversed covariance relative to its reference
 (``cflow_jax.transfer``'s docstring), used by ``state_traversal_transfer``; chosen on the
 tuning pairs of ``cflow_jax.experiments.transfer`` (TUNE_PAIRS)."""
@@ -40,6 +42,7 @@ def default_log_prob_threshold(means, covariances, coverage: float = DEFAULT_COV
     contour: min_k log N at Mahalanobis radius^2 = chi2.ppf(coverage, D), i.e.
     min_k [-chi2.ppf(coverage, D) / 2 - log det(2 pi Z_k) / 2]. For 0.99 a keyframe inside
     the 99 % ellipsoid of any state is explained by it; one far from every state is not.
+    The default coverage is DEFAULT_COVERAGE.
     means: (K, D), covariances: (K, D, D).
     """
     means = np.asarray(means, np.float64)

@@ -6,8 +6,11 @@ keyframes through the source model's states, moving the state that explains a ke
 toward it or adding a new state where none does, then fix the emissions and learn the
 initial, transition and end probabilities by Baum-Welch.
 
-Two changes to the thesis' algorithm, both switchable back to it:
-  * A covariance floor (``covariance_floor``, default 0.5): the update
+Three changes to the thesis' algorithm, all switchable back to it:
+  * A threshold in the data's units (``coverage``, default 0.99999): a keyframe is explained
+    when its log-density reaches what the broadest source state gives on its ``coverage``
+    contour (``state_traversal.default_log_prob_threshold``).
+  * A covariance floor (``covariance_floor``, default 0.75): the update
     Z <- (1 - alpha) Z + alpha d d^T shrinks a state by (1 - alpha) in every direction the
     keyframe offset d does not touch, so after a few updates the next keyframe no longer
     reaches the state and opens a new one (measured: 5 source states grew to 9.7 on one
@@ -116,7 +119,7 @@ def state_traversal_transfer(
     alpha: step size in (0, 1] of the mean and covariance updates.
     log_prob_threshold: a keyframe whose best state log-density (data units) is below it
         opens a new state. Default: ``default_log_prob_threshold`` of the source states (the
-        log-density of the broadest source state on its ``coverage`` contour, 99 %). -inf:
+        log-density of the broadest source state on its ``coverage`` contour, 99.999 %). -inf:
         no new state; +inf: every keyframe opens one.
     coverage: in (0, 1), the contour of the default threshold; a larger coverage explains
         keyframes farther from the states, so fewer open new ones.

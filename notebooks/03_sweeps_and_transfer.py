@@ -169,7 +169,7 @@ for name, value in transfer_f1.items():
 #
 # `cj.state_traversal_transfer(source_hmm, target_demos, alpha=0.3)` walks through the target keyframes:
 # a keyframe that some source state explains well enough (log-density ≥ `log_prob_threshold`; by default
-# the source's broadest state at its 99 % contour) pulls that state toward it by a step `alpha`; a
+# the source's broadest state at its 99.999 % contour) pulls that state toward it by a step `alpha`; a
 # keyframe that no state explains opens a **new state**. Then the emissions are frozen and the initial,
 # transition and end probabilities are learned on the target demos by Baum-Welch.
 

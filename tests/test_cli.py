@@ -280,6 +280,21 @@ def test_experiment_monitoring_writes_results_and_resumes(tmp_path, capsys):
         main(["experiment", "monitoring", "--families", "wobble", "--out", str(tmp_path / "x")])
 
 
+def test_experiment_models_name_the_rows_of_each_experiment(tmp_path, capsys):
+    out = tmp_path / "tr"
+    args = ["experiment", "transfer", "--pairs", "JShape:JShape_2", "--num-states", "3", "--repeats", "1", "--target-demos", "1",
+            "--models", "state traversal", "hmm target only", "--out", str(out)]
+    assert main(args) == 0
+    summary = json.loads((out / "results.json").read_text())
+    assert set(summary["by_n"]["1"]) == {"state traversal", "hmm target only"}
+    assert "state traversal - hmm target only" in summary["paired"]
+    assert "| hmm source only" not in (out / "table.md").read_text()
+    with pytest.raises(SystemExit, match="unknown transfer models"):
+        main(["experiment", "transfer", "--models", "hmm", "--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit, match="unknown model kinds"):
+        main(["experiment", "monitoring", "--models", "state traversal", "--out", str(tmp_path / "y")])
+
+
 def test_experiment_transfer_tiny(tmp_path, capsys):
     out = tmp_path / "tr"
     args = ["experiment", "transfer", "--pairs", "JShape:JShape_2", "--num-states", "3", "--repeats", "1", "--target-demos", "1", "--out", str(out)]

@@ -249,9 +249,10 @@ def test_state_traversal_from_a_sweep_member_equals_it_from_the_fit(x64, shapes)
     for k, s in [(3, 1), (2, 0)]:
         member = res.model(num_states=k, seed=s)
         fitted = cj.fit(cfg.replace(num_states=k), shapes, key=jax.random.PRNGKey(s))
-        from_member = cj.state_traversal_transfer(member, target, key=0)
-        from_fit = cj.state_traversal_transfer(fitted, target, key=0)
-        assert from_member.num_states == from_fit.num_states > k  # the mirrored skill needs new states
+        narrow = dict(key=0, coverage=0.99, covariance_floor=0.5)  # a narrower threshold: the mirrored skill needs new states
+        from_member = cj.state_traversal_transfer(member, target, **narrow)
+        from_fit = cj.state_traversal_transfer(fitted, target, **narrow)
+        assert from_member.num_states == from_fit.num_states > k
         for name in ("log_initial", "log_transition", "log_end", "shift", "scale"):
             np.testing.assert_allclose(np.asarray(getattr(from_member, name)), np.asarray(getattr(from_fit, name)), rtol=1e-6, atol=1e-8)
         np.testing.assert_allclose(np.asarray(from_member.emission.means), np.asarray(from_fit.emission.means), rtol=1e-6, atol=1e-8)

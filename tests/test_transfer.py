@@ -74,8 +74,8 @@ def test_state_traversal_transfer_model(rng):
     assert model.num_states == 3 and isinstance(model.config, cj.GaussianHMMConfig)
     np.testing.assert_allclose(means_x(model), expected.means, atol=1e-5)
     np.testing.assert_allclose(covariances_x(model), expected.covariances, atol=1e-5)
-    # the first two demos alone reproduce the hand-worked numbers
-    model2 = cj.state_traversal_transfer(source, TARGET, alpha=0.3, log_prob_threshold=-6.0)
+    # the first two demos alone reproduce the hand-worked numbers (the thesis' update: no floor)
+    model2 = cj.state_traversal_transfer(source, TARGET, alpha=0.3, log_prob_threshold=-6.0, covariance_floor=0.0)
     np.testing.assert_allclose(means_x(model2), EXPECTED_MEANS, atol=1e-5)
     np.testing.assert_allclose(covariances_x(model2), EXPECTED_COVS, atol=1e-5)
     # Baum-Welch learned valid probabilities and never decreased the likelihood
@@ -108,8 +108,10 @@ def test_transfer_undoes_the_source_standardisation(rng):
 
 def test_default_threshold_is_the_99_percent_contour_of_the_broadest_state():
     # chi2.ppf(0.99, 2) = -2 log 0.01 = 9.2103; broadest state: covariance 4 I, log det(2 pi Z) = 2 log(8 pi)
-    thr = default_log_prob_threshold([[0.0, 0.0], [5.0, 0.0]], [np.eye(2), 4 * np.eye(2)])
+    thr = default_log_prob_threshold([[0.0, 0.0], [5.0, 0.0]], [np.eye(2), 4 * np.eye(2)], coverage=0.99)
     assert thr == pytest.approx(np.log(0.01) - np.log(8 * np.pi), rel=1e-9)
+    # the default coverage, 0.99999: chi2.ppf = -2 log 1e-5 in D = 2
+    assert default_log_prob_threshold([[0.0, 0.0], [5.0, 0.0]], [np.eye(2), 4 * np.eye(2)]) == pytest.approx(np.log(1e-5) - np.log(8 * np.pi), rel=1e-9)
 
 
 def test_transfer_errors():
@@ -258,7 +260,7 @@ def test_a_cflowhmm_source_traverses_through_its_gaussian_affine_layer():
     gaussian = two_state_source()
     cfg = cj.CFlowHMMConfig(num_states=2, num_layers=2, hidden_width=8, hidden_layers=1, m_step_steps=2, capacity="fixed")
     flow = from_gaussian_hmm(cfg, gaussian, key=0)
-    kw = dict(alpha=0.3, log_prob_threshold=-6.0, key=0, max_iters=5)
+    kw = dict(alpha=0.3, log_prob_threshold=-6.0, key=0, max_iters=5, covariance_floor=0.0)  # the thesis' update
     moved = cj.state_traversal_transfer(flow, TARGET, **kw)
     assert isinstance(moved.config, cj.CFlowHMMConfig) and moved.num_states == 3
     means, covs = state_gaussians(moved)
