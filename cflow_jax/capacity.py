@@ -34,6 +34,7 @@ import numpy as np
 from flax import struct
 
 from cflow_jax import inference
+from cflow_jax._side_by_side import map_side_by_side
 from cflow_jax.data.demos import Demos
 from cflow_jax.em import _standardized, em_continue, em_init, em_result, fit_standardizer, initial_model
 from cflow_jax.emissions.base import HMMConfig
@@ -112,8 +113,9 @@ def default_strategy() -> str:
 
     On CPU a batch of flows costs the sum of its members and waits for the slowest one,
     while a loop over one compiled single-member program lets every member stop on its own
-    criterion and lets the Gaussian level skip the gradient steps (``lax.cond``). Both
-    compile one program and give the same models.
+    criterion and lets the Gaussian level skip the gradient steps (``lax.cond``); its calls
+    run side by side on the CPU's cores (``map_side_by_side``). Both compile one program and
+    give the same models.
     """
     return "loop" if jax.default_backend() == "cpu" else "vmap"
 
@@ -162,7 +164,8 @@ def search(config: HMMConfig, shared: dict, key, state_mask, folds: np.ndarray, 
         if strategy == "vmap":
             ll = _vmapped(base)(key, state_mask, jnp.asarray(weights), jnp.asarray(member_levels), shared)[1]
         else:
-            ll = [_member_jit(base, key, state_mask, jnp.asarray(w), jnp.asarray(l), shared)[1] for w, l in zip(weights, member_levels)]
+            ll = map_side_by_side(lambda wl: np.asarray(_member_jit(base, key, state_mask, jnp.asarray(wl[0]), jnp.asarray(wl[1]), shared)[1]),
+                                  list(zip(weights, member_levels)))
         ll = np.asarray(ll, np.float64).reshape(num_folds, len(levels), -1)
         scores = _scores(ll, folds, np.asarray(shared["lengths"]))
         chosen = int(np.argmax(scores))

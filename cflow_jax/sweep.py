@@ -13,11 +13,11 @@ With ``devices``, the member axis is split over a 1-D ``jax.sharding.Mesh`` (``s
 each device runs its own members' loop, no communication between iterations); the
 member count is padded to a multiple of the device count.
 
-Flow sweeps on CPU run the same compiled program one member at a time instead
-(``strategy="loop"``): a batch of flows costs the sum of its members on CPU and waits for
-the slowest, while one member at a time stops on its own criterion; the program is still
-compiled once (K_max slots, masked), where fitting the members with ``cj.fit`` compiles
-one program per K.
+Flow sweeps on CPU run the same compiled program one member per call instead
+(``strategy="loop"``), the calls side by side on the CPU's cores: a batch of flows costs the
+sum of its members on CPU and waits for the slowest, while one member per call stops on its
+own criterion; the program is still compiled once (K_max slots, masked), where fitting the
+members with ``cj.fit`` compiles one program per K.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ from jax.sharding import PartitionSpec as P
 from cflow_jax import capacity
 from cflow_jax._memory_maps import release_if_crowded
 from cflow_jax._progress import progress_bar
+from cflow_jax._side_by_side import map_side_by_side
 from cflow_jax._validation import as_demos, check_feature_dim, check_num_states
 from cflow_jax.data.demos import Demos
 from cflow_jax.em import _standardized, em_done, fit_standardizer
@@ -95,7 +96,7 @@ def sweep(
         chooses its capacity as ``cj.fit`` does (``cflow_jax.capacity``; one compiled member
         program looped over members on CPU, members batched on accelerators; devices unused).
     strategy: "vmap" (all members as one batched program) or "loop" (the same program, one
-        member at a time); default ``default_strategy(cfg, devices)``: "loop" for flow
+        member per call, calls side by side on the CPU's cores); default ``default_strategy(cfg, devices)``: "loop" for flow
         kinds on CPU without devices, else "vmap". Both give the same members.
     Returns a SweepResult; ``res.model(num_states=K, seed=s)`` is one member as an ordinary model.
     """
@@ -196,21 +197,19 @@ def sweep(
 
 
 def default_strategy(cfg: HMMConfig, devices=None) -> str:
-    """"loop" for flow kinds on CPU without devices (measured: 14 C-FlowHMMs, K = 3..9 x 2
-    seeds, 29 s against 44 s batched and 60 s with cj.fit one by one), else "vmap"."""
+    """"loop" for flow kinds on CPU without devices (measured on 2 cores: 14 C-FlowHMMs, K = 3..9
+    x 2 seeds, 18 s against 43 s batched and 51 s with cj.fit one by one), else "vmap"."""
     flow = not isinstance(cfg, GaussianHMMConfig)
     return "loop" if flow and devices is None and jax.default_backend() == "cpu" else "vmap"
 
 
 def _one_at_a_time(config: HMMConfig, members: dict, shared: dict, count: int, progress: bool):
-    """The "all" program run on one member at a time; results stacked as the batched program returns them."""
+    """The "all" program run on one member per call, calls side by side on the CPU's cores
+    (``map_side_by_side``); results stacked as the batched program returns them."""
     fn = compiled(config, "all", None)
-    outs = []
     with progress_bar(count, enabled=progress, desc=f"sweep {type(config).__name__} x{count}") as bar:
-        for i in range(count):
-            outs.append(to_host(fn({k: v[i : i + 1] for k, v in members.items()}, shared)))
-            if bar is not None:
-                bar.update(1)
+        outs = map_side_by_side(lambda i: to_host(fn({k: v[i : i + 1] for k, v in members.items()}, shared)), range(count),
+                                on_result=None if bar is None else (lambda _: bar.update(1)))
     return jax.tree_util.tree_map(lambda *leaves: np.concatenate(leaves), *outs)
 
 
