@@ -6,7 +6,9 @@ From a ``cj.sweep`` result (or a {K: model} mapping), every K gets its own monit
 ``combine="ensemble"``  the decision is the mean of the members' decisions;
 ``combine="select"``    the member with the best cross-fitted training macro-F1
                         (ties: the smallest K) decides alone;
-``combine="auto"``      (default) "ensemble" for Gaussian HMMs, "select" for the flow kinds.
+``combine="auto"``      (default) "ensemble", except "select" for flows fitted at a fixed
+                        capacity (``capacity="fixed"``; a flow that chose its capacity,
+                        the default, gets the ensemble).
 
 With a sweep, the fold models of every K come from one sweep per fold (``cj.sweep`` over
 the fold's training positives: one compiled program per fold, not one fit per (fold, K)),
@@ -20,7 +22,12 @@ shapes those figures never saw (Sshape, WShape, Zshape, PShape, Khamesh x 3 fami
 units): Gaussian HMM ensemble 0.676, select 0.676, best K 0.683; C-FlowHMM ensemble 0.607,
 select 0.644, best K 0.670 (predictive features: Gaussian 0.667 / 0.662 / 0.666, C-FlowHMM
 0.644 / 0.678 / 0.668). On both sets the ensemble is the better rule for the Gaussian HMM and
-"select" for the C-FlowHMM, whose decisions at the poorer K drag an average down: hence "auto".
+"select" for the fixed-capacity C-FlowHMM, whose decisions at the poorer K drag an average
+down. For the C-FlowHMM that chooses its capacity (the default; with the default "auto"
+feature sets), on 36 (shape, repeat) units x 4 near-miss families of shapes the rule had not
+seen (the monitoring experiment's sets A and B, K = 3, 5, 7, fold-model monitors): ensemble -
+select +0.010 +- 0.011 macro-F1 (Gaussian HMM -0.000 +- 0.009); the sign, fixed beforehand as
+the rule, gives it the ensemble. Hence "auto".
 """
 
 from __future__ import annotations
@@ -49,8 +56,11 @@ AUTO = "auto"
 
 
 def default_combine(model) -> str:
-    """The combine rule ``combine="auto"`` gives a model kind: "ensemble" for Gaussian HMMs, else "select"."""
-    return "ensemble" if isinstance(model.config, GaussianHMMConfig) else "select"
+    """The rule ``combine="auto"`` gives a member: "select" for a flow fitted at a fixed capacity
+    (``info.capacity`` None), else "ensemble" (Gaussian HMMs, flows that chose their capacity)."""
+    if isinstance(model.config, GaussianHMMConfig):
+        return "ensemble"
+    return "select" if getattr(model.info, "capacity", None) is None else "ensemble"
 
 
 @struct.dataclass

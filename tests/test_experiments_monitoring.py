@@ -44,8 +44,9 @@ def test_k_free_ensemble_and_selection():
     rows = k_free({5: poor, 3: good, 7: failed}, y)
     assert rows["select"]["chosen_K"] == 3
     assert rows["select"]["f1"] == score(y, good.test)["f1"]
-    ensemble = 0.5 * (good.test / np.std(good.train) + poor.test / np.std(poor.train))  # the failed K is left out
+    ensemble = 0.5 * (good.test + poor.test)  # the mean of the decisions, as combine="ensemble"; the failed K is left out
     assert rows["ensemble"] == score(y, ensemble)
+    assert rows["ensemble"] != score(y, 0.5 * (good.test / np.std(good.train) + poor.test / np.std(poor.train)))
     # ties on the training score: the higher training AUC, then the smaller K
     assert k_free({4: good, 3: good}, y)["select"]["chosen_K"] == 3
 

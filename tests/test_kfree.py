@@ -72,12 +72,16 @@ def test_bad_input(data):
         cj.fit_monitor("model", train, nm)
 
 
-def test_auto_combine_is_the_ensemble_for_gaussian_hmms_and_select_for_flows(data):
+def test_auto_combine_is_select_for_fixed_capacity_flows_and_the_ensemble_otherwise(data):
     from conftest import SMALL_FLOW
+
+    from cflow_jax.kfree import default_combine
 
     train, nm = data["train"], data["nm"]
     assert cj.fit_kfree_monitor(data["res"], train, nm).combine == "ensemble"
     flows = {k: cj.fit(cj.CFlowHMMConfig(num_states=k, **{**SMALL_FLOW, "max_iters": 3}), train, key=0) for k in (2, 3)}
+    chose = cj.fit(cj.CFlowHMMConfig(num_states=2, **{**SMALL_FLOW, "max_iters": 3, "capacity": "auto"}), train, key=0)
+    assert chose.info.capacity is not None and default_combine(chose) == "ensemble"
     kf = cj.fit_kfree_monitor(flows, train, nm)
     assert kf.combine == "select" and kf.chosen in (2, 3)
     np.testing.assert_allclose(np.asarray(kf.decision_function(data["test"])), np.asarray(kf.member(kf.chosen).decision_function(data["test"])), rtol=1e-6)

@@ -19,9 +19,10 @@ Variants (how the classifier's training features and the test decisions are made
                        and the decisions averaged, so that training and test features come
                        from the same kind of model (fitted on the same number of demos).
 
-K-free rows over the K of a sweep: ``ensemble`` averages the K monitors' test decisions,
-each divided by the standard deviation of its own training decisions (no centring, so
-every member's boundary stays at 0), and thresholds the mean at 0; ``select`` takes the K
+K-free rows over the K of a sweep, the rules of ``cj.fit_kfree_monitor``: ``ensemble``
+averages the K monitors' test decisions and thresholds the mean at 0 (``combine="ensemble"``;
+earlier runs divided each K's decisions by the standard deviation of its training decisions
+first, a rule the library never had); ``select`` takes the K
 whose monitor scores best on its own training features (macro-F1, then ROC AUC, then the
 smaller K): out-of-fold for the cross-fitted variants, in-sample for the thesis'.
 
@@ -103,11 +104,7 @@ def k_free(by_k: dict, y_true: np.ndarray) -> dict:
     """
     usable = {k: d for k, d in by_k.items() if not d.failed}
     if usable:
-        scaled = []
-        for d in usable.values():
-            spread = float(np.std(d.train))
-            scaled.append(d.test / (spread if spread > 1e-12 else 1.0))
-        ensemble = np.mean(scaled, axis=0)
+        ensemble = np.mean([d.test for d in usable.values()], axis=0)
     else:
         ensemble = np.ones(len(y_true))
     ks = sorted(by_k)
