@@ -31,8 +31,9 @@ Scores: test macro-F1 and ROC AUC (successes vs near-misses of the test demos), 
 95 % t interval over pairs x repeats. State Traversal also reports its state count and how
 many keyframes opened a state.
 
-Tuning and reporting are separate: the State Traversal defaults (covariance floor) were
-chosen on TUNE_PAIRS; the report pairs (``TransferProtocol.pairs``) were not looked at.
+Tuning and reporting are separate: the State Traversal defaults (covariance floor, threshold
+coverage) were chosen on TUNE_PAIRS; the report pairs (``TransferProtocol.pairs``) were not
+looked at. ``models`` (``--models`` on the command line) picks the table's rows.
 """
 
 from __future__ import annotations
