@@ -7,9 +7,13 @@ variant: each run's macro-F1 (mean over K, then over units, with the 95 % t inte
 units), its ROC AUC, and the paired difference to the baseline run (mean ± 95 % t interval
 over units; an interval that holds 0 is a tie), and in every run the paired difference of two
 model kinds (``--models``, default cflow - hmm). With ``--per-k`` also the mean F1 at every K.
+With ``--kfree`` instead: the K-free rows of every run, per model kind and family, as paired
+ensemble - select and as each rule against the best single K (the K with the best mean F1 over
+the units, chosen on the test labels), and ensemble - select pooled over families and runs.
 
     .venv/bin/python benchmarks/compare_monitoring_runs.py thesis=results/a goal=results/b auto=results/c \
         --baseline thesis --variant cross-fit-folds
+    .venv/bin/python benchmarks/compare_monitoring_runs.py A=results/a B=results/b --kfree
 """
 
 from __future__ import annotations
@@ -42,6 +46,32 @@ def per_unit(records: list[dict], metric: str) -> dict:
     return out
 
 
+def kfree_report(records: dict, variant: str, negatives: str) -> None:
+    """Prints the K-free comparison (module docstring) of {run name: records}."""
+    pooled: dict = defaultdict(list)
+    print(f"K-free rows, monitor {variant}, {negatives} negatives, 2-D; intervals: 95 % t over units")
+    print("\n| run | model | family | units | ensemble - select | best K | ensemble - best K | select - best K |\n|---|---|---|---|---|---|---|---|")
+    for name, recs in records.items():
+        rows: dict = defaultdict(dict)
+        for r in recs:
+            rows[(r["key"]["model"], r["key"]["shape"], r["key"]["repeat"])][r["key"]["K"]] = r
+        for model in sorted({u[0] for u in rows}):
+            units = [u for u in rows if u[0] == model and "ensemble" in rows[u] and "select" in rows[u]]
+            for family in FAMILIES:
+                metric = f"{family}/{negatives}/2d/{variant}/f1"
+                if not units or metric not in rows[units[0]]["ensemble"]:
+                    continue
+                ks = sorted(k for k in rows[units[0]] if isinstance(k, int))
+                best = max(ks, key=lambda k: np.mean([rows[u][k][metric] for u in units]))
+                ens, sel, top = ([rows[u][c][metric] for u in units] for c in ("ensemble", "select", best))
+                pooled[model] += list(np.subtract(ens, sel))
+                print(f"| {name} | {model} | {family} | {len(units)} | {_fmt(interval(np.subtract(ens, sel)))} | {best} | "
+                      f"{np.mean(ens) - np.mean(top):+.3f} | {np.mean(sel) - np.mean(top):+.3f} |")
+    for model, d in pooled.items():
+        print(f"\n{model}: ensemble - select pooled over families and runs ({len(d)} pairs): {_fmt(interval(d))}", end="")
+    print()
+
+
 def _fmt(iv: dict) -> str:
     return f"{iv['mean']:.3f}" + ("" if iv["ci95"] is None else f" ± {iv['ci95']:.3f}")
 
@@ -53,11 +83,15 @@ def main(argv=None) -> None:
     p.add_argument("--variant", default="cross-fit-folds", choices=("in-sample", "cross-fit", "cross-fit-folds"))
     p.add_argument("--negatives", default="nm", choices=("nm", "reversed"))
     p.add_argument("--per-k", action="store_true", help="also the mean F1 at every K")
+    p.add_argument("--kfree", action="store_true", help="the K-free rows instead: ensemble - select, and each against the best K")
     p.add_argument("--models", nargs=2, metavar=("A", "B"), default=("cflow", "hmm"),
                    help="also the paired difference A - B of two model kinds in every run (default cflow hmm)")
     args = p.parse_args(argv)
     runs = dict(item.split("=", 1) for item in args.runs)
     records = {name: load(Path(d)) for name, d in runs.items()}
+    if args.kfree:
+        kfree_report(records, args.variant, args.negatives)
+        return
     baseline = args.baseline or next(iter(runs))
     print(f"monitor: {args.variant}, {args.negatives} negatives, 2-D; intervals: 95 % t over units; baseline {baseline}")
     for family in FAMILIES:
