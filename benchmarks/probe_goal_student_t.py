@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from jax.scipy.special import gammaln
 
 from cflow_jax import monitoring_features
+from cflow_jax.emissions.gaussian import gaussian_log_prob
 
 NU = 1.0
 
@@ -28,10 +29,9 @@ def student_t_goal_log_likelihood(model, goal, x):
     """log t_nu(x; goal mean, goal scale) in data units for every keyframe. (R, T, D) -> (R, T)."""
     z = (x - model.shift) / model.scale
     d = z.shape[-1]
-    diff = z - goal.mean
-    sol = jnp.linalg.solve(goal.scale_tril, jnp.moveaxis(diff, -1, 0).reshape(d, -1))
-    mahalanobis2 = jnp.sum(sol**2, axis=0).reshape(diff.shape[:-1])
     log_det = 2 * jnp.sum(jnp.log(jnp.diag(goal.scale_tril)))
+    log_gauss = gaussian_log_prob(goal.mean[None], goal.scale_tril[None], z)[..., 0]
+    mahalanobis2 = -2 * log_gauss - log_det - d * jnp.log(2 * jnp.pi)
     log_t = gammaln((NU + d) / 2) - gammaln(NU / 2) - d / 2 * jnp.log(NU * jnp.pi) - log_det / 2 - (NU + d) / 2 * jnp.log1p(mahalanobis2 / NU)
     return log_t - jnp.sum(jnp.log(model.scale))
 

@@ -14,6 +14,7 @@ monitored the same way (cross-fitted 2-D monitor). Prints mean cross-fitted macr
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import time
 
@@ -30,24 +31,22 @@ def main(argv=None) -> None:
     parser.add_argument("--out")
     args = parser.parse_args(argv)
     results = {}
-    for floor in args.floors:
-        for trans in args.transitions:
-            for cov, alpha in ((c, a) for c in args.coverage for a in args.alpha):
-                name = f"floor {floor} transitions {trans} coverage {cov} alpha {alpha}"
-                kw = (("covariance_floor", floor), ("transitions", trans), ("coverage", cov), ("alpha", alpha))
-                protocol = transfer.TransferProtocol(pairs=transfer.TUNE_PAIRS, repeats=args.repeats,
-                                                     models=("state traversal", "hmm target only"), traversal=kw)
-                started = time.perf_counter()
-                records = [{"by_n": {str(n): v for n, v in transfer.run_unit(s, t, r, protocol).items()}}
-                           for s, t in protocol.pairs for r in range(protocol.repeats)]
-                summary = transfer.summarize(records)["by_n"]
-                results[name] = summary
-                print(f"{name} ({time.perf_counter() - started:.0f} s)")
-                for n in sorted(summary, key=int):
-                    a, b = summary[n]["state traversal"], summary[n]["hmm target only"]
-                    print(f"  n={n}: state traversal F1 {a['cross-fit f1']['mean']:.3f} ± {a['cross-fit f1']['ci95']:.3f}, "
-                          f"AUC {a['cross-fit auc']['mean']:.3f}, states {a['states']['mean']:.1f} | "
-                          f"hmm target only F1 {b['cross-fit f1']['mean']:.3f}", flush=True)
+    for floor, trans, cov, alpha in itertools.product(args.floors, args.transitions, args.coverage, args.alpha):
+        name = f"floor {floor} transitions {trans} coverage {cov} alpha {alpha}"
+        kw = (("covariance_floor", floor), ("transitions", trans), ("coverage", cov), ("alpha", alpha))
+        protocol = transfer.TransferProtocol(pairs=transfer.TUNE_PAIRS, repeats=args.repeats,
+                                             models=("state traversal", "hmm target only"), traversal=kw)
+        started = time.perf_counter()
+        records = [{"by_n": {str(n): v for n, v in transfer.run_unit(s, t, r, protocol).items()}}
+                   for s, t in protocol.pairs for r in range(protocol.repeats)]
+        summary = transfer.summarize(records)["by_n"]
+        results[name] = summary
+        print(f"{name} ({time.perf_counter() - started:.0f} s)")
+        for n in sorted(summary, key=int):
+            a, b = summary[n]["state traversal"], summary[n]["hmm target only"]
+            print(f"  n={n}: state traversal F1 {a['cross-fit f1']['mean']:.3f} ± {a['cross-fit f1']['ci95']:.3f}, "
+                  f"AUC {a['cross-fit auc']['mean']:.3f}, states {a['states']['mean']:.1f} | "
+                  f"hmm target only F1 {b['cross-fit f1']['mean']:.3f}", flush=True)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(results, f, indent=1)

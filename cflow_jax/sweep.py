@@ -159,7 +159,7 @@ def sweep(
     shared = put(jax.device_get(shared), shared_sharding)
 
     if strategy == "loop":
-        model, train, held = _one_at_a_time(config, members, shared, count, progress)
+        model, train, held = _one_member_per_call(config, members, shared, count, progress)
     elif not progress:
         model, train, held = compiled(config, "all", mesh)(members, shared)
     else:
@@ -203,7 +203,7 @@ def default_strategy(cfg: HMMConfig, devices=None) -> str:
     return "loop" if flow and devices is None and jax.default_backend() == "cpu" else "vmap"
 
 
-def _one_at_a_time(config: HMMConfig, members: dict, shared: dict, count: int, progress: bool):
+def _one_member_per_call(config: HMMConfig, members: dict, shared: dict, count: int, progress: bool):
     """The "all" program run on one member per call, calls side by side on the CPU's cores
     (``map_side_by_side``); results stacked as the batched program returns them."""
     fn = compiled(config, "all", None)

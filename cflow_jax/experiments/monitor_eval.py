@@ -19,10 +19,11 @@ Variants (how the classifier's training features and the test decisions are made
                        and the decisions averaged, so that training and test features come
                        from the same kind of model (fitted on the same number of demos).
 
-K-free rows over the K of a sweep, the rules of ``cj.fit_kfree_monitor``: ``ensemble``
-averages the K monitors' test decisions and thresholds the mean at 0 (``combine="ensemble"``;
-earlier runs divided each K's decisions by the standard deviation of its training decisions
-first, a rule the library never had); ``select`` takes the K
+K-free rows over the K of a sweep: ``ensemble`` averages the K monitors' test decisions and
+thresholds the mean at 0, ``cj.fit_kfree_monitor``'s ``combine="ensemble"`` (earlier runs divided
+each K's decisions by the standard deviation of its training decisions first, a rule the
+library never had); ``select`` (``combine="select"``, whose ties go to the smaller K without
+the AUC step) takes the K
 whose monitor scores best on its own training features (macro-F1, then ROC AUC, then the
 smaller K): out-of-fold for the cross-fitted variants, in-sample for the thesis'.
 
@@ -129,7 +130,10 @@ def _chosen_columns(oof: dict | None, folds: list, neg_name: str, k) -> tuple[st
 
 def _select(source: dict, k, cols) -> dict:
     """{name: {k: K's features cut to ``cols``}} of source (cols None: uncut)."""
-    return {name: {k: f if f is None or cols is None else f[:, cols]} for name, by_k in source.items() for f in (by_k[k],)}
+    def cut(f):
+        return f if f is None or cols is None else f[:, cols]
+
+    return {name: {k: cut(by_k[k])} for name, by_k in source.items()}
 
 
 def evaluate_family(family: str, full: dict, oof: dict | None, folds: list, num_states: Sequence[int], num_test: tuple[int, int],
