@@ -6,7 +6,9 @@ units pair up. For each model kind and near-miss family this prints, for one mon
 variant: each run's macro-F1 (mean over K, then over units, with the 95 % t interval over
 units), its ROC AUC, and the paired difference to the baseline run (mean ± 95 % t interval
 over units; an interval that holds 0 is a tie), and in every run the paired difference of two
-model kinds (``--models``, default cflow - hmm). With ``--per-k`` also the mean F1 at every K.
+model kinds (``--models``, default cflow - hmm); last, each run's difference to the baseline
+pooled over families and model kinds (per shape x repeat unit the mean over families and
+models, then the interval over those units). With ``--per-k`` also the mean F1 at every K.
 With ``--kfree`` instead: the K-free rows of every run, per model kind and family, as paired
 ensemble - select and as each rule against the best single K (the K with the best mean F1 over
 the units, chosen on the test labels), and ensemble - select pooled over families and runs.
@@ -93,6 +95,7 @@ def main(argv=None) -> None:
         kfree_report(records, args.variant, args.negatives)
         return
     baseline = args.baseline or next(iter(runs))
+    pooled: dict = defaultdict(lambda: defaultdict(list))
     print(f"monitor: {args.variant}, {args.negatives} negatives, 2-D; intervals: 95 % t over units; baseline {baseline}")
     for family in FAMILIES:
         prefix = f"{family}/{args.negatives}/2d/{args.variant}"
@@ -124,11 +127,18 @@ def main(argv=None) -> None:
                 d = [np.mean(list(f1[name][(a, *u)].values())) - np.mean(list(f1[name][(b, *u)].values())) for u in pairs]
                 print(f"\n{name}: F1 {a} - {b}, paired over {len(pairs)} units: {_fmt(interval(d))}", end="")
         print()
+        for name in runs:  # per (shape, repeat): the family's differences of every model kind, for the pooled line
+            for u in f1[name]:
+                if name != baseline and u in f1[baseline]:
+                    pooled[name][u[1:]].append(np.mean(list(f1[name][u].values())) - np.mean(list(f1[baseline][u].values())))
         for name, recs in records.items():  # runs with feature_set "auto" record the set each monitor chose
             rows = [x for x in recs if isinstance(x["key"]["K"], int) and f"{prefix.rsplit('/', 1)[0]}/set_thesis" in x]
             if rows:
-                counts = {s: int(sum(x[f"{prefix.rsplit('/', 1)[0]}/set_{s}"] for x in rows)) for s in CANDIDATES}
+                counts = {s: int(sum(x.get(f"{prefix.rsplit('/', 1)[0]}/set_{s}", 0) for x in rows)) for s in CANDIDATES}  # older runs lack later candidates
                 print(f"\n{name}: sets chosen by its {len(rows)} (unit, K) monitors: " + ", ".join(f"{s} {c}" for s, c in counts.items()))
+    for name, by_unit in pooled.items():
+        d = [np.mean(v) for v in by_unit.values()]
+        print(f"\n{name} - {baseline}, pooled over families and models, paired over {len(d)} units: {_fmt(interval(d))}")
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ REFERENCE_KINDS = ("hmmlearn",)
 # The near-miss families of cflow_jax.data.near_miss, likewise (a test checks they agree).
 NEAR_MISS_FAMILIES = ("truncation", "end_offset", "detour", "time_warp")
 # The monitoring feature sets of cflow_jax.monitoring_features, likewise.
-FEATURE_SETS = ("thesis", "predictive", "goal", "all")
+FEATURE_SETS = ("thesis", "predictive", "goal", "goal_dims", "all")
 
 
 def _embedded_example():
@@ -241,7 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int)
     p.add_argument("--no-cross-fit", action="store_true", help="skip the cross-fitted monitors")
     p.add_argument("--feature-set", choices=FEATURE_SETS + ("auto",),
-                   help="monitoring: the thesis' two features (default), with the predictive ones, the goal one, all, "
+                   help="monitoring: the thesis' two features (default), with the predictive ones, the goal one, the "
+                   "goal one by dimension, all, "
                    "or 'auto' (each cross-fitted monitor chooses its set on out-of-fold training features)")
     p.add_argument("--families", nargs="+", choices=NEAR_MISS_FAMILIES, metavar="FAMILY",
                    help=f"monitoring: near-miss families to report (default all: {' '.join(NEAR_MISS_FAMILIES)})")
@@ -282,7 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", choices=("2d", "1d"), default="2d")
     p.add_argument("--feature-set", choices=FEATURE_SETS + ("auto",),
                    help="monitoring features: the thesis' two, 'predictive' (+3 that localise a deviation), "
-                   "'goal' (+ the goal log-likelihood of the last keyframe), 'all', or 'auto' (the set that "
+                   "'goal' (+ the goal log-likelihood of the last keyframe), 'goal_dims' (+ the same by "
+                   "dimension), 'all', or 'auto' (the set that "
                    "scores best on cross-fitted folds; the default when cross-fitted, else 'thesis')")
     p.add_argument("--no-cross-fit", action="store_true", help="fit the classifier on in-sample features")
     p.add_argument("--num-folds", type=int, help="cross-fit folds (default: leave one demonstration out)")

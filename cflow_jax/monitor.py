@@ -2,7 +2,8 @@
 
 A fitted goal model (any kind: Gaussian HMM, GenHMM, C-FlowHMM) turns a demonstration into
 a few features (``cflow_jax.monitoring_features``: the thesis' two, the "predictive"
-set that also localises a deviation, the "goal" set that also scores where it ends, or "all"), and a classifier (``cflow_jax.monitor_classifier``:
+set that also localises a deviation, the "goal" set that also scores where it ends, "goal_dims"
+that scores each coordinate of the end, or "all"), and a classifier (``cflow_jax.monitor_classifier``:
 "1d" threshold on the thesis score, "2d" logistic regression on any number of features)
 fitted on training positives (successes) vs training negatives (near-misses, or the
 time-reversed positives) labels new executions. The Monitor holds the model it was fitted
@@ -94,7 +95,8 @@ def fit_monitor(
         the model itself was fitted with so that refits differ from it only in their data.
     refit_config: config of the refits (default ``model.config``).
     l2: L2 penalty of the "2d" classifier.
-    feature_set: "thesis" (2 features), "predictive" (5), "goal" (3), "all" (6; see
+    feature_set: "thesis" (2 features), "predictive" (5), "goal" (3), "goal_dims" (2 + D),
+        "all" (6 + D; D the data dimension; see
         ``monitor_features``) or "auto": the set whose classifier scores best on cross-fitted
         folds it was not fitted on (``cflow_jax.monitor_feature_choice``; needs cross-fitting
         and features="2d"; ``monitor.feature_set`` is the chosen one, ``monitor.info.feature_scores``

@@ -25,6 +25,12 @@ Array = jax.Array
 DEFAULT_L2 = 1e-2
 """L2 penalty of the "2d" logistic regression (on the standardised-feature weights, not the bias)."""
 
+MIN_FEATURE_SCALE = 0.1
+"""Floor of the "2d" rule's feature scale (nats, or a standardised deviation): a column that
+barely varies over the training rows (e.g. a goal coordinate every success of a fold reaches
+exactly) is not blown up into a large standardised signal, so differences below ~0.1 nat
+(a likelihood ratio of 1.1) between executions do not swing the decision."""
+
 KINDS = ("1d", "2d")
 
 _NEWTON_ITERS = 50
@@ -101,7 +107,7 @@ def fit_rule(kind: str, features: np.ndarray, labels: np.ndarray, l2: float, dty
         return LinearRule(jnp.ones(2, dtype), jnp.asarray(-threshold, dtype), jnp.zeros(2, dtype), jnp.ones(2, dtype))
     mean = features.mean(axis=0)
     std = features.std(axis=0)
-    scale = np.where(std > 1e-8 * (1.0 + np.abs(mean)), std, 1.0)
+    scale = np.maximum(std, MIN_FEATURE_SCALE)
     z = jnp.asarray((features - mean) / scale, dtype)
     theta = fit_logistic(z, jnp.asarray(labels), jnp.asarray(l2, dtype))
     return LinearRule(theta[:num_features], theta[num_features], jnp.asarray(mean, dtype), jnp.asarray(scale, dtype))

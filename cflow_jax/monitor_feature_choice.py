@@ -19,13 +19,14 @@ import numpy as np
 
 from cflow_jax import metrics
 from cflow_jax.monitor_classifier import fit_rule
-from cflow_jax.monitoring_features import FEATURE_SETS, Reference, needs_goal, needs_progress
+from cflow_jax.monitoring_features import FEATURE_SETS, Reference, feature_names, needs_goal, needs_progress
 
-__all__ = ["AUTO", "CANDIDATES", "FeatureChoice", "choose_feature_set", "columns", "restrict_reference"]
+__all__ = ["AUTO", "CANDIDATES", "FeatureChoice", "choose_feature_set", "columns", "dim_of", "restrict_reference"]
 
 AUTO = "auto"
-CANDIDATES: tuple[str, ...] = ("thesis", "goal", "predictive", "all")
-"""The sets "auto" chooses among, smallest first (a tie keeps the earlier)."""
+CANDIDATES: tuple[str, ...] = ("thesis", "goal", "goal_dims", "predictive", "all")
+"""The sets "auto" chooses among, simplest first (a tie keeps the earlier)."""
+_FIXED = len(FEATURE_SETS["all"]) - 1  # the columns of "all" that are not one per dimension
 
 
 class FeatureChoice(NamedTuple):
@@ -35,10 +36,17 @@ class FeatureChoice(NamedTuple):
     scores: dict
 
 
-def columns(name: str) -> list[int]:
-    """The positions of a set's columns among the columns of "all"."""
-    every = FEATURE_SETS["all"]
-    return [every.index(c) for c in FEATURE_SETS[name]]
+def columns(name: str, dim: int) -> list[int]:
+    """The positions of a set's columns among the columns of "all" (data of dimension ``dim``)."""
+    every = feature_names("all", dim)
+    return [every.index(c) for c in feature_names(name, dim)]
+
+
+def dim_of(num_all_columns: int) -> int:
+    """The data dimension D of features holding every column of "all" (6 + D)."""
+    if num_all_columns <= _FIXED:
+        raise ValueError(f"the features of 'all' have {_FIXED} + D columns (D >= 1, the data dimension); got {num_all_columns}")
+    return num_all_columns - _FIXED
 
 
 def _nested_decisions(features: np.ndarray, labels: np.ndarray, folds: np.ndarray, l2: float, dtype) -> np.ndarray:
@@ -59,7 +67,7 @@ def choose_feature_set(features: np.ndarray, labels: np.ndarray, folds: np.ndarr
                        fallback: str | None = None) -> FeatureChoice:
     """The candidate set whose classifier scores best on folds it was not fitted on.
 
-    features: (N, 6) out-of-fold features of every column of "all"; labels: (N,) bool
+    features: (N, 6 + D) out-of-fold features of every column of "all"; labels: (N,) bool
     (True = success); folds: (N,) int fold of each row (-1: held by no fold, always used for
     fitting). Needs rows of both classes in at least two folds; where they are missing,
     ``fallback`` (a set name) is returned with scores None, or a ValueError without one.
@@ -67,14 +75,13 @@ def choose_feature_set(features: np.ndarray, labels: np.ndarray, folds: np.ndarr
     features = np.asarray(features, np.float64)
     labels = np.asarray(labels, bool)
     folds = np.asarray(folds)
-    if features.shape[1] != len(FEATURE_SETS["all"]):
-        raise ValueError(f"choose_feature_set needs the {len(FEATURE_SETS['all'])} columns of 'all'; got {features.shape[1]}")
+    dim = dim_of(features.shape[1])
     scores = {}
     for name in CANDIDATES:
         # Columns outside the set are zeroed, not dropped: a zero column gets weight 0 and
         # changes nothing else, and one width compiles one classifier program per fold size.
         mask = np.zeros(features.shape[1])
-        mask[columns(name)] = 1.0
+        mask[columns(name, dim)] = 1.0
         d = _nested_decisions(features * mask, labels, folds, l2, dtype)
         judged = np.isfinite(d)
         y = labels[judged]

@@ -25,9 +25,11 @@ from cflow_jax.monitor_feature_choice import AUTO, choose_feature_set, columns, 
 from cflow_jax.monitoring_features import (
     FEATURE_SETS,
     check_feature_set,
+    feature_names,
     features_core,
     fit_reference,
     monitor_features,
+    needs_goal_dims,
     needs_progress,
     numpy_features,
 )
@@ -56,8 +58,9 @@ def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", 
     """The classifier of ``fit_monitor`` fitted on given features. (R_pos, F), (R_neg, F) -> Monitor.
 
     Use it with features computed elsewhere (cached, or from ``monitor_features``).
-    feature_set: the set the columns come from (default: the one set with F columns:
-    "thesis" 2, "goal" 3, "predictive" 5, "all" 6); it must match F.
+    feature_set: the set the columns come from (default: the one set of fixed width with F
+    columns: "thesis" 2, "goal" 3, "predictive" 5; name "goal_dims" (2 + D) or "all" (6 + D));
+    it must match F.
     """
     _check_kind(features, l2)
     pos_f = np.asarray(pos_features, np.float64)
@@ -66,10 +69,17 @@ def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", 
         if f.ndim != 2 or f.shape[0] == 0 or f.shape[1] != pos_f.shape[-1]:
             raise ValueError(f"{name} features must have shape (R, F) with R >= 1 and one F for both; got {f.shape}")
     if feature_set is None:
-        sized = [name for name, columns in FEATURE_SETS.items() if len(columns) == pos_f.shape[1]]
-        feature_set = sized[0] if len(sized) == 1 else "thesis"  # no set of this size: the check below says so
-    if len(FEATURE_SETS[check_feature_set(feature_set)]) != pos_f.shape[1]:
-        raise ValueError(f"feature_set {feature_set!r} has {len(FEATURE_SETS[feature_set])} features; got {pos_f.shape[1]} columns")
+        sized = [name for name, columns in FEATURE_SETS.items() if not needs_goal_dims(name) and len(columns) == pos_f.shape[1]]
+        if len(sized) != 1:
+            raise ValueError(
+                f"no feature set of fixed width has {pos_f.shape[1]} columns (thesis 2, goal 3, predictive 5): "
+                "name the set, feature_set='goal_dims' (2 + D columns) or 'all' (6 + D)"
+            )
+        feature_set = sized[0]
+    fixed = len(FEATURE_SETS[check_feature_set(feature_set)]) - needs_goal_dims(feature_set)
+    if not (pos_f.shape[1] > fixed if needs_goal_dims(feature_set) else pos_f.shape[1] == fixed):
+        width = f"{fixed} + D" if needs_goal_dims(feature_set) else str(fixed)
+        raise ValueError(f"feature_set {feature_set!r} has {width} features; got {pos_f.shape[1]} columns")
     train_features = np.concatenate([pos_f, neg_f])
     labels = np.concatenate([np.ones(len(pos_f), bool), np.zeros(len(neg_f), bool)])
     if not np.all(np.isfinite(train_features)):
@@ -170,7 +180,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         choice = choose_feature_set(np.concatenate([pos_f, neg_f]), labels, folds, l2, model.shift.dtype,
                                     fallback="thesis" if default_set else None)
         feature_set = choice.chosen
-        kept = columns(feature_set)
+        kept = columns(feature_set, model.num_features)
         pos_f, neg_f = pos_f[:, kept], neg_f[:, kept]
         reference = restrict_reference(reference, feature_set)
         extra["fold_reference"] = tuple(restrict_reference(r, feature_set) for r in extra["fold_reference"])
@@ -180,7 +190,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
     if needs_progress(feature_set):
         if not 0.0 <= alarm_false_rate <= 1.0:
             raise ValueError(f"alarm_false_rate must lie in [0, 1]; got {alarm_false_rate}")
-        column = FEATURE_SETS[feature_set].index("progress_deviation")
+        column = feature_names(feature_set, model.num_features).index("progress_deviation")
         extra["alarm_level"] = jnp.asarray(np.quantile(pos_f[:, column], alarm_false_rate), model.shift.dtype)
     mon = fit_monitor_from_features(pos_f, neg_f, features=features, l2=l2, dtype=model.shift.dtype, feature_set=feature_set)
     info = mon.info.replace(folds=jnp.asarray(folds, jnp.int32), num_refits=int(num_refits),

@@ -16,7 +16,9 @@ thesis column):
 ``"goal"``, the thesis' two and the goal log-likelihood (beyond the thesis):
     log N(x_T; goal)                                 how likely the last keyframe is as the end
                                                      of a success
-``"all"``, the five predictive columns and the goal log-likelihood.
+``"goal_dims"``, the thesis' two and the goal log-likelihood split by dimension (D columns):
+    log N(x_T,d; goal_d)                             how likely each coordinate of the end is
+``"all"``, every column: the five predictive ones, the goal log-likelihood and its D parts.
 
 The progress-aware deviation follows Park et al. (ICRA 2016, "Multimodal execution
 monitoring for anomaly detection during robot manipulation"): how likely a keyframe should
@@ -31,7 +33,14 @@ keyframes get one full-covariance Gaussian in the model's standardised units (``
 shrunk toward the identity with ``GOAL_PRIOR_COUNT`` pseudo-observations, as the Gaussian
 HMM's covariance prior is), and every keyframe is scored under it, so a prefix's column is
 its own last keyframe's. The HMM's end states spread over the last stretch of the path; this
-density sees only the ends. A ``Reference`` holds what a feature set fits on positives.
+density sees only the ends. Its parts by dimension, log N(z_d; m_d, C_dd) (the goal's
+marginals; their sum is the log-density of the diagonal Gaussian), let the classifier learn
+which coordinates define the goal: a fold model's goal is fitted on few demonstrations whose
+ends may agree in every coordinate, so one joint density weighs a coordinate that varies
+between demonstrations (e.g. the end velocity) like one that does not (the end position);
+the out-of-fold features the classifier is fitted on show the difference. Sets with these
+columns have 2 + D or 6 + D of them (``feature_names(set, dim)``). A ``Reference`` holds what
+a feature set fits on positives.
 """
 
 from __future__ import annotations
@@ -46,18 +55,21 @@ from flax import struct
 from cflow_jax import inference
 from cflow_jax._validation import as_demos, check_feature_dim
 from cflow_jax.data.demos import Demos
-from cflow_jax.emissions.gaussian import GaussianParams, gaussian_log_prob, weighted_moments
 from cflow_jax.hmm import HMM, emission_log_likes, score_batched, scoring_model
+from cflow_jax.monitoring_goal import GOAL_PRIOR_COUNT, GoalModel, fit_goal_standardised, goal_dimension_log_likelihoods, goal_log_likelihood
 
 Array = jax.Array
 
 __all__ = [
     "FEATURE_SETS",
+    "GOAL_PRIOR_COUNT",
     "GoalModel",
     "ProgressModel",
     "Reference",
     "check_feature_set",
+    "GOAL_DIMENSIONS",
     "feature_names",
+    "num_columns",
     "features_of",
     "features_core",
     "fit_goal",
@@ -70,13 +82,16 @@ __all__ = [
 
 _THESIS = ("log_likelihood_per_keyframe", "log_terminal_probability")
 _PREDICTIVE = _THESIS + ("min_predictive_log_likelihood", "last_predictive_log_likelihood", "progress_deviation")
+GOAL_DIMENSIONS = "goal_log_likelihood_by_dimension"
+"""Stands for D columns in ``FEATURE_SETS``, "goal_log_likelihood_0" .. "_{D-1}"."""
 FEATURE_SETS: dict[str, tuple[str, ...]] = {
     "thesis": _THESIS,
     "predictive": _PREDICTIVE,
     "goal": _THESIS + ("goal_log_likelihood",),
-    "all": _PREDICTIVE + ("goal_log_likelihood",),
+    "goal_dims": _THESIS + (GOAL_DIMENSIONS,),
+    "all": _PREDICTIVE + ("goal_log_likelihood", GOAL_DIMENSIONS),
 }
-"""Column names of every feature set."""
+"""Column names of every feature set (``GOAL_DIMENSIONS``: one column per data dimension)."""
 
 PRIOR_COUNT = 1.0
 """Pseudo-observations that shrink each state's expectation toward the pooled one (states a
@@ -85,19 +100,31 @@ training positive barely visits borrow the pooled mean and spread)."""
 MIN_SPREAD = 1e-2
 """Floor of sigma_k (nats): a state whose training keyframes all score alike still has a spread."""
 
-GOAL_PRIOR_COUNT = 1.0
-"""Pseudo-observations of an identity covariance (standardised units) in the goal Gaussian."""
-
-
 def check_feature_set(feature_set) -> str:
     if feature_set not in FEATURE_SETS:
         raise ValueError(f"feature_set must be one of {sorted(FEATURE_SETS)}; got {feature_set!r}")
     return feature_set
 
 
-def feature_names(feature_set: str) -> tuple[str, ...]:
-    """The column names of a feature set."""
-    return FEATURE_SETS[check_feature_set(feature_set)]
+def feature_names(feature_set: str, dim: int | None = None) -> tuple[str, ...]:
+    """The column names of a feature set for data of dimension ``dim`` (needed by the sets
+    with ``GOAL_DIMENSIONS``, whose D columns are "goal_log_likelihood_0" .. "_{D-1}")."""
+    names = FEATURE_SETS[check_feature_set(feature_set)]
+    if GOAL_DIMENSIONS not in names:
+        return names
+    if dim is None or dim < 1:
+        raise ValueError(f"feature set {feature_set!r} has one column per data dimension: give dim >= 1; got {dim!r}")
+    i = names.index(GOAL_DIMENSIONS)
+    return names[:i] + tuple(f"goal_log_likelihood_{d}" for d in range(dim)) + names[i + 1:]
+
+
+def num_columns(feature_set: str, dim: int) -> int:
+    """How many columns a feature set has for data of dimension ``dim``."""
+    return len(feature_names(feature_set, dim))
+
+
+def needs_goal_dims(feature_set: str) -> bool:
+    return GOAL_DIMENSIONS in FEATURE_SETS[feature_set]
 
 
 def needs_progress(feature_set: str) -> bool:
@@ -105,7 +132,8 @@ def needs_progress(feature_set: str) -> bool:
 
 
 def needs_goal(feature_set: str) -> bool:
-    return "goal_log_likelihood" in FEATURE_SETS[feature_set]
+    """Whether the set has a column of the goal Gaussian (whole or by dimension)."""
+    return "goal_log_likelihood" in FEATURE_SETS[feature_set] or needs_goal_dims(feature_set)
 
 
 def needs_reference(feature_set: str) -> bool:
@@ -122,17 +150,6 @@ class ProgressModel:
 
     mean: Array
     spread: Array
-
-
-@struct.dataclass
-class GoalModel:
-    """A Gaussian of the last keyframe of a success, in the model's standardised units.
-
-    mean: (D,); scale_tril: (D, D) lower Cholesky factor of the covariance.
-    """
-
-    mean: Array
-    scale_tril: Array
 
 
 @struct.dataclass
@@ -190,21 +207,12 @@ def fit_progress(model: HMM, positives) -> ProgressModel:
     return _fit_progress(scoring_model(model), prepare(model, positives))
 
 
-@jax.jit
-def _fit_goal(model: HMM, demos: Demos) -> GoalModel:
-    last = jnp.take_along_axis(demos.x, (demos.lengths - 1)[:, None, None], axis=1)[:, 0]
-    z = (last - model.shift) / model.scale  # (R, D)
-    d = z.shape[1]
-    unused = GaussianParams(means=jnp.zeros((1, d), z.dtype), scale_trils=jnp.eye(d, dtype=z.dtype)[None])  # every end is "reached"
-    one = weighted_moments(z, jnp.ones((z.shape[0], 1), z.dtype), 0.0, GOAL_PRIOR_COUNT, unused)  # the Gaussian HMM's M-step, K = 1
-    return GoalModel(mean=one.means[0], scale_tril=one.scale_trils[0])
-
-
 def fit_goal(model: HMM, positives) -> GoalModel:
     """The goal Gaussian of the positives' last keyframes (R, D), standardised by the model:
     mean and covariance (S + GOAL_PRIOR_COUNT I) / (R + GOAL_PRIOR_COUNT), S the scatter
     about the mean. positives: Demos (R, T_max, D) or a list of (T_i, D) arrays. -> GoalModel."""
-    return _fit_goal(scoring_model(model), prepare(model, positives))
+    scored = scoring_model(model)
+    return fit_goal_standardised(scored.shift, scored.scale, prepare(model, positives))
 
 
 def fit_reference(model: HMM, positives, feature_set: str) -> Reference | None:
@@ -215,12 +223,6 @@ def fit_reference(model: HMM, positives, feature_set: str) -> Reference | None:
         progress=fit_progress(model, positives) if needs_progress(feature_set) else None,
         goal=fit_goal(model, positives) if needs_goal(feature_set) else None,
     )
-
-
-def _goal_log_likelihood(model: HMM, goal: GoalModel, x: Array) -> Array:
-    """log N(x; goal) in data units for every keyframe. (R, T, D) -> (R, T)."""
-    z = (x - model.shift) / model.scale
-    return gaussian_log_prob(goal.mean[None], goal.scale_tril[None], z)[..., 0] - jnp.sum(jnp.log(model.scale))
 
 
 def _cummin(a: Array) -> Array:
@@ -256,9 +258,13 @@ def prefix_features_of(model: HMM, reference: Reference | None, demos: Demos, fe
             jnp.where(valid, c, jnp.take_along_axis(c, last_index, axis=1)),
             _cummin(jnp.where(valid, z, big)),
         ]
-    if needs_goal(feature_set):
-        g = _goal_log_likelihood(model, reference.goal, demos.x)
+    if "goal_log_likelihood" in FEATURE_SETS[feature_set]:
+        g = goal_log_likelihood(model.shift, model.scale, reference.goal, demos.x)
         columns.append(jnp.where(valid, g, jnp.take_along_axis(g, last_index, axis=1)))
+    if needs_goal_dims(feature_set):
+        g = goal_dimension_log_likelihoods(model.shift, model.scale, reference.goal, demos.x)
+        held = jnp.where(valid[..., None], g, jnp.take_along_axis(g, last_index[..., None], axis=1))
+        columns += list(jnp.moveaxis(held, -1, 0))
     return jnp.stack(columns, axis=-1)
 
 
@@ -286,7 +292,8 @@ def monitor_features(model: HMM, demos, feature_set: str = "thesis", reference=N
     log sum_k p(s_T = k | x) end_k (log space: float32 equals float64 to 1e-3 relative
     down to -700). "predictive" (F = 5) adds the min and last predictive log-likelihood and
     the progress-aware deviation; "goal" (F = 3) adds the goal log-likelihood of the last
-    keyframe to the thesis' two; "all" (F = 6) is "predictive" and the goal. What those fit
+    keyframe to the thesis' two; "goal_dims" (F = 2 + D) the goal log-likelihood of each
+    coordinate of the last keyframe instead; "all" (F = 6 + D) every column. What those fit
     on positives (a ``Reference``: per-state expectations, the goal Gaussian) defaults to
     ``fit_reference(model, demos, feature_set)``: pass the one fitted on the training
     positives (a Monitor does) to score new executions.

@@ -24,7 +24,7 @@ import numpy as np
 
 from cflow_jax.data.demos import Demos
 from cflow_jax.fitted_monitor import Monitor
-from cflow_jax.monitoring_features import FEATURE_SETS, prefix_features_of, prepare
+from cflow_jax.monitoring_features import feature_names, prefix_features_of, prepare
 
 Array = jax.Array
 
@@ -120,7 +120,7 @@ def monitor_online(*args) -> OnlineResult:
     else:
         monitor_used = monitor
     features = prefix_scoring_features(monitor_used, demos).astype(monitor.weights.dtype)
-    names = FEATURE_SETS[monitor.feature_set]
+    names = feature_names(monitor.feature_set, model.num_features)
     level = monitor.alarm_level
     if "progress_deviation" in names and level is not None:
         deviation = features[..., names.index("progress_deviation")]

@@ -227,7 +227,9 @@ plt.show()
 #
 # Beyond the thesis' two features, `feature_set="goal"` adds the **goal log-likelihood**: how likely
 # the execution's last keyframe is under a Gaussian of where the training successes ended;
-# `"predictive"` adds three that localise a deviation along the way, `"all"` both. A feature that does
+# `"goal_dims"` gives the same by coordinate (one column per dimension, so the classifier learns
+# which coordinates define the goal: here the end position, not the end velocity);
+# `"predictive"` adds three that localise a deviation along the way, `"all"` every column. A feature that does
 # not separate this kind of failure still gets a weight fitted on two demonstrations, so
 # `feature_set="auto"` (the default of a cross-fitted monitor) chooses: it cross-fits once on every
 # column and scores each candidate set's classifier on the out-of-fold features of a demonstration it

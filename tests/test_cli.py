@@ -69,11 +69,12 @@ def test_a_saved_monitor_scores_new_files(demo_files, capsys):
     d = demo_files
     assert _fit_cli(d, d / "train.csv", "m") == 0
     args = ["monitor", "--model", str(d / "m"), "--train", str(d / "train.csv"), "--test", str(d / "test.csv"), "--save", str(d / "mon"),
-            "--feature-set", "goal"]
+            "--feature-set", "goal_dims"]  # a set whose width depends on the data, through save, load and score
     assert main(args) == 0
     rows, _, head = _monitor_rows(capsys.readouterr().out)
-    assert head[-1].startswith(f"monitor saved to {d / 'mon'}") and any("'goal' features" in line for line in head)
-    assert cj.load(d / "mon").feature_set == "goal"
+    assert head[-1].startswith(f"monitor saved to {d / 'mon'}") and any("'goal_dims' features" in line for line in head)
+    back = cj.load(d / "mon")
+    assert back.feature_set == "goal_dims" and back.weights.shape == (2 + back.model.num_features,)
     with pytest.raises(SystemExit, match="already exists"):
         main(args)  # refused before fitting
     capsys.readouterr()

@@ -8,6 +8,7 @@ from cflow_jax.experiments.monitor_eval import Decisions, evaluate_family, k_fre
 from cflow_jax.experiments.monitoring import MonitoringProtocol
 from cflow_jax.experiments.monitoring_report import interval, summarize
 from cflow_jax.monitor import fit_monitor_from_features
+from cflow_jax.monitor_feature_choice import CANDIDATES
 
 
 def _features(rng, n, shift):
@@ -149,8 +150,8 @@ def test_auto_feature_set_equals_a_run_with_the_chosen_set():
 
     base = dict(shapes=("Angle",), models=("hmm",), num_states=(3,), repeats=1, near_miss_families=("end_offset",))
     auto = run_unit("Angle", "hmm", 0, MonitoringProtocol(**base, feature_set="auto"))[3]
-    flags = {name: auto[f"end_offset/nm/2d/set_{name}"] for name in ("thesis", "goal", "predictive", "all")}
-    assert sorted(flags.values()) == [0.0, 0.0, 0.0, 1.0]
+    flags = {name: auto[f"end_offset/nm/2d/set_{name}"] for name in CANDIDATES}
+    assert sorted(flags.values()) == [0.0] * (len(CANDIDATES) - 1) + [1.0]
     chosen = max(flags, key=flags.get)
     named = run_unit("Angle", "hmm", 0, MonitoringProtocol(**base, feature_set=chosen))[3]
     for variant in ("in-sample", "cross-fit", "cross-fit-folds"):

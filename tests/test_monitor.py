@@ -101,6 +101,30 @@ def test_2d_classifier_is_class_balanced(rng):
     assert float(mon.decide(np.array([-1.0, -1.0]))) < 0 < float(mon.decide(np.array([1.0, 1.0])))
 
 
+def test_2d_scale_floor_keeps_a_nearly_constant_column_from_deciding(rng):
+    """A column that barely varies in training (here by 1e-3 nat) gets scale MIN_FEATURE_SCALE,
+    so a shift of 0.05 nat in it at test time cannot outvote a column that separates by 4."""
+    from cflow_jax.monitor_classifier import MIN_FEATURE_SCALE
+
+    pos = np.c_[rng.normal(2.0, 1.0, 40), 1e-3 * rng.normal(size=40)]
+    neg = np.c_[rng.normal(-2.0, 1.0, 40), 1e-3 * rng.normal(size=40) - 2e-3]
+    mon = fit_monitor_from_features(pos, neg, features="2d")
+    np.testing.assert_allclose(np.asarray(mon.feature_scale)[1], MIN_FEATURE_SCALE)
+    assert float(np.asarray(mon.feature_scale)[0]) > 1.0  # a column that varies keeps its own spread
+    shifted = np.array([[2.0, -0.05], [-2.0, 0.05]])  # the quiet column moved against the class
+    assert list(np.asarray(mon.decide(shifted)) >= 0) == [True, False]
+
+
+def test_fit_monitor_from_features_needs_the_name_of_a_set_by_dimension(rng):
+    pos, neg = rng.normal(1.0, size=(10, 6)), rng.normal(-1.0, size=(10, 6))
+    with pytest.raises(ValueError, match="name the set, feature_set='goal_dims'"):
+        fit_monitor_from_features(pos, neg)
+    assert fit_monitor_from_features(pos, neg, feature_set="goal_dims").feature_set == "goal_dims"  # D = 4
+    assert fit_monitor_from_features(pos[:, :3], neg[:, :3]).feature_set == "goal"
+    with pytest.raises(ValueError, match="has 6 \\+ D features"):
+        fit_monitor_from_features(pos, neg, feature_set="all")
+
+
 # ----------------------------------------------------------------- on a fitted model
 
 

@@ -7,25 +7,27 @@ import pytest
 
 import cflow_jax as cj
 from cflow_jax.monitor_feature_choice import CANDIDATES, choose_feature_set, columns
-from cflow_jax.monitoring_features import FEATURE_SETS
+from cflow_jax.monitoring_features import feature_names
 from test_monitor import CONFIG, skill_sets
 
 
 def _features(rng, informative: list[int], n=24):
-    """(2n, 6) noise features of 2 folds; the informative columns separate the classes."""
+    """(2n, 6 + 2) noise features of 2 folds (the columns of "all" for D = 2); the informative
+    columns separate the classes."""
     labels = np.r_[np.ones(n, bool), np.zeros(n, bool)]
-    f = rng.normal(size=(2 * n, 6))
+    f = rng.normal(size=(2 * n, 8))
     f[:, informative] += np.where(labels, 4.0, -4.0)[:, None]
     folds = np.tile(np.r_[np.zeros(n // 2, int), np.ones(n // 2, int)], 2)
     return f, labels, folds
 
 
 def test_columns_name_every_set_inside_all():
-    for name in CANDIDATES:
-        assert [FEATURE_SETS["all"][i] for i in columns(name)] == list(FEATURE_SETS[name])
+    for dim in (1, 4):
+        for name in CANDIDATES:
+            assert [feature_names("all", dim)[i] for i in columns(name, dim)] == list(feature_names(name, dim))
 
 
-@pytest.mark.parametrize("informative, want", [([5], "goal"), ([0, 1], "thesis"), ([4], "predictive")])
+@pytest.mark.parametrize("informative, want", [([5], "goal"), ([0, 1], "thesis"), ([4], "predictive"), ([7], "goal_dims")])
 def test_the_set_holding_the_separating_column_wins_and_ties_keep_the_smaller(informative, want):
     f, y, folds = _features(np.random.default_rng(0), informative)
     choice = choose_feature_set(f, y, folds, l2=1e-2, dtype=None)
@@ -38,8 +40,8 @@ def test_choice_needs_two_folds_with_both_classes():
     f, y, _ = _features(np.random.default_rng(1), [5])
     with pytest.raises(ValueError, match="at least two demonstration folds"):
         choose_feature_set(f, y, np.zeros(len(y), int), l2=1e-2, dtype=None)
-    with pytest.raises(ValueError, match="columns of 'all'"):
-        choose_feature_set(f[:, :5], y, np.zeros(len(y), int), l2=1e-2, dtype=None)
+    with pytest.raises(ValueError, match="features of 'all' have 6 \\+ D columns"):
+        choose_feature_set(f[:, :6], y, np.zeros(len(y), int), l2=1e-2, dtype=None)
 
 
 @pytest.fixture(scope="module")

@@ -84,15 +84,16 @@ class FeatureJitTest(chex.TestCase):
             progress = mf.fit_reference(model, train, fs)
             f = self.variant(mf.features_of, static_argnames="feature_set")(model, progress, demos, feature_set=fs)
             p = self.variant(mf.prefix_features_of, static_argnames="feature_set")(model, progress, demos, feature_set=fs)
-            chex.assert_shape(f, (len(train), len(FEATURE_SETS[fs])))
-            chex.assert_shape(p, (len(train), demos.x.shape[1], len(FEATURE_SETS[fs])))
+            width = mf.num_columns(fs, model.num_features)
+            chex.assert_shape(f, (len(train), width))
+            chex.assert_shape(p, (len(train), demos.x.shape[1], width))
             chex.assert_tree_all_finite((f, p))
             np.testing.assert_allclose(np.asarray(f), np.asarray(mf.features_of(model, progress, demos, fs)), rtol=1e-6)
             last = np.asarray(p)[np.arange(len(train)), np.asarray(demos.lengths) - 1]
             np.testing.assert_allclose(last, np.asarray(f), rtol=1e-6)
 
 
-@pytest.mark.parametrize("feature_set", ["thesis", "all"])  # "all" holds every column of "predictive" and "goal" (tested above)
+@pytest.mark.parametrize("feature_set", ["thesis", "all"])  # "all" holds every column of every set (tested above)
 @pytest.mark.parametrize("predict_with", ["in-sample", "folds", "full", "calibrated"])
 def test_online_prefix_features_equal_offline_features_of_the_prefix(data, feature_set, predict_with):
     model = data["model"]
@@ -101,7 +102,7 @@ def test_online_prefix_features_equal_offline_features_of_the_prefix(data, featu
     demos = data["test"].concatenate(data["test_nm"])
     res = cj.monitor_online(mon, demos)
     feats, lengths = np.asarray(res.features), np.asarray(demos.lengths)
-    assert feats.shape == (len(demos), demos.max_length, len(FEATURE_SETS[feature_set]))
+    assert feats.shape == (len(demos), demos.max_length, mf.num_columns(feature_set, model.num_features))
     seqs = demos.to_sequences()
     for t in range(1, demos.max_length + 1):
         rows = np.flatnonzero(lengths >= t)
@@ -158,13 +159,39 @@ def test_goal_gaussian_and_column_by_hand(data):
     np.testing.assert_allclose(np.asarray(goal.mean), mu, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(goal.scale_tril) @ np.asarray(goal.scale_tril).T, cov, rtol=1e-4, atol=1e-6)
     f = np.asarray(cj.monitor_features(model, test, "all", mf.fit_reference(model, train, "all")))
-    assert f.shape == (len(test), 6)
+    assert f.shape == (len(test), 6 + 2)
     density = multivariate_normal(shift + scale * mu, np.diag(scale) @ cov @ np.diag(scale))  # the goal in data units
     want = [density.logpdf(s[-1]) for s in test.to_sequences()]
     np.testing.assert_allclose(f[:, 5], want, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(f[:, :5], np.asarray(cj.monitor_features(model, test, "predictive", mf.fit_reference(model, train, "predictive"))), rtol=1e-6)
     g = np.asarray(cj.monitor_features(model, test, "goal", mf.fit_reference(model, train, "goal")))
     np.testing.assert_allclose(g, f[:, [0, 1, 5]], rtol=1e-6)
+    # by dimension: each coordinate of the end under the goal's marginal, in data units
+    sd = scale * np.sqrt(np.diag(cov))
+    ends_test = np.stack([s[-1] for s in test.to_sequences()]).astype(np.float64)
+    want_dims = -0.5 * (((ends_test - shift - scale * mu) / sd) ** 2 + np.log(2 * np.pi * sd**2))
+    np.testing.assert_allclose(f[:, 6:], want_dims, rtol=1e-4, atol=1e-4)
+    dims = np.asarray(cj.monitor_features(model, test, "goal_dims", mf.fit_reference(model, train, "goal_dims")))
+    np.testing.assert_allclose(dims, f[:, [0, 1, 6, 7]], rtol=1e-6)
+    assert mf.feature_names("goal_dims", 2)[2:] == ("goal_log_likelihood_0", "goal_log_likelihood_1")
+
+
+def test_goal_columns_by_dimension_sum_to_a_diagonal_goal(data):
+    """With a diagonal goal covariance the parts by dimension add up to the joint goal column."""
+    model, test = data["model"], data["test"]
+    goal = mf.GoalModel(mean=jax.numpy.asarray([0.3, -0.2]), scale_tril=jax.numpy.diag(jax.numpy.asarray([0.5, 2.0])))
+    reference = mf.Reference(goal=goal)
+    f = np.asarray(cj.monitor_features(model, test, "all", reference=mf.Reference(progress=mf.fit_progress(model, test), goal=goal)))
+    np.testing.assert_allclose(f[:, 6:].sum(1), f[:, 5], rtol=1e-5)
+    g = np.asarray(cj.monitor_features(model, test, "goal_dims", reference))
+    np.testing.assert_allclose(g[:, 2:], f[:, 6:], rtol=1e-6)
+
+
+def test_sets_by_dimension_need_the_dimension():
+    assert mf.num_columns("goal_dims", 4) == 6 and mf.num_columns("all", 4) == 10 and mf.num_columns("thesis", 4) == 2
+    assert mf.feature_names("goal") == FEATURE_SETS["goal"]  # a fixed-width set needs no dim
+    with pytest.raises(ValueError, match="one column per data dimension"):
+        mf.feature_names("all")
 
 
 def test_goal_column_flags_an_execution_that_ends_beside_the_goal(data):

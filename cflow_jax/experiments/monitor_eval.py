@@ -30,7 +30,7 @@ smaller K): out-of-fold for the cross-fitted variants, in-sample for the thesis'
 A model that failed to fit (features None or not finite) is a monitor that calls every
 sequence a success (constant decisions 1).
 
-With ``choose`` (the "auto" feature set) the features hold every column of "all"; each 2-D
+With ``feature_set="auto"`` the features hold every column of "all"; each 2-D
 monitor keeps the columns of the set ``choose_feature_set`` picks on the out-of-fold
 training features (one choice per K and negatives, used by all three variants), and the
 metric ``.../set_<name>`` is 1 for the chosen set (its mean: how often it was chosen).
@@ -45,7 +45,7 @@ import numpy as np
 from cflow_jax import metrics
 from cflow_jax.monitor import fit_monitor_from_features
 from cflow_jax.monitor_classifier import DEFAULT_L2
-from cflow_jax.monitor_feature_choice import CANDIDATES, choose_feature_set, columns
+from cflow_jax.monitor_feature_choice import AUTO, CANDIDATES, choose_feature_set, columns, dim_of
 
 VARIANTS = ("in-sample", "cross-fit", "cross-fit-folds")
 NEGATIVES = ("nm", "reversed")
@@ -68,15 +68,17 @@ def _usable(*arrays) -> bool:
     return all(a is not None and np.all(np.isfinite(a)) for a in arrays)
 
 
-def monitor_decisions(train_pos, train_neg, test_features: Sequence, kind: str, num_test: int) -> Decisions:
-    """Fits a ``kind`` ("1d" / "2d") monitor on (R_pos, 2) and (R_neg, 2) training features and
-    returns its decisions on the test features, averaged over ``test_features`` (a list of
-    (num_test, 2) arrays, e.g. one per fold model; one array for the full model)."""
+def monitor_decisions(train_pos, train_neg, test_features: Sequence, kind: str, num_test: int, feature_set: str = "thesis") -> Decisions:
+    """Fits a ``kind`` ("1d" / "2d") monitor on (R_pos, F) and (R_neg, F) training features of
+    ``feature_set`` and returns its decisions on the test features, averaged over
+    ``test_features`` (a list of (num_test, F) arrays, e.g. one per fold model; one array for
+    the full model)."""
     if not _usable(train_pos, train_neg, *test_features):
         return Decisions(np.ones(num_test), np.zeros(0), np.zeros(0, bool), True)
     if kind == "1d":  # the thesis score: the first two features, whatever the set
         train_pos, train_neg, test_features = train_pos[:, :2], train_neg[:, :2], [f[:, :2] for f in test_features]
-    mon = fit_monitor_from_features(train_pos, train_neg, features=kind)
+        feature_set = "thesis"
+    mon = fit_monitor_from_features(train_pos, train_neg, features=kind, feature_set=feature_set)
     test = np.mean([np.asarray(mon.decide(f), np.float64) for f in test_features], axis=0)
     train = np.asarray(mon.decide(np.concatenate([train_pos, train_neg])), np.float64)
     labels = np.r_[np.ones(len(train_pos), bool), np.zeros(len(train_neg), bool)]
@@ -125,7 +127,7 @@ def _chosen_columns(oof: dict | None, folds: list, neg_name: str, k) -> tuple[st
     fold_ids = np.concatenate([np.full(len(f[name][k]), i) for name in ("pos", neg_name) for i, f in enumerate(folds)])
     labels = np.r_[np.ones(len(pos), bool), np.zeros(len(neg), bool)]
     chosen = choose_feature_set(np.concatenate([pos, neg]), labels, fold_ids, l2=DEFAULT_L2, dtype=None, fallback="thesis").chosen
-    return chosen, columns(chosen)
+    return chosen, columns(chosen, dim_of(pos.shape[1]))
 
 
 def _select(source: dict, k, cols) -> dict:
@@ -137,13 +139,14 @@ def _select(source: dict, k, cols) -> dict:
 
 
 def evaluate_family(family: str, full: dict, oof: dict | None, folds: list, num_states: Sequence[int], num_test: tuple[int, int],
-                    choose: bool = False) -> dict:
+                    feature_set: str = "thesis") -> dict:
     """Every monitor of one near-miss family: {row: {metric name: value}}, rows = each K and K_FREE.
 
     full / oof: {name: {K: (R, 2) features or None}} with names "pos", "reversed",
     "nm/<family>" (training sets; oof = out-of-fold, None without cross-fitting) and, in
     ``full`` and in each of ``folds`` (the fold models' features), "test/pos" and
-    "test/nm/<family>". num_test: (test successes, test near-misses).
+    "test/nm/<family>". num_test: (test successes, test near-misses). feature_set: the set
+    the features hold, or "auto" (they hold "all"; each 2-D monitor chooses its set).
     Metric names: "<family>/<negatives>/<features>/<variant>/<score>".
     """
     y_true = np.r_[np.ones(num_test[0], bool), np.zeros(num_test[1], bool)]
@@ -159,19 +162,20 @@ def evaluate_family(family: str, full: dict, oof: dict | None, folds: list, num_
         for feat in FEATURES:
             by_variant: dict = {v: {} for v in VARIANTS}
             for k in num_states:
-                full_k, oof_k, folds_k = full, oof, folds
-                if choose:
-                    chosen, cols = _chosen_columns(oof, folds, neg_name, k) if feat == "2d" else ("thesis", columns("thesis"))
+                full_k, oof_k, folds_k, chosen = full, oof, folds, feature_set
+                if feature_set == AUTO:
+                    # a "1d" monitor cuts its thesis columns itself
+                    chosen, cols = _chosen_columns(oof, folds, neg_name, k) if feat == "2d" else ("thesis", None)
                     full_k, folds_k = _select(full, k, cols), [_select(f, k, cols) for f in folds]
                     oof_k = None if oof is None else _select(oof, k, cols)
                     for name in CANDIDATES:
                         rows[k][f"{family}/{neg}/{feat}/set_{name}"] = float(name == chosen)
                 full_test = [test_set(full_k, k)]
-                by_variant["in-sample"][k] = monitor_decisions(full_k["pos"][k], full_k[neg_name][k], full_test, feat, n)
+                by_variant["in-sample"][k] = monitor_decisions(full_k["pos"][k], full_k[neg_name][k], full_test, feat, n, chosen)
                 if oof_k is not None:
-                    by_variant["cross-fit"][k] = monitor_decisions(oof_k["pos"][k], oof_k[neg_name][k], full_test, feat, n)
+                    by_variant["cross-fit"][k] = monitor_decisions(oof_k["pos"][k], oof_k[neg_name][k], full_test, feat, n, chosen)
                     fold_tests = [test_set(f, k) for f in folds_k]
-                    by_variant["cross-fit-folds"][k] = monitor_decisions(oof_k["pos"][k], oof_k[neg_name][k], fold_tests, feat, n)
+                    by_variant["cross-fit-folds"][k] = monitor_decisions(oof_k["pos"][k], oof_k[neg_name][k], fold_tests, feat, n, chosen)
             for variant, by_k in by_variant.items():
                 if not by_k:
                     continue

@@ -176,7 +176,7 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
         records[row] = {"failed": bool(all(fitted.models[k] is None for k in num_states))}
     for family in families:
         num_test = (len(test.success), len(test_nm[family]))
-        for row, values in evaluate_family(family, full, oof, folds, num_states, num_test, choose=protocol.feature_set == AUTO).items():
+        for row, values in evaluate_family(family, full, oof, folds, num_states, num_test, feature_set=protocol.feature_set).items():
             records[row].update(values)
     return records
 
