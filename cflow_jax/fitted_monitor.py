@@ -59,9 +59,10 @@ class Monitor:
     """A fitted success / failure classifier on monitoring features.
 
     kind: "1d" (threshold on f_1 + f_2) or "2d" (logistic regression on standardised features).
-    weights: (F,), bias: (), feature_mean: (F,), feature_scale: (F,):
-        decision = ((f - feature_mean) / feature_scale) @ weights + bias; success iff decision >= 0.
-        For "1d" weights = (1, 1), mean 0, scale 1 and bias = -threshold.
+    weights: (F,), bias: (), feature_mean: (F,), feature_scale: (F,), feature_low / feature_high:
+        (F,) the training range of each feature, or None (no clip; "1d"):
+        decision = ((clip(f, low, high) - feature_mean) / feature_scale) @ weights + bias;
+        success iff decision >= 0. For "1d" weights = (1, 1), mean 0, scale 1 and bias = -threshold.
     info: MonitorFitInfo, or None.
     feature_set: the features it classifies (a name of ``FEATURE_SETS``).
     model: the model it was fitted for (None from ``fit_monitor_from_features``).
@@ -88,6 +89,8 @@ class Monitor:
     predict_with: str = struct.field(pytree_node=False, default="full")
     calibration: Any = None
     alarm_level: Any = None
+    feature_low: Any = None
+    feature_high: Any = None
 
     @property
     def threshold(self) -> float:
@@ -99,6 +102,8 @@ class Monitor:
     def decide(self, features) -> Array:
         """Decision values from features. (..., F) -> (...); >= 0 means success."""
         f = jnp.asarray(features)
+        if self.feature_low is not None:
+            f = jnp.clip(f, self.feature_low, self.feature_high)
         z = (f - self.feature_mean) / self.feature_scale
         return z @ self.weights + self.bias
 
@@ -131,8 +136,8 @@ class Monitor:
     def scoring_features(self, *args) -> Array:
         """The features its decision is made on. -> (R, F).
 
-        "folds": the mean of the fold models' features (decisions are linear in features,
-        so deciding on the mean equals averaging the folds' decisions); "calibrated": the
+        "folds": the mean of the fold models' features (for a rule that does not clip, its
+        decision is the mean of the folds' decisions); "calibrated": the
         model's features minus ``calibration``; "full": the model's features.
         """
         model, demos = self._model_and_demos(args)

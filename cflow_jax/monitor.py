@@ -16,7 +16,7 @@ Beyond the thesis:
 * **Predicting with the fold models** (``predict_with="folds"``, the default when
   cross-fitted): the classifier was fitted on features of fold models (trained on fewer
   demos), so the full model's features are shifted against it; the monitor keeps the fold
-  models and scores a new execution with every one of them, averaging their decisions.
+  models and scores a new execution with every one of them, deciding on their mean features.
   ``"full"`` scores with the full model (the behaviour before), ``"calibrated"`` with the
   full model's features shifted by their mean difference to the fold models' on the
   positives both were trained on. Measured on held-out LASA near-misses

@@ -31,7 +31,7 @@ from cflow_jax.monitoring_features import GoalModel, ProgressModel, Reference
 __all__ = ["is_monitor", "is_monitor_checkpoint", "load_monitor", "save_monitor"]
 
 KINDS = ("monitor", "kfree_monitor")
-_RULE = ("weights", "bias", "feature_mean", "feature_scale", "calibration", "alarm_level")
+_RULE = ("weights", "bias", "feature_mean", "feature_scale", "feature_low", "feature_high", "calibration", "alarm_level")
 
 
 def is_monitor(obj) -> bool:

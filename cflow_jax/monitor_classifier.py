@@ -7,7 +7,13 @@ decision >= 0 meaning success:
           against a threshold, picked to maximise the training macro-F1 among the midpoints
           between sorted unique training scores; w = (1, 1), mean 0, scale 1, b = -threshold.
 ``"2d"``  L2-penalised, class-balanced logistic regression on the standardised features
-          (any F, not only two), fitted by damped Newton steps in jax.
+          (any F, not only two), fitted by damped Newton steps in jax. It decides on each
+          feature clipped to the range of its training rows: a linear rule fitted on a few
+          demonstrations should not extrapolate. A column whose spread the training
+          demonstrations understate (on LASA the end velocity's log-likelihood under the
+          goal, two demonstrations against five new ones) can otherwise reach tens of
+          standardised units at test time and outvote the columns that separate; clipped,
+          it counts at most as much as on the rows the weights were fitted on.
 """
 
 from __future__ import annotations
@@ -38,12 +44,23 @@ _STEP_SIZES = 2.0 ** -np.arange(16)
 
 
 class LinearRule(NamedTuple):
-    """decision = ((f - mean) / scale) @ weights + bias. Shapes (F,), (), (F,), (F,)."""
+    """decision = ((clip(f, low, high) - mean) / scale) @ weights + bias. Shapes (F,), (), (F,),
+    (F,), and low / high (F,) the training range of each feature ("2d"; None for "1d": no clip)."""
 
     weights: Array
     bias: Array
     mean: Array
     scale: Array
+    low: Array | None = None
+    high: Array | None = None
+
+    def decide(self, features) -> np.ndarray:
+        """Decision values of (N, F) features, in float64 numpy. -> (N,)."""
+        f = np.asarray(features, np.float64)
+        if self.low is not None:
+            f = np.clip(f, np.asarray(self.low, np.float64), np.asarray(self.high, np.float64))
+        z = (f - np.asarray(self.mean, np.float64)) / np.asarray(self.scale, np.float64)
+        return z @ np.asarray(self.weights, np.float64) + float(self.bias)
 
 
 def fit_threshold(scores: np.ndarray, labels: np.ndarray) -> float:
@@ -110,4 +127,5 @@ def fit_rule(kind: str, features: np.ndarray, labels: np.ndarray, l2: float, dty
     scale = np.maximum(std, MIN_FEATURE_SCALE)
     z = jnp.asarray((features - mean) / scale, dtype)
     theta = fit_logistic(z, jnp.asarray(labels), jnp.asarray(l2, dtype))
-    return LinearRule(theta[:num_features], theta[num_features], jnp.asarray(mean, dtype), jnp.asarray(scale, dtype))
+    return LinearRule(theta[:num_features], theta[num_features], jnp.asarray(mean, dtype), jnp.asarray(scale, dtype),
+                      jnp.asarray(features.min(axis=0), dtype), jnp.asarray(features.max(axis=0), dtype))

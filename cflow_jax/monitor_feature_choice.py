@@ -57,9 +57,7 @@ def _nested_decisions(features: np.ndarray, labels: np.ndarray, folds: np.ndarra
         train = ~held
         if labels[train].all() or not labels[train].any():
             continue  # the other folds lack a class: this fold cannot be judged
-        rule = fit_rule("2d", features[train], labels[train], l2, dtype)
-        z = (features[held] - np.asarray(rule.mean, np.float64)) / np.asarray(rule.scale, np.float64)
-        out[held] = z @ np.asarray(rule.weights, np.float64) + float(rule.bias)
+        out[held] = fit_rule("2d", features[train], labels[train], l2, dtype).decide(features[held])
     return out
 
 

@@ -90,7 +90,8 @@ def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", 
         )
     dtype = jnp.zeros(()).dtype if dtype is None else dtype
     rule = fit_rule(features, train_features, labels, l2, dtype)
-    mon = Monitor(kind=features, weights=rule.weights, bias=rule.bias, feature_mean=rule.mean, feature_scale=rule.scale, feature_set=feature_set)
+    mon = Monitor(kind=features, weights=rule.weights, bias=rule.bias, feature_mean=rule.mean, feature_scale=rule.scale,
+                  feature_low=rule.low, feature_high=rule.high, feature_set=feature_set)
     train_f1 = _metrics.macro_f1(labels, np.asarray(mon.decide(jnp.asarray(train_features, dtype))) >= 0)
     info = MonitorFitInfo(
         features=jnp.asarray(train_features, dtype),

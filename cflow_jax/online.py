@@ -129,7 +129,8 @@ def monitor_online(*args) -> OnlineResult:
     # Only the linear rule enters the jitted part: info carries static floats (NaN != NaN
     # would defeat jit's cache) and the models are not needed there.
     rule = Monitor(kind=monitor.kind, weights=monitor.weights, bias=monitor.bias,
-                   feature_mean=monitor.feature_mean, feature_scale=monitor.feature_scale)
+                   feature_mean=monitor.feature_mean, feature_scale=monitor.feature_scale,
+                   feature_low=monitor.feature_low, feature_high=monitor.feature_high)
     result = _online(rule, features, demos.lengths, deviation, jnp.asarray(level, features.dtype))
     if single:
         result = OnlineResult(*(a[0] for a in result))

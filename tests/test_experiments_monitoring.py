@@ -15,12 +15,13 @@ def _features(rng, n, shift):
     return rng.normal(size=(n, 2)) + np.asarray(shift, float)
 
 
-def test_fold_decisions_are_the_mean_of_each_fold_models_decisions(rng):
+def test_fold_decisions_are_the_decisions_on_the_fold_models_mean_features(rng):
     pos, neg = _features(rng, 12, (0, 0)), _features(rng, 12, (-2, -1))
-    tests = [_features(rng, 10, (-1, 0)), _features(rng, 10, (0.5, -0.5))]
+    tests = [_features(rng, 10, (-1, 0)), 3.0 * _features(rng, 10, (0.5, -0.5))]  # some beyond the training range
     mon = fit_monitor_from_features(pos, neg, features="2d")
     got = monitor_decisions(pos, neg, tests, "2d", 10)
-    want = np.mean([np.asarray(mon.decide(t)) for t in tests], axis=0)
+    want = np.asarray(mon.decide(np.mean(tests, axis=0)))  # as Monitor.scoring_features averages the folds
+    assert not np.allclose(want, np.mean([np.asarray(mon.decide(t)) for t in tests], axis=0), atol=1e-3)  # clipping bites
     np.testing.assert_allclose(got.test, want, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(got.train, np.asarray(mon.decide(np.concatenate([pos, neg]))), rtol=1e-5, atol=1e-6)
     assert not got.failed and got.train_labels.sum() == 12

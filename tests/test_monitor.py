@@ -115,6 +115,19 @@ def test_2d_scale_floor_keeps_a_nearly_constant_column_from_deciding(rng):
     assert list(np.asarray(mon.decide(shifted)) >= 0) == [True, False]
 
 
+def test_2d_rule_does_not_extrapolate_beyond_its_training_range(rng):
+    pos = np.c_[rng.normal(2.0, 1.0, 30), rng.normal(0.0, 0.3, 30)]
+    neg = np.c_[rng.normal(-2.0, 1.0, 30), rng.normal(0.0, 0.3, 30)]
+    mon = fit_monitor_from_features(pos, neg, features="2d")
+    train = np.r_[pos, neg]
+    np.testing.assert_allclose(np.asarray(mon.feature_low), train.min(0), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(mon.feature_high), train.max(0), rtol=1e-6)
+    far = np.array([[1.0, -40.0], [1.0, 40.0]])  # the second column far outside anything seen in training
+    at_edge = np.array([[1.0, train[:, 1].min()], [1.0, train[:, 1].max()]])
+    np.testing.assert_allclose(np.asarray(mon.decide(far)), np.asarray(mon.decide(at_edge)), rtol=1e-6)
+    assert np.all(np.asarray(mon.decide(far)) > 0)  # the separating column still decides
+
+
 def test_fit_monitor_from_features_needs_the_name_of_a_set_by_dimension(rng):
     pos, neg = rng.normal(1.0, size=(10, 6)), rng.normal(-1.0, size=(10, 6))
     with pytest.raises(ValueError, match="name the set, feature_set='goal_dims'"):
@@ -197,11 +210,16 @@ def test_cross_fit_uses_out_of_fold_models(data, monkeypatch):
     assert not np.allclose(oof[: len(train)], in_sample, atol=1e-3)
     assert oof[: len(train), 0].mean() < in_sample[:, 0].mean()
 
-    # by default the monitor predicts with its fold models: the mean of their decisions
+    # by default the monitor predicts with its fold models: the decision on their mean features,
+    # each clipped to its training range
     test = data["test"]
     assert mon.predict_with == "folds" and len(mon.fold_models) == 3
-    by_hand = np.mean([np.asarray(mon.decide(cj.monitor_features(m, test))) for m in mon.fold_models], axis=0)
+    mean_features = np.mean([np.asarray(cj.monitor_features(m, test)) for m in mon.fold_models], axis=0)
+    clipped = np.clip(mean_features, oof.min(0), oof.max(0))
+    by_hand = (clipped - np.asarray(mon.feature_mean)) / np.asarray(mon.feature_scale) @ np.asarray(mon.weights) + float(mon.bias)
     np.testing.assert_allclose(np.asarray(mon.decision_function(test)), by_hand, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(mon.feature_low), oof.min(0), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(mon.feature_high), oof.max(0), rtol=1e-6)
     # predict_with="full" predicts with the original model
     full = cj.fit_monitor(model, train, nm, cross_fit=True, groups=(ids, nm_ids), predict_with="full", feature_set="thesis")
     np.testing.assert_allclose(np.asarray(full.decision_function(model, test)), np.asarray(full.decide(cj.monitor_features(model, test))), rtol=1e-6)

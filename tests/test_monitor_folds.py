@@ -20,7 +20,7 @@ def data():
 
 
 @pytest.mark.parametrize("kind", ["1d", "2d"])
-def test_monitor_holds_its_fold_models_and_averages_their_decisions(data, kind):
+def test_monitor_holds_its_fold_models_and_decides_on_their_mean_features(data, kind):
     model, train, ids, test = data["model"], data["train"], data["ids"], data["test"]
     mon = cj.fit_monitor(model, train, data["nm"], features=kind, groups=(ids, data["nm_ids"]))
     assert mon.predict_with == "folds" and len(mon.fold_models) == 3 == mon.info.num_refits
@@ -29,8 +29,10 @@ def test_monitor_holds_its_fold_models_and_averages_their_decisions(data, kind):
         np.testing.assert_allclose(np.asarray(cj.log_likelihood(mon.fold_models[fold], test)),
                                    np.asarray(cj.log_likelihood(by_hand, test)), rtol=1e-5)
     fs = mon.feature_set  # "thesis" for "1d"; the set the cross-fitted "2d" monitor chose
-    decisions = [np.asarray(mon.decide(cj.monitor_features(m, test, fs, r))) for m, r in zip(mon.fold_models, mon.fold_reference)]
-    mean = np.mean(decisions, axis=0)
+    features = [np.asarray(cj.monitor_features(m, test, fs, r)) for m, r in zip(mon.fold_models, mon.fold_reference)]
+    mean = np.asarray(mon.decide(np.mean(features, axis=0)))
+    if kind == "1d":  # the thesis rule does not clip: the mean of the folds' decisions
+        np.testing.assert_allclose(mean, np.mean([np.asarray(mon.decide(f)) for f in features], axis=0), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(mon.decision_function(test)), mean, rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(np.asarray(mon.predict(test)), mean >= 0)
     # ... which is not what the full model would say

@@ -70,16 +70,16 @@ def _usable(*arrays) -> bool:
 
 def monitor_decisions(train_pos, train_neg, test_features: Sequence, kind: str, num_test: int, feature_set: str = "thesis") -> Decisions:
     """Fits a ``kind`` ("1d" / "2d") monitor on (R_pos, F) and (R_neg, F) training features of
-    ``feature_set`` and returns its decisions on the test features, averaged over
-    ``test_features`` (a list of (num_test, F) arrays, e.g. one per fold model; one array for
-    the full model)."""
+    ``feature_set`` and returns its decisions on the mean of ``test_features`` (a list of
+    (num_test, F) arrays, e.g. one per fold model, as ``Monitor.scoring_features`` averages
+    them; one array for the full model)."""
     if not _usable(train_pos, train_neg, *test_features):
         return Decisions(np.ones(num_test), np.zeros(0), np.zeros(0, bool), True)
     if kind == "1d":  # the thesis score: the first two features, whatever the set
         train_pos, train_neg, test_features = train_pos[:, :2], train_neg[:, :2], [f[:, :2] for f in test_features]
         feature_set = "thesis"
     mon = fit_monitor_from_features(train_pos, train_neg, features=kind, feature_set=feature_set)
-    test = np.mean([np.asarray(mon.decide(f), np.float64) for f in test_features], axis=0)
+    test = np.asarray(mon.decide(np.mean(test_features, axis=0)), np.float64)
     train = np.asarray(mon.decide(np.concatenate([train_pos, train_neg])), np.float64)
     labels = np.r_[np.ones(len(train_pos), bool), np.zeros(len(train_neg), bool)]
     return Decisions(test, train, labels, False)
