@@ -62,12 +62,12 @@ Array = jax.Array
 
 __all__ = [
     "FEATURE_SETS",
+    "GOAL_DIMENSIONS",
     "GOAL_PRIOR_COUNT",
     "GoalModel",
     "ProgressModel",
     "Reference",
     "check_feature_set",
-    "GOAL_DIMENSIONS",
     "feature_names",
     "num_columns",
     "features_of",
@@ -99,6 +99,7 @@ training positive barely visits borrow the pooled mean and spread)."""
 
 MIN_SPREAD = 1e-2
 """Floor of sigma_k (nats): a state whose training keyframes all score alike still has a spread."""
+
 
 def check_feature_set(feature_set) -> str:
     if feature_set not in FEATURE_SETS:

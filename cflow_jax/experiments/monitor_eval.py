@@ -142,7 +142,7 @@ def evaluate_family(family: str, full: dict, oof: dict | None, folds: list, num_
                     feature_set: str = "thesis") -> dict:
     """Every monitor of one near-miss family: {row: {metric name: value}}, rows = each K and K_FREE.
 
-    full / oof: {name: {K: (R, 2) features or None}} with names "pos", "reversed",
+    full / oof: {name: {K: (R, F) features or None}} with names "pos", "reversed",
     "nm/<family>" (training sets; oof = out-of-fold, None without cross-fitting) and, in
     ``full`` and in each of ``folds`` (the fold models' features), "test/pos" and
     "test/nm/<family>". num_test: (test successes, test near-misses). feature_set: the set
