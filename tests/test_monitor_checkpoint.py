@@ -32,6 +32,7 @@ def test_monitor_round_trip(data, tmp_path, predict_with, feature_set):
     assert len(back.fold_models) == len(mon.fold_models) == 3
     np.testing.assert_array_equal(np.asarray(back.decision_function(data["test"])), np.asarray(mon.decision_function(data["test"])))
     np.testing.assert_array_equal(np.asarray(back.info.features), np.asarray(mon.info.features))
+    chex.assert_trees_all_equal((back.feature_low, back.feature_high), (mon.feature_low, mon.feature_high))  # the clip travels
     assert back.info.train_macro_f1 == mon.info.train_macro_f1
     online, online_back = cj.monitor_online(mon, data["test"]), cj.monitor_online(back, data["test"])
     np.testing.assert_array_equal(np.asarray(online_back.deviation_alarm), np.asarray(online.deviation_alarm))
@@ -41,6 +42,7 @@ def test_monitor_round_trip(data, tmp_path, predict_with, feature_set):
     cj.save(in_sample, tmp_path / "mon", overwrite=True)
     again = cj.load(tmp_path / "mon")
     assert again.kind == "1d" and again.fold_models is None and again.threshold == in_sample.threshold
+    assert again.feature_low is None and again.feature_high is None  # the thesis rule does not clip
 
 
 def test_kfree_round_trip_and_errors(data, tmp_path):
