@@ -78,7 +78,7 @@ def run_monitor(args, model) -> int:
             key=args.seed,
         )
         features = np.asarray(cj.monitor_features(model, test.demos), np.float64)
-        # What the monitor decides (a cross-fitted one averages its fold models' decisions).
+        # What the monitor decides (a cross-fitted one decides on its fold models' mean features).
         margin = np.asarray(mon.decision_function(test.demos), np.float64)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None

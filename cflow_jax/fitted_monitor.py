@@ -69,8 +69,8 @@ class Monitor:
     reference: the Reference of ``model`` (what its feature set fitted on the training
         positives; None for "thesis").
     fold_models, fold_reference: the cross-fitting fold models and their References (or None).
-    predict_with: "full" (score with ``model``), "folds" (average the fold models'
-        decisions) or "calibrated" (``model``'s features minus ``calibration``).
+    predict_with: "full" (score with ``model``), "folds" (decide on the fold models' mean
+        features) or "calibrated" (``model``'s features minus ``calibration``).
     calibration: (F,) shift for "calibrated", or None.
     alarm_level: () level of the online deviation alarm ("predictive" or "all"), or None.
     """

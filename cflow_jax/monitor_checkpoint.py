@@ -4,7 +4,9 @@ A monitor checkpoint is a directory::
 
     path/
       cflow_jax.json   format, kind "monitor" or "kfree_monitor", the monitor's settings
-      rule.npz         the linear rule, calibration, alarm level, progress expectations and goal Gaussians, fit info
+      rule.npz         the linear rule (with its clip bounds; a monitor saved before they existed
+                       loads without them and decides unclipped), calibration, alarm level,
+                       progress expectations and goal Gaussians, fit info
       model/           its model, a model checkpoint (``cj.save``)
       fold_0/ ...      its fold models, when it predicts with them
       member_K/ ...    (K-free monitor) one monitor checkpoint per K
@@ -26,7 +28,7 @@ from cflow_jax.checkpoint_codec import FORMAT, META_FILE, VERSION
 from cflow_jax._atomic_dir import atomic_directory
 from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
 from cflow_jax.kfree import KFreeMonitor
-from cflow_jax.monitoring_features import GoalModel, ProgressModel, Reference
+from cflow_jax.monitoring_features import GoalModel, ProgressModel, Reference, num_columns
 
 __all__ = ["is_monitor", "is_monitor_checkpoint", "load_monitor", "save_monitor"]
 
@@ -90,6 +92,13 @@ def _read(directory: Path, meta: dict) -> Monitor:
             goal = GoalModel(arrays[f"goal_{i}_mean"], arrays[f"goal_{i}_scale_tril"])
         return None if progress is None and goal is None else Reference(progress=progress, goal=goal)
 
+    model = checkpoint_io.load_tree(directory / "model")
+    width = num_columns(meta["feature_set"], model.num_features)
+    if arrays["weights"].shape[0] != width:  # "all" had 6 columns before it held the goal by coordinate
+        raise ValueError(
+            f"{directory}: the monitor's rule has {arrays['weights'].shape[0]} weights but its feature set "
+            f"{meta['feature_set']!r} has {width} columns in this version: fit the monitor again"
+        )
     folds = tuple(checkpoint_io.load_tree(directory / f"fold_{i}") for i in range(meta["num_folds"])) or None
     info = None
     if meta["info"] is not None:
@@ -98,7 +107,7 @@ def _read(directory: Path, meta: dict) -> Monitor:
                               feature_scores=_scores(meta["info"].get("feature_scores")))
     return Monitor(
         kind=meta["classifier"], **{name: arrays.get(name) for name in _RULE}, info=info,
-        feature_set=meta["feature_set"], model=checkpoint_io.load_tree(directory / "model"), reference=reference(0),
+        feature_set=meta["feature_set"], model=model, reference=reference(0),
         fold_models=folds, fold_reference=None if folds is None else tuple(reference(i + 1) for i in range(len(folds))),
         predict_with=meta["predict_with"],
     )

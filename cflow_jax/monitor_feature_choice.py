@@ -8,7 +8,7 @@ out-of-fold features it was not fitted on: for every fold f, the candidate's cla
 fitted on the features of the other folds' sequences and decides fold f's (nested
 cross-validation: the fold models of the cross-fit serve every candidate, nothing is
 refitted). The candidate with the best pooled macro-F1, then ROC AUC, wins; a tie keeps the
-smaller set (the order of ``CANDIDATES``).
+earlier set in the order of ``CANDIDATES``.
 """
 
 from __future__ import annotations
@@ -25,7 +25,9 @@ __all__ = ["AUTO", "CANDIDATES", "FeatureChoice", "choose_feature_set", "columns
 
 AUTO = "auto"
 CANDIDATES: tuple[str, ...] = ("thesis", "goal", "goal_dims", "predictive", "all")
-"""The sets "auto" chooses among, simplest first (a tie keeps the earlier)."""
+"""The sets "auto" chooses among, in this order (a tie keeps the earlier): the thesis' two, then
+the goal in one column, by coordinate, the predictive set, all. Not by width: "goal_dims" has
+2 + D columns, more than "predictive" for D > 3."""
 _FIXED = len(FEATURE_SETS["all"]) - 1  # the columns of "all" that are not one per dimension
 
 

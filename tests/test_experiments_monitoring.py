@@ -88,6 +88,19 @@ def test_evaluate_family_reports_every_variant_row_and_score(rng):
     assert not any("cross-fit" in m for m in without_cross_fit[2])
 
 
+def test_auto_without_out_of_fold_features_falls_back_to_the_thesis_columns(rng):
+    """Features of every column of "all" (D = 4) and no cross-fitting: "auto" cannot choose, so
+    the monitors are the thesis' own, on the first two columns."""
+    ks = (2,)
+    wide = {name: {k: np.c_[f[k], rng.normal(size=(len(f[k]), 8))] for k in ks}
+            for name, f in _feature_dicts(rng, ks, ["detour"], shift=1.0).items()}
+    rows = evaluate_family("detour", wide, None, [], ks, (10, 10), feature_set="auto")
+    assert rows[2]["detour/nm/2d/set_thesis"] == 1.0
+    thesis_only = {name: {k: f[k][:, :2] for k in ks} for name, f in wide.items()}
+    want = evaluate_family("detour", thesis_only, None, [], ks, (10, 10))
+    assert rows[2]["detour/nm/2d/in-sample/f1"] == pytest.approx(want[2]["detour/nm/2d/in-sample/f1"])
+
+
 def test_interval_is_a_student_t_interval():
     from scipy import stats
 

@@ -101,18 +101,22 @@ def test_2d_classifier_is_class_balanced(rng):
     assert float(mon.decide(np.array([-1.0, -1.0]))) < 0 < float(mon.decide(np.array([1.0, 1.0])))
 
 
-def test_2d_scale_floor_keeps_a_nearly_constant_column_from_deciding(rng):
+def test_2d_scale_floor_keeps_a_nearly_constant_column_from_deciding(monkeypatch):
     """A column that barely varies in training (here by 1e-3 nat) gets scale MIN_FEATURE_SCALE,
-    so a shift of 0.05 nat in it at test time cannot outvote a column that separates by 4."""
-    from cflow_jax.monitor_classifier import MIN_FEATURE_SCALE
+    so values inside its training range cannot outvote a column that separates by 4 std."""
+    import cflow_jax.monitor_classifier as classifier
 
+    rng = np.random.default_rng(0)
     pos = np.c_[rng.normal(2.0, 1.0, 40), 1e-3 * rng.normal(size=40)]
     neg = np.c_[rng.normal(-2.0, 1.0, 40), 1e-3 * rng.normal(size=40) - 2e-3]
+    train = np.r_[pos, neg]
+    inside = np.array([[1.0, train[:, 1].min()], [-1.0, train[:, 1].max()]])  # the quiet column against the class, within range
     mon = fit_monitor_from_features(pos, neg, features="2d")
-    np.testing.assert_allclose(np.asarray(mon.feature_scale)[1], MIN_FEATURE_SCALE)
+    np.testing.assert_allclose(np.asarray(mon.feature_scale)[1], classifier.MIN_FEATURE_SCALE)
     assert float(np.asarray(mon.feature_scale)[0]) > 1.0  # a column that varies keeps its own spread
-    shifted = np.array([[2.0, -0.05], [-2.0, 0.05]])  # the quiet column moved against the class
-    assert list(np.asarray(mon.decide(shifted)) >= 0) == [True, False]
+    assert list(np.asarray(mon.decide(inside)) >= 0) == [True, False]
+    monkeypatch.setattr(classifier, "MIN_FEATURE_SCALE", 1e-12)  # without the floor the quiet column decides
+    assert list(np.asarray(fit_monitor_from_features(pos, neg, features="2d").decide(inside)) >= 0) == [False, True]
 
 
 def test_2d_rule_does_not_extrapolate_beyond_its_training_range(rng):

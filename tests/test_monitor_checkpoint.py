@@ -60,3 +60,33 @@ def test_kfree_round_trip_and_errors(data, tmp_path):
     with pytest.raises(ValueError, match="not a cflow_jax checkpoint"):
         cj.save(kf, tmp_path / "plain", overwrite=True)
     assert (tmp_path / "plain" / "notes.txt").read_text() == "mine"
+
+
+def _rewrite_rule(path, **changes):
+    """Edits a saved monitor's rule.npz: name=array replaces, name=None drops."""
+    with np.load(path / "rule.npz") as f:
+        arrays = {k: f[k] for k in f.files}
+    for name, value in changes.items():
+        if value is None:
+            arrays.pop(name)
+        else:
+            arrays[name] = value
+    np.savez(path / "rule.npz", **arrays)
+
+
+def test_monitors_saved_before_the_clip_or_the_goal_by_coordinate(data, tmp_path):
+    mon = cj.fit_monitor(data["model"], data["train"], data["nm"], groups=(data["ids"], data["nm_ids"]), feature_set="goal")
+    cj.save(mon, tmp_path / "old")
+    _rewrite_rule(tmp_path / "old", feature_low=None, feature_high=None)  # as saved before the bounds existed
+    back = cj.load(tmp_path / "old")
+    assert back.feature_low is None and back.feature_high is None
+    f = np.asarray(back.scoring_features(data["test"]))
+    unclipped = (f - np.asarray(mon.feature_mean)) / np.asarray(mon.feature_scale) @ np.asarray(mon.weights) + float(mon.bias)
+    np.testing.assert_allclose(np.asarray(back.decision_function(data["test"])), unclipped, rtol=1e-5, atol=1e-5)
+    every = cj.fit_monitor(data["model"], data["train"], data["nm"], groups=(data["ids"], data["nm_ids"]), feature_set="all")
+    cj.save(every, tmp_path / "all")
+    old_width = {k: np.asarray(getattr(every, k))[:6] for k in ("weights", "feature_mean", "feature_scale")}
+    _rewrite_rule(tmp_path / "all", feature_low=None, feature_high=None, **old_width)  # "all" had 6 columns then
+    with pytest.raises(ValueError, match="fit the monitor again"):
+        cj.load(tmp_path / "all")
+

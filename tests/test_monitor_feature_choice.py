@@ -28,7 +28,7 @@ def test_columns_name_every_set_inside_all():
 
 
 @pytest.mark.parametrize("informative, want", [([5], "goal"), ([0, 1], "thesis"), ([4], "predictive"), ([7], "goal_dims")])
-def test_the_set_holding_the_separating_column_wins_and_ties_keep_the_smaller(informative, want):
+def test_the_set_holding_the_separating_column_wins_and_ties_keep_the_earlier(informative, want):
     f, y, folds = _features(np.random.default_rng(0), informative)
     choice = choose_feature_set(f, y, folds, l2=1e-2, dtype=None)
     assert choice.chosen == want and set(choice.scores) == set(CANDIDATES)

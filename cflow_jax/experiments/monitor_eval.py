@@ -48,6 +48,7 @@ from cflow_jax.monitor_classifier import DEFAULT_L2
 from cflow_jax.monitor_feature_choice import AUTO, CANDIDATES, choose_feature_set, columns, dim_of
 
 VARIANTS = ("in-sample", "cross-fit", "cross-fit-folds")
+THESIS_COLUMNS = [0, 1]  # the thesis' two features come first in every set, "all" included
 NEGATIVES = ("nm", "reversed")
 FEATURES = ("2d", "1d")
 SCORES = ("f1", "auc", "best_f1")
@@ -118,12 +119,12 @@ def k_free(by_k: dict, y_true: np.ndarray) -> dict:
     }
 
 
-def _chosen_columns(oof: dict | None, folds: list, neg_name: str, k) -> tuple[str, list[int] | None]:
+def _chosen_columns(oof: dict | None, folds: list, neg_name: str, k) -> tuple[str, list[int]]:
     """The set "auto" picks for one (negatives, K) from its out-of-fold training features
     ("thesis" when the features are unusable or no two folds hold both classes)."""
     pos, neg = (None, None) if oof is None else (oof["pos"][k], oof[neg_name][k])
     if not _usable(pos, neg):
-        return "thesis", None
+        return "thesis", THESIS_COLUMNS
     fold_ids = np.concatenate([np.full(len(f[name][k]), i) for name in ("pos", neg_name) for i, f in enumerate(folds)])
     labels = np.r_[np.ones(len(pos), bool), np.zeros(len(neg), bool)]
     chosen = choose_feature_set(np.concatenate([pos, neg]), labels, fold_ids, l2=DEFAULT_L2, dtype=None, fallback="thesis").chosen
