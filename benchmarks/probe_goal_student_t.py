@@ -25,19 +25,19 @@ from cflow_jax.emissions.gaussian import gaussian_log_prob
 NU = 1.0
 
 
-def student_t_goal_log_likelihood(model, goal, x):
+def student_t_goal_log_likelihood(shift, scale, goal, x):
     """log t_nu(x; goal mean, goal scale) in data units for every keyframe. (R, T, D) -> (R, T)."""
-    z = (x - model.shift) / model.scale
+    z = (x - shift) / scale
     d = z.shape[-1]
     log_det = 2 * jnp.sum(jnp.log(jnp.diag(goal.scale_tril)))
     log_gauss = gaussian_log_prob(goal.mean[None], goal.scale_tril[None], z)[..., 0]
     mahalanobis2 = -2 * log_gauss - log_det - d * jnp.log(2 * jnp.pi)
     log_t = gammaln((NU + d) / 2) - gammaln(NU / 2) - d / 2 * jnp.log(NU * jnp.pi) - log_det / 2 - (NU + d) / 2 * jnp.log1p(mahalanobis2 / NU)
-    return log_t - jnp.sum(jnp.log(model.scale))
+    return log_t - jnp.sum(jnp.log(scale))
 
 
 if __name__ == "__main__":
-    monitoring_features._goal_log_likelihood = student_t_goal_log_likelihood
+    monitoring_features.goal_log_likelihood = student_t_goal_log_likelihood  # the name prefix_features_of calls
     from cflow_jax.cli import main
 
     sys.exit(main(sys.argv[1:]))
