@@ -28,7 +28,7 @@ def f1_threshold_rule(kind, features, labels, l2, dtype):
     rule = _logistic_rule(kind, features, labels, l2, dtype)
     if kind != "2d":
         return rule
-    decisions = ((features - np.asarray(rule.mean)) / np.asarray(rule.scale)) @ np.asarray(rule.weights) + float(rule.bias)
+    decisions = rule.decide(features)  # training rows: inside the rule's clip range
     threshold = monitor_classifier.fit_threshold(np.asarray(decisions), labels)
     return rule._replace(bias=jnp.asarray(float(rule.bias) - threshold, rule.bias.dtype))
 

@@ -15,6 +15,7 @@ from flax import struct
 
 from cflow_jax._validation import as_demos
 from cflow_jax.hmm import HMM
+from cflow_jax.monitor_classifier import linear_decision
 from cflow_jax.monitoring_features import bucketed_features, monitor_features, needs_reference
 
 Array = jax.Array
@@ -101,11 +102,8 @@ class Monitor:
 
     def decide(self, features) -> Array:
         """Decision values from features. (..., F) -> (...); >= 0 means success."""
-        f = jnp.asarray(features)
-        if self.feature_low is not None:
-            f = jnp.clip(f, self.feature_low, self.feature_high)
-        z = (f - self.feature_mean) / self.feature_scale
-        return z @ self.weights + self.bias
+        return linear_decision(jnp.asarray(features), self.weights, self.bias, self.feature_mean, self.feature_scale,
+                               self.feature_low, self.feature_high)
 
     def _model_and_demos(self, args):
         if len(args) == 1:

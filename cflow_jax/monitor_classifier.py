@@ -43,6 +43,15 @@ _NEWTON_ITERS = 50
 _STEP_SIZES = 2.0 ** -np.arange(16)
 
 
+def linear_decision(features, weights, bias, mean, scale, low=None, high=None, xp=jnp):
+    """((clip(f, low, high) - mean) / scale) @ weights + bias, the decision of every rule, in
+    ``xp`` (jax.numpy, jittable; or numpy on float64 host arrays). (..., F) -> (...); low and
+    high None: no clip."""
+    if low is not None:
+        features = xp.clip(features, low, high)
+    return ((features - mean) / scale) @ weights + bias
+
+
 class LinearRule(NamedTuple):
     """decision = ((clip(f, low, high) - mean) / scale) @ weights + bias. Shapes (F,), (), (F,),
     (F,), and low / high (F,) the training range of each feature ("2d"; None for "1d": no clip)."""
@@ -56,11 +65,11 @@ class LinearRule(NamedTuple):
 
     def decide(self, features) -> np.ndarray:
         """Decision values of (N, F) features, in float64 numpy. -> (N,)."""
-        f = np.asarray(features, np.float64)
-        if self.low is not None:
-            f = np.clip(f, np.asarray(self.low, np.float64), np.asarray(self.high, np.float64))
-        z = (f - np.asarray(self.mean, np.float64)) / np.asarray(self.scale, np.float64)
-        return z @ np.asarray(self.weights, np.float64) + float(self.bias)
+        def as64(a):
+            return None if a is None else np.asarray(a, np.float64)
+
+        return linear_decision(as64(features), as64(self.weights), float(self.bias), as64(self.mean), as64(self.scale),
+                               as64(self.low), as64(self.high), xp=np)
 
 
 def fit_threshold(scores: np.ndarray, labels: np.ndarray) -> float:

@@ -19,7 +19,7 @@ import numpy as np
 
 from cflow_jax import metrics
 from cflow_jax.monitor_classifier import fit_rule
-from cflow_jax.monitoring_features import FEATURE_SETS, Reference, feature_names, needs_goal, needs_progress
+from cflow_jax.monitoring_features import Reference, feature_names, fixed_columns, needs_goal, needs_progress
 
 __all__ = ["AUTO", "CANDIDATES", "FeatureChoice", "choose_feature_set", "columns", "dim_of", "restrict_reference"]
 
@@ -28,7 +28,7 @@ CANDIDATES: tuple[str, ...] = ("thesis", "goal", "goal_dims", "predictive", "all
 """The sets "auto" chooses among, in this order (a tie keeps the earlier): the thesis' two, then
 the goal in one column, by coordinate, the predictive set, all. Not by width: "goal_dims" has
 2 + D columns, more than "predictive" for D > 3."""
-_FIXED = len(FEATURE_SETS["all"]) - 1  # the columns of "all" that are not one per dimension
+_FIXED = fixed_columns("all")
 
 
 class FeatureChoice(NamedTuple):

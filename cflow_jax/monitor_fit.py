@@ -27,6 +27,7 @@ from cflow_jax.monitoring_features import (
     check_feature_set,
     feature_names,
     features_core,
+    fixed_columns,
     fit_reference,
     monitor_features,
     needs_goal_dims,
@@ -76,7 +77,7 @@ def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", 
                 "name the set, feature_set='goal_dims' (2 + D columns) or 'all' (6 + D)"
             )
         feature_set = sized[0]
-    fixed = len(FEATURE_SETS[check_feature_set(feature_set)]) - needs_goal_dims(feature_set)
+    fixed = fixed_columns(check_feature_set(feature_set))
     if not (pos_f.shape[1] > fixed if needs_goal_dims(feature_set) else pos_f.shape[1] == fixed):
         width = f"{fixed} + D" if needs_goal_dims(feature_set) else str(fixed)
         raise ValueError(f"feature_set {feature_set!r} has {width} features; got {pos_f.shape[1]} columns")

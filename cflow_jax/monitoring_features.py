@@ -124,6 +124,11 @@ def num_columns(feature_set: str, dim: int) -> int:
     return len(feature_names(feature_set, dim))
 
 
+def fixed_columns(feature_set: str) -> int:
+    """The columns of a set that do not come one per data dimension (all of a fixed-width set)."""
+    return len(FEATURE_SETS[feature_set]) - needs_goal_dims(feature_set)
+
+
 def needs_goal_dims(feature_set: str) -> bool:
     return GOAL_DIMENSIONS in FEATURE_SETS[feature_set]
 
@@ -230,6 +235,12 @@ def _cummin(a: Array) -> Array:
     return jax.lax.cummin(a, axis=1)
 
 
+def _hold_last(a: Array, valid: Array, last_index: Array) -> Array:
+    """a (R, T, ...) with the rows past each demo's length set to its last valid one."""
+    extra = (None,) * (a.ndim - 2)
+    return jnp.where(valid[(...,) + extra], a, jnp.take_along_axis(a, last_index[(...,) + extra], axis=1))
+
+
 @partial(jax.jit, static_argnames="feature_set")
 def prefix_features_of(model: HMM, reference: Reference | None, demos: Demos, feature_set: str = "thesis") -> Array:
     """The features of every prefix x_{1:t}. Demos (R, T_max, D) -> (R, T_max, F).
@@ -256,16 +267,15 @@ def prefix_features_of(model: HMM, reference: Reference | None, demos: Demos, fe
         z = (c - expected) / spread
         columns += [
             _cummin(jnp.where(valid, c, big)),
-            jnp.where(valid, c, jnp.take_along_axis(c, last_index, axis=1)),
+            _hold_last(c, valid, last_index),
             _cummin(jnp.where(valid, z, big)),
         ]
     if "goal_log_likelihood" in FEATURE_SETS[feature_set]:
         g = goal_log_likelihood(model.shift, model.scale, reference.goal, demos.x)
-        columns.append(jnp.where(valid, g, jnp.take_along_axis(g, last_index, axis=1)))
+        columns.append(_hold_last(g, valid, last_index))
     if needs_goal_dims(feature_set):
         g = goal_dimension_log_likelihoods(model.shift, model.scale, reference.goal, demos.x)
-        held = jnp.where(valid[..., None], g, jnp.take_along_axis(g, last_index[..., None], axis=1))
-        columns += list(jnp.moveaxis(held, -1, 0))
+        columns += list(jnp.moveaxis(_hold_last(g, valid, last_index), -1, 0))
     return jnp.stack(columns, axis=-1)
 
 

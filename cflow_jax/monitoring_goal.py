@@ -59,5 +59,5 @@ def goal_log_likelihood(shift: Array, scale: Array, goal: GoalModel, x: Array) -
 def goal_dimension_log_likelihoods(shift: Array, scale: Array, goal: GoalModel, x: Array) -> Array:
     """log N(x_d; the goal's marginal d) in data units for every keyframe. (R, T, D) -> (R, T, D)."""
     z = (x - shift) / scale
-    var = jnp.sum(goal.scale_tril**2, axis=1)  # C_dd = sum_j L_dj^2
-    return -0.5 * ((z - goal.mean) ** 2 / var + jnp.log(2.0 * jnp.pi * var)) - jnp.log(scale)
+    sd = jnp.sqrt(jnp.sum(goal.scale_tril**2, axis=1))  # C_dd = sum_j L_dj^2
+    return jax.scipy.stats.norm.logpdf(z, goal.mean, sd) - jnp.log(scale)

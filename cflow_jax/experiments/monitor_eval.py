@@ -77,7 +77,8 @@ def monitor_decisions(train_pos, train_neg, test_features: Sequence, kind: str, 
     if not _usable(train_pos, train_neg, *test_features):
         return Decisions(np.ones(num_test), np.zeros(0), np.zeros(0, bool), True)
     if kind == "1d":  # the thesis score: the first two features, whatever the set
-        train_pos, train_neg, test_features = train_pos[:, :2], train_neg[:, :2], [f[:, :2] for f in test_features]
+        cut = THESIS_COLUMNS
+        train_pos, train_neg, test_features = train_pos[:, cut], train_neg[:, cut], [f[:, cut] for f in test_features]
         feature_set = "thesis"
     mon = fit_monitor_from_features(train_pos, train_neg, features=kind, feature_set=feature_set)
     test = np.asarray(mon.decide(np.mean(test_features, axis=0)), np.float64)
@@ -165,8 +166,7 @@ def evaluate_family(family: str, full: dict, oof: dict | None, folds: list, num_
             for k in num_states:
                 full_k, oof_k, folds_k, chosen = full, oof, folds, feature_set
                 if feature_set == AUTO:
-                    # a "1d" monitor cuts its thesis columns itself
-                    chosen, cols = _chosen_columns(oof, folds, neg_name, k) if feat == "2d" else ("thesis", None)
+                    chosen, cols = _chosen_columns(oof, folds, neg_name, k) if feat == "2d" else ("thesis", THESIS_COLUMNS)
                     full_k, folds_k = _select(full, k, cols), [_select(f, k, cols) for f in folds]
                     oof_k = None if oof is None else _select(oof, k, cols)
                     for name in CANDIDATES:
