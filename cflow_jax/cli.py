@@ -285,7 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="monitoring features: the thesis' two, 'predictive' (+3 that localise a deviation), "
                    "'goal' (+ the goal log-likelihood of the last keyframe), 'goal_dims' (+ the same by "
                    "dimension), 'all', or 'auto' (the set that "
-                   "scores best on cross-fitted folds; the default when cross-fitted, else 'thesis')")
+                   "scores best on cross-fitted folds); default 'goal_dims' when cross-fitted, else 'thesis'")
     p.add_argument("--no-cross-fit", action="store_true", help="fit the classifier on in-sample features")
     p.add_argument("--num-folds", type=int, help="cross-fit folds (default: leave one demonstration out)")
     p.add_argument("--seed", type=int, default=0, help="key of the cross-fit refits: the model's own fit --seed")

@@ -100,9 +100,9 @@ def fit_monitor(
         ``monitor_features``) or "auto": the set whose classifier scores best on cross-fitted
         folds it was not fitted on (``cflow_jax.monitor_feature_choice``; needs cross-fitting
         and features="2d"; ``monitor.feature_set`` is the chosen one, ``monitor.info.feature_scores``
-        the scores). Default None: "auto" for a cross-fitted "2d" monitor, else "thesis" (and
-        "thesis" where "auto" cannot choose: no two folds hold both successes and failures,
-        e.g. negatives from demonstrations no positive comes from).
+        the scores). Default None: "goal_dims" for a cross-fitted "2d" monitor (it beat "auto"
+        on shapes neither was tuned on: README, Monitoring), else "thesis" (an in-sample goal
+        Gaussian has seen every training end point).
     predict_with: with cross-fitting, "folds" (default), "full" or "calibrated" (module
         docstring); ignored without cross-fitting (the model itself scores).
     alarm_false_rate: with feature_set "predictive" or "all", the online deviation alarm's level is

@@ -37,10 +37,12 @@ from cflow_jax.monitoring_features import (
 
 Array = jax.Array
 
-__all__ = ["DEFAULT_L2", "FEATURE_NAMES", "PREDICT_WITH", "fit_model_monitor", "fit_monitor_from_features", "reversed_negatives"]
+__all__ = ["DEFAULT_CROSS_FIT_SET", "DEFAULT_L2", "FEATURE_NAMES", "PREDICT_WITH", "fit_model_monitor", "fit_monitor_from_features", "reversed_negatives"]
 
 FEATURE_NAMES = FEATURE_SETS["thesis"]
 PREDICT_WITH = ("folds", "full", "calibrated")
+# The default set of a cross-fitted "2d" monitor (in-sample monitors keep the thesis' two).
+DEFAULT_CROSS_FIT_SET = "goal_dims"
 
 
 def reversed_negatives(positives) -> Demos:
@@ -139,9 +141,8 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         cross_fit = _auto_cross_fit(groups)
     elif not isinstance(cross_fit, bool):
         raise ValueError(f"cross_fit must be True, False or 'auto'; got {cross_fit!r}")
-    default_set = feature_set is None
-    if default_set:  # choose the set where the data allow it
-        feature_set = AUTO if cross_fit and features == "2d" else "thesis"
+    if feature_set is None:  # README, Monitoring: goal_dims beat "auto" on shapes neither was tuned on
+        feature_set = DEFAULT_CROSS_FIT_SET if cross_fit and features == "2d" else "thesis"
     auto = feature_set == AUTO
     if auto and features != "2d":
         raise ValueError("feature_set='auto' chooses among the features of the '2d' classifier: use features='2d'")
@@ -178,9 +179,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
     choice = None
     if auto:
         labels = np.r_[np.ones(len(pos_f), bool), np.zeros(len(neg_f), bool)]
-        # By default, where no two folds hold both classes: the thesis' set.
-        choice = choose_feature_set(np.concatenate([pos_f, neg_f]), labels, folds, l2, model.shift.dtype,
-                                    fallback="thesis" if default_set else None)
+        choice = choose_feature_set(np.concatenate([pos_f, neg_f]), labels, folds, l2, model.shift.dtype)
         feature_set = choice.chosen
         kept = columns(feature_set, model.num_features)
         pos_f, neg_f = pos_f[:, kept], neg_f[:, kept]

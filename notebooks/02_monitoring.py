@@ -194,11 +194,11 @@ plt.show()
 # fold's successes and near-misses are scored by a model refitted on the other folds' successes, and
 # the classifier is fitted on those out-of-fold features. Because the fold models were fitted on fewer
 # demonstrations than the full model, the monitor keeps them and by default scores a new execution with
-# each fold model and averages their decisions (`predict_with="folds"`; `"full"` scores with the original
+# each fold model and decides on their mean features (`predict_with="folds"`; `"full"` scores with the original
 # model). `groups=(pos_ids, neg_ids)` gives the demonstration id of every sequence so that a fold never
 # splits a demonstration (here 2 training demos → 2 folds → 2 refits). The plot shows the classifier's
 # boundary in the feature plane of the training features (`feature_set="thesis"`: the two features the
-# plane has; a cross-fitted monitor otherwise chooses its features, below).
+# plane has; a cross-fitted monitor otherwise scores the goal by coordinate, below).
 
 # %%
 model = models["C-FlowHMM"]
@@ -229,18 +229,23 @@ plt.show()
 # the execution's last keyframe is under a Gaussian of where the training successes ended;
 # `"goal_dims"` gives the same by coordinate (one column per dimension, so the classifier learns
 # which coordinates define the goal: here the end position, not the end velocity);
-# `"predictive"` adds three that localise a deviation along the way, `"all"` every column. A feature that does
-# not separate this kind of failure still gets a weight fitted on two demonstrations, so
-# `feature_set="auto"` (the default of a cross-fitted monitor) chooses: it cross-fits once on every
-# column and scores each candidate set's classifier on the out-of-fold features of a demonstration it
-# was not fitted on (no extra refits).
+# `"predictive"` adds three that localise a deviation along the way, `"all"` every column.
+# `"goal_dims"` is the default of a cross-fitted monitor: on LASA shapes no setting was tuned on it
+# beat letting the monitor choose (README, Monitoring). `feature_set="auto"` still chooses: it
+# cross-fits once on every column and scores each candidate set's classifier on the out-of-fold
+# features of a demonstration it was not fitted on (no extra refits); with two demonstrations that
+# choice is noisy, which is why it is not the default.
 
 # %%
-mon_auto = cj.fit_monitor(model, train.success, train.near_miss, groups=(train.success_ids, train.near_miss_ids), key=key)
+groups = (train.success_ids, train.near_miss_ids)
+mon_goal = cj.fit_monitor(model, train.success, train.near_miss, groups=groups, key=key)  # "goal_dims"
+f1_goal = cj.metrics.macro_f1(y_true, np.asarray(mon_goal.predict(test_batch)))
+mon_auto = cj.fit_monitor(model, train.success, train.near_miss, groups=groups, key=key, feature_set="auto")
 f1_auto = cj.metrics.macro_f1(y_true, np.asarray(mon_auto.predict(test_batch)))
 for candidate, (nested_f1, nested_auc) in mon_auto.info.feature_scores.items():
     print(f"{candidate:>10}: nested macro-F1 {nested_f1:.3f}, AUC {nested_auc:.3f}")
-print(f"chosen: {mon_auto.feature_set!r}; test macro-F1 {f1_auto:.3f} (thesis features, cross-fitted: {f1_cf:.3f})")
+print(f"test macro-F1: default {mon_goal.feature_set!r} {f1_goal:.3f}; auto chose {mon_auto.feature_set!r} {f1_auto:.3f}; "
+      f"thesis features {f1_cf:.3f} (all cross-fitted)")
 
 # %% [markdown]
 # ## Online monitoring

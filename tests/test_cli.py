@@ -206,11 +206,17 @@ def test_monitor_group_column_and_in_sample_option(demo_files, capsys):
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "over 4 demonstration groups" in out
-    # cross-fitted, the CLI chooses the feature set as the API does by default
+    # cross-fitted, the CLI takes the API's default set ("goal_dims") and decides as the API does
     model = cj.load(d / "m")
     pos, neg = np.flatnonzero(labels == 1), np.flatnonzero(labels == 0)
     api = cj.fit_monitor(model, demos[pos], demos[neg], groups=(groups[pos], groups[neg]), key=0)
-    assert api.info.feature_scores is not None and f"{api.feature_set!r} features (chosen on cross-fitted folds)" in out
+    assert api.feature_set == "goal_dims" and api.info.feature_scores is None and "'goal_dims' features fitted" in out
+    rows, _, _ = _monitor_rows(out)
+    expected = np.asarray(api.decision_function(cj.load_csv(d / "test.csv")[0]))
+    np.testing.assert_allclose([float(r[3]) for r in rows], expected, atol=1e-3)
+    assert main(args + ["--feature-set", "auto"]) == 0
+    auto = cj.fit_monitor(model, demos[pos], demos[neg], groups=(groups[pos], groups[neg]), key=0, feature_set="auto")
+    assert f"{auto.feature_set!r} features (chosen on cross-fitted folds)" in capsys.readouterr().out
     assert main(args + ["--no-cross-fit"]) == 0
     rows, _, head = _monitor_rows(capsys.readouterr().out)
     assert head[-1].endswith("in-sample") and "'thesis' features fitted" in head[-1]

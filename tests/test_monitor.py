@@ -248,15 +248,17 @@ def test_cross_fit_negatives_of_unseen_demos(data):
     model, train, ids = data["model"], data["train"], data["ids"]
     extra_nm, extra_ids = skill(np.random.default_rng(5), [7], per_demo=2, near_miss=True)
     mon = cj.fit_monitor(model, train, extra_nm, cross_fit=True, groups=(ids, extra_ids), num_folds=2, predict_with="full")
-    # no fold holds a negative: the default cannot choose its features and keeps the thesis' two ...
-    assert mon.feature_set == "thesis" and mon.info.feature_scores is None and mon.reference is None
-    with pytest.raises(ValueError, match="at least two demonstration folds"):  # ... which "auto" asked by name says
+    # no fold holds a negative: the default fixed set needs no choice ...
+    assert mon.feature_set == "goal_dims" and mon.info.feature_scores is None and mon.reference is not None
+    with pytest.raises(ValueError, match="at least two demonstration folds"):  # ... "auto" cannot choose, and says so
         cj.fit_monitor(model, train, extra_nm, groups=(ids, extra_ids), num_folds=2, feature_set="auto")
     np.testing.assert_array_equal(np.asarray(mon.info.folds)[len(train) :], -1)
-    np.testing.assert_allclose(np.asarray(mon.info.features)[len(train) :], np.asarray(cj.monitor_features(model, extra_nm)), rtol=1e-5)
+    by_full_model = cj.monitor_features(model, extra_nm, "goal_dims", mon.reference)
+    np.testing.assert_allclose(np.asarray(mon.info.features)[len(train) :], np.asarray(by_full_model), rtol=1e-5)
     # a monitor that predicts with its fold models scores them as it will score a new execution
     folds = cj.fit_monitor(model, train, extra_nm, cross_fit=True, groups=(ids, extra_ids), num_folds=2)
-    mean_of_folds = np.mean([np.asarray(cj.monitor_features(m, extra_nm)) for m in folds.fold_models], axis=0)
+    mean_of_folds = np.mean([np.asarray(cj.monitor_features(m, extra_nm, "goal_dims", r))
+                             for m, r in zip(folds.fold_models, folds.fold_reference)], axis=0)
     np.testing.assert_allclose(np.asarray(folds.info.features)[len(train) :], mean_of_folds, rtol=1e-5, atol=1e-6)
 
 

@@ -54,7 +54,7 @@ def test_kfree_round_trip_and_errors(data, tmp_path):
     np.testing.assert_array_equal(np.asarray(back.decision_function(data["test"])), np.asarray(kf.decision_function(data["test"])))
     f = np.asarray(kf.members[0].info.features)
     with pytest.raises(ValueError, match="holds no model"):
-        cj.save(fit_monitor_from_features(f[:9], f[9:]), tmp_path / "bare")
+        cj.save(fit_monitor_from_features(f[:9], f[9:], feature_set=kf.members[0].feature_set), tmp_path / "bare")
     (tmp_path / "plain").mkdir()
     (tmp_path / "plain" / "notes.txt").write_text("mine")
     with pytest.raises(ValueError, match="not a cflow_jax checkpoint"):

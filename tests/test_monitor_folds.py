@@ -28,7 +28,7 @@ def test_monitor_holds_its_fold_models_and_decides_on_their_mean_features(data, 
         by_hand = cj.fit(CONFIG, train[np.flatnonzero(ids != held_out)], jax.random.PRNGKey(0))
         np.testing.assert_allclose(np.asarray(cj.log_likelihood(mon.fold_models[fold], test)),
                                    np.asarray(cj.log_likelihood(by_hand, test)), rtol=1e-5)
-    fs = mon.feature_set  # "thesis" for "1d"; the set the cross-fitted "2d" monitor chose
+    fs = mon.feature_set  # "thesis" for "1d"; "goal_dims", the default of a cross-fitted "2d" monitor
     features = [np.asarray(cj.monitor_features(m, test, fs, r)) for m, r in zip(mon.fold_models, mon.fold_reference)]
     mean = np.asarray(mon.decide(np.mean(features, axis=0)))
     if kind == "1d":  # the thesis rule does not clip: the mean of the folds' decisions
