@@ -97,7 +97,7 @@ def worker_dynamax():
 
 
 def worker_stages():
-    """Trace, lower and compile seconds of the EM program and the forward program (Gaussian, C-FlowHMM)."""
+    """Trace, lower and compile seconds of cj.fit's program (start + EM) and the forward program (Gaussian, C-FlowHMM)."""
     import jax
     import numpy as np
 
@@ -110,11 +110,11 @@ def worker_stages():
             "cflow": (cj.CFlowHMMConfig(num_states=5, capacity="fixed"), rng.normal(size=(12, 10, 4)))}
     for name, (cfg, x) in data.items():
         demos = cj.Demos.from_sequences(x)
-        model, z = em.starting_model(cfg, demos, jax.random.PRNGKey(0), None)
-        program = model.replace(config=cfg.canonical(cfg.STOPPING_FIELDS))
-        rule = em.stopping_rule(cfg, z.dtype)
+        model, _ = em.starting_model(cfg, demos, jax.random.PRNGKey(0), None)
+        fit_args = (cfg.canonical(cfg.STOPPING_FIELDS), jax.random.PRNGKey(0), demos.x, demos.lengths, *em.fit_standardizer(demos))
+        rule = em.stopping_rule(cfg, demos.x.dtype)
         for label, jitted, args, kwargs in (
-            ("EM program", em._run_em_jit, (program, z, demos.lengths, jax.random.PRNGKey(1)), dict(freeze=(), progress=False, rule=rule)),
+            ("fit program", em._start_and_run_jit, fit_args, dict(freeze=(), progress=False, rule=rule)),
             ("forward program", hmm._log_likelihood, (hmm.scoring_model(model), demos), {}),
         ):
             t0 = time.perf_counter()

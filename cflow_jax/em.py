@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from cflow_jax._fit_compile import fit_jit
 from cflow_jax._memory_maps import release_if_crowded
 from cflow_jax._progress import progress_bar, progress_callback
 from cflow_jax._validation import as_demos, as_key, check_fit_trace, check_num_states, warn_few_demos
@@ -28,6 +29,7 @@ from cflow_jax.em_start import (  # noqa: F401 (re-exported: where EM starts)
     initial_model,
     kmeans_responsibilities,
     segment_responsibilities,
+    standardized,
     starting_model,
 )
 from cflow_jax.em_steps import FREEZABLE, Statistics, closed_form_probabilities, e_step, m_step  # noqa: F401 (re-exported)
@@ -150,7 +152,7 @@ def run_em(model: HMM, z: Array, lengths: Array, key, freeze: tuple = (), progre
     return em_result(em_continue(em_init(model, z, key), z, lengths, freeze=freeze, progress=progress, rule=rule), rule)
 
 
-_run_em_jit = jax.jit(run_em, static_argnames=("freeze", "progress"))
+_run_em_jit = fit_jit(run_em, static_argnames=("freeze", "progress"))
 
 
 def run_em_program(model: HMM, z: Array, lengths: Array, key, freeze: tuple = (), progress: bool = False) -> HMM:
@@ -163,7 +165,31 @@ def run_em_program(model: HMM, z: Array, lengths: Array, key, freeze: tuple = ()
     return fitted.replace(config=config)
 
 
-_em_init_jit = jax.jit(em_init)
+def start_and_run_em(config: HMMConfig, key, x: Array, lengths: Array, shift: Array, scale: Array,
+                     freeze: tuple = (), progress: bool = False, rule: StoppingRule | None = None) -> HMM:
+    """``starting_model`` (no init_model) and ``run_em`` in one program: raw (R, T, D) x and
+    the standardiser's (D,) shift and scale -> the fitted model. Key use as ``fit_checked``'s."""
+    mask = jnp.arange(x.shape[1])[None, :] < lengths[:, None]
+    z = standardized(x, shift, scale, mask)
+    k_init, k_em = jax.random.split(key)
+    model = initial_model(config, k_init, z, lengths, shift, scale)
+    return run_em(model, z, lengths, k_em, freeze=freeze, progress=progress, rule=rule)
+
+
+# One program from the raw data to the fitted model: one trace and one compilation (or one
+# persistent-cache load) instead of a start program, an EM program and the small ops between.
+_start_and_run_jit = fit_jit(start_and_run_em, static_argnames=("config", "freeze", "progress"))
+
+
+def start_and_run_program(config: HMMConfig, demos: Demos, key, freeze: tuple = (), progress: bool = False) -> HMM:
+    """``start_and_run_em`` compiled once for every stopping rule (as ``run_em_program``)."""
+    shift, scale = fit_standardizer(demos)
+    fitted = _start_and_run_jit(config.canonical(config.STOPPING_FIELDS), key, demos.x, demos.lengths, shift, scale,
+                                freeze=freeze, progress=progress, rule=stopping_rule(config, demos.x.dtype))
+    return fitted.replace(config=config)
+
+
+_em_init_jit = fit_jit(em_init)
 _em_continue_jit = jax.jit(em_continue, static_argnames=("freeze", "progress"))
 
 
@@ -179,9 +205,12 @@ def validate_freeze(freeze) -> tuple:
 def fit_checked(config: HMMConfig, demos: Demos, key, init_model: HMM | None = None, freeze: tuple = (), progress: bool = False) -> HMM:
     """EM on data already checked: demos a Demos, key a PRNGKey, freeze from ``validate_freeze``,
     config not choosing its capacity. One compiled program; the trace is checked (``FitError``)."""
-    model, z = starting_model(config, demos, key, init_model)
     with progress_bar(config.max_iters, enabled=progress, desc=type(config).__name__):
-        fitted = run_em_program(model, z, demos.lengths, jax.random.split(key)[1], freeze=freeze, progress=progress)
+        if init_model is None:
+            fitted = start_and_run_program(config, demos, key, freeze=freeze, progress=progress)
+        else:
+            model, z = starting_model(config, demos, key, init_model)
+            fitted = run_em_program(model, z, demos.lengths, jax.random.split(key)[1], freeze=freeze, progress=progress)
     return check_fit_trace(fitted)
 
 

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cflow_jax._fit_compile import fit_jit
 from cflow_jax._validation import check_feature_dim
 from cflow_jax.data.demos import Demos
 from cflow_jax.em_steps import Statistics, closed_form_probabilities
@@ -26,7 +27,7 @@ Array = jax.Array
 def fit_standardizer(demos: Demos) -> tuple[Array, Array]:
     """Mean and scale of the valid keyframes, (D,) each; constant features get scale 1."""
     x = np.asarray(demos.x, np.float64)
-    valid = np.asarray(demos.mask)
+    valid = np.arange(x.shape[1])[None, :] < np.asarray(demos.lengths)[:, None]  # demos.mask, without a jax op
     points = x[valid]
     mean = points.mean(axis=0)
     std = points.std(axis=0)
@@ -90,7 +91,7 @@ def initial_model(
 
 
 # One compiled program instead of op-by-op dispatch: about 1 s less of a cold fit.
-_initial_model_jit = jax.jit(initial_model, static_argnums=0)
+_initial_model_jit = fit_jit(initial_model, static_argnums=0)
 
 
 @jax.jit

@@ -5,6 +5,7 @@ import json
 import os
 import shutil
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -291,8 +292,10 @@ def interrupt_after_saves(monkeypatch, count: int) -> None:
 def test_resumed_fit_reaches_the_same_parameters(seqs, tmp_path, monkeypatch):
     cfg = cj.GaussianHMMConfig(num_states=4, max_iters=30, tol=0.0, init="kmeans")
     key = jax.random.key(3)  # a typed key: the checkpoint stores its implementation
-    straight = cj.fit(cfg, seqs, key=key)
     chunked = cj.fit(cfg, seqs, key=key, checkpoint_path=tmp_path / "a", checkpoint_every=7)
+    # A fit without checkpoints is one program from data to model: the same fit up to rounding.
+    chex.assert_trees_all_close(cj.fit(cfg, seqs, key=key), chunked, rtol=1e-5, atol=1e-6)
+    straight = cj.fit(cfg, seqs, key=key, checkpoint_path=tmp_path / "one", checkpoint_every=30)
     assert_same_tree(chunked, straight)  # chunking does not change the result
     state = cj.load(tmp_path / "a")
     assert int(state.iteration) == 30 and int(chunked.info.iterations) == 30

@@ -149,15 +149,14 @@ def test_a_changed_tol_or_fit_info_compiles_no_new_scoring_program(fitted):
 def test_the_stopping_rule_is_traced_and_gives_the_fit_of_its_own_program(changes):
     seqs = _sequences(seed=4)
     cj.fit(cj.GaussianHMMConfig(num_states=3, max_iters=30), seqs, key=0)
-    before = em._run_em_jit._cache_size()
+    before = em._start_and_run_jit._cache_size()
     config = cj.GaussianHMMConfig(num_states=3, max_iters=30, **{k: v for k, v in changes.items() if k != "max_iters"})
     fitted = cj.fit(config, seqs, key=0)
-    assert em._run_em_jit._cache_size() == before  # same program for every tol, window and patience
+    assert em._start_and_run_jit._cache_size() == before  # same program for every tol, window and patience
     assert fitted.config == config
     # the program with the rule as constants of its own config: the same fit
-    model, z = em.starting_model(config, cj.Demos.from_sequences(seqs), jax.random.PRNGKey(0), None)
     d = cj.Demos.from_sequences(seqs)
-    own = em._run_em_jit(model, z, d.lengths, jax.random.split(jax.random.PRNGKey(0))[1])
+    own = em._start_and_run_jit(config, jax.random.PRNGKey(0), d.x, d.lengths, *em.fit_standardizer(d))
     assert int(own.info.iterations) == int(fitted.info.iterations) and bool(own.info.converged) == bool(fitted.info.converged)
     np.testing.assert_array_equal(np.asarray(own.info.trace), np.asarray(fitted.info.trace))
     np.testing.assert_array_equal(np.asarray(own.log_transition), np.asarray(fitted.log_transition))
@@ -170,3 +169,28 @@ def test_large_batches_keep_their_own_shape():
     large = cj.Demos.from_sequences(np.ones((MAX_PADDED_ELEMENTS // (9 * 4) + 1, 9, 4)))
     assert pad_to_buckets(small).x.shape == (10, 10, 2)
     assert pad_to_buckets(large).x.shape == large.x.shape
+
+
+def test_fit_programs_compile_with_legacy_emitters_unless_switched_off(tmp_path):
+    """CFLOW_JAX_FAST_COMPILE=off gives XLA's default emitters; both compile the same fit up to rounding."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import json, numpy as np, cflow_jax as cj\n"
+        "from cflow_jax import _fit_compile\n"
+        "x = np.random.default_rng(0).normal(size=(12, 9, 3)) + np.linspace(0, 3, 9)[None, :, None]\n"
+        "m = cj.fit(cj.GaussianHMMConfig(num_states=3, max_iters=10, tol=0.0), x, key=0)\n"
+        "print(json.dumps({'options': _fit_compile.FIT_COMPILER_OPTIONS, 'means': np.asarray(m.emission.means).tolist(),"
+        " 'trace': np.asarray(m.info.trace).tolist()}))\n"
+    )
+    runs = {}
+    for switch in ("on", "off"):
+        env = {**os.environ, "CFLOW_JAX_FAST_COMPILE": switch, "CFLOW_JAX_CACHE_DIR": "off", "JAX_PLATFORMS": "cpu"}
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True, cwd=tmp_path)
+        runs[switch] = json.loads(out.stdout.strip().splitlines()[-1])
+    assert runs["on"]["options"] == {"xla_cpu_use_fusion_emitters": False} and runs["off"]["options"] == {}
+    np.testing.assert_allclose(runs["on"]["means"], runs["off"]["means"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(runs["on"]["trace"], runs["off"]["trace"], rtol=1e-5)

@@ -200,7 +200,7 @@ def test_resumed_flow_fit_reaches_the_same_parameters(shapes, tmp_path, monkeypa
 
     cfg = cj.CFlowHMMConfig(num_states=3, **{**SMALL_FLOW, "max_iters": 12, "tol": 0.0})
     key = jax.random.PRNGKey(4)
-    straight = cj.fit(cfg, shapes, key=key)
+    straight = cj.fit(cfg, shapes, key=key, checkpoint_path=tmp_path / "one", checkpoint_every=12)  # uninterrupted
     interrupt_after_saves(monkeypatch, 2)
     with pytest.raises(KeyboardInterrupt):
         cj.fit(cfg, shapes, key=key, checkpoint_path=tmp_path / "f", checkpoint_every=4)
