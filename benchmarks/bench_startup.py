@@ -15,6 +15,9 @@ beside hmmlearn and dynamax; tracing vs compile time; and the HiddenMarkovModels
    float64): forward, forward-backward, 5 Baum-Welch iterations, warm medians, ours and hmmlearn;
    their published medians (HMMs.jl 1.19 / 1.95 / 12.5 ms, hmmlearn 3.15 / 4.43 / 28.1 ms) give
    the ratio hmmlearn / HMMs.jl to read ours against.
+4. The fit programs' compiler options (``cflow_jax._fit_compile``): first and second call of cj.fit
+   (Gaussian as in 1; C-FlowHMM K=5, 12 x 10 x 4, capacity="fixed") in fresh processes, cache
+   off, with CFLOW_JAX_FAST_COMPILE on (legacy CPU emitters, the default) and off (XLA's defaults).
 """
 
 from __future__ import annotations
@@ -54,6 +57,10 @@ def _call(task):
         rng = np.random.default_rng(1)
         x = rng.normal(size=(12, 10, 4)) + np.linspace(0, 3, 10)[None, :, None]
         return lambda: cj.fit(cj.CFlowHMMConfig(num_states=5), x, key=0, groups=np.repeat(np.arange(4), 3))
+    if task == "cflow_fixed_fit":
+        rng = np.random.default_rng(1)
+        x = rng.normal(size=(12, 10, 4)) + np.linspace(0, 3, 10)[None, :, None]
+        return lambda: cj.fit(cj.CFlowHMMConfig(num_states=5, capacity="fixed"), x, key=0)
     if task == "log_likelihood":
         model = cj.fit(cj.GaussianHMMConfig(num_states=9, max_iters=20, tol=0.0), _gauss_data(), key=0)
         test = _gauss_data(37) * 1.1
@@ -71,6 +78,18 @@ def worker_first(task):
     t = time.perf_counter()
     jax.block_until_ready(jax.tree_util.tree_leaves(fn()))
     return {"first_s": time.perf_counter() - t}
+
+
+def worker_first_second(task):
+    import jax
+
+    fn = _call(task)
+    times = []
+    for _ in range(2):
+        t = time.perf_counter()
+        jax.block_until_ready(jax.tree_util.tree_leaves(fn()))
+        times.append(time.perf_counter() - t)
+    return {"first_s": times[0], "second_s": times[1]}
 
 
 def worker_hmmlearn():
@@ -169,13 +188,14 @@ def worker_hmmsjl_hmmlearn(repeats):
     return {k: _timing.summary(_timing.time_repeats(f, repeats, 2))["median_s"] for k, f in rows.items()}
 
 
-WORKERS = {"first": worker_first, "hmmlearn": worker_hmmlearn, "dynamax": worker_dynamax, "stages": worker_stages,
+WORKERS = {"first": worker_first, "first_second": worker_first_second, "hmmlearn": worker_hmmlearn, "dynamax": worker_dynamax, "stages": worker_stages,
            "hmmsjl_ours": worker_hmmsjl_ours, "hmmsjl_hmmlearn": worker_hmmsjl_hmmlearn}
 ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
-def _spawn(args, cache="off", timeout=900):
-    env = {**ONE_THREAD, "PYTHONPATH": ROOT, "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu"), "CFLOW_JAX_CACHE_DIR": cache}
+def _spawn(args, cache="off", timeout=900, fast_compile="on"):
+    env = {**ONE_THREAD, "PYTHONPATH": ROOT, "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu"), "CFLOW_JAX_CACHE_DIR": cache,
+           "CFLOW_JAX_FAST_COMPILE": fast_compile}
     return _timing.spawn_self(__file__, args, timeout, env=env, unset=("JAX_COMPILATION_CACHE_DIR",))
 
 
@@ -211,10 +231,23 @@ def run(repeats: int) -> dict:
         print(ref, out["first_call"][ref], flush=True)
     out["stages"] = _spawn(["stages"])
     out["hmmsjl"] = {"ours": _spawn(["hmmsjl_ours", 20]), "hmmlearn": _spawn(["hmmsjl_hmmlearn", 20])}
+    out["fast_compile"] = run_fast_compile(repeats)
+    return out
+
+
+def run_fast_compile(repeats: int) -> dict:
+    out = {}
+    for task in ("gauss_fit", "cflow_fixed_fit"):
+        for switch in ("on", "off"):
+            runs = [_spawn(["first_second", task], fast_compile=switch) for _ in range(repeats)]
+            out[f"{task} {switch}"] = {k: _timing.summary([r[k] for r in runs if k in r])["median_s"] for k in ("first_s", "second_s")}
+            print(task, switch, out[f"{task} {switch}"], flush=True)
     return out
 
 
 def report(res: dict) -> str:
+    if "first_call" not in res:
+        return _fast_compile_table(res["fast_compile"])
     fc = res["first_call"]
     hl = fc["hmmlearn"]["empty"]
     lines = ["| first call, fresh process | empty cache | filled cache |", "|---|---|---|"]
@@ -231,20 +264,26 @@ def report(res: dict) -> str:
     for i, row in enumerate(("forward", "forward-backward", "5 Baum-Welch iterations")):
         pub = HMMSJL_PUBLISHED_MS["hmmlearn"][i] / HMMSJL_PUBLISHED_MS["HMMs.jl"][i]
         lines.append(f"| {row} | {ours[row] * 1e3:.2f} | {theirs[row] * 1e3:.2f} | {theirs[row] / ours[row]:.1f}x | {pub:.1f}x |")
-    return "\n".join(lines)
+    return "\n".join(lines) + "\n\n" + _fast_compile_table(res["fast_compile"])
+
+
+def _fast_compile_table(rows: dict) -> str:
+    lines = ["| cj.fit, CFLOW_JAX_FAST_COMPILE | first call | second call |", "|---|---|---|"]
+    return "\n".join(lines + [f"| {k} | {v['first_s']:.2f} s | {v['second_s']:.2f} s |" for k, v in rows.items()])
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out")
+    p.add_argument("--only-fast-compile", action="store_true", help="section 4 alone")
     p.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.worker:
         name, *rest = args.worker
         _timing.emit(WORKERS[name](*[int(a) if a.isdigit() else a for a in rest]))
         return
-    res = run(args.repeats)
+    res = {"fast_compile": run_fast_compile(args.repeats)} if args.only_fast_compile else run(args.repeats)
     print(report(res))
     if args.out:
         _timing.write_json(args.out, res)
