@@ -17,6 +17,10 @@ the gap between the two is what a shifted threshold costs) and the ROC AUC.
     PYTHONPATH=. JAX_PLATFORMS=cpu .venv/bin/python benchmarks/monitor_heldout.py --part shift
     ... --part kfree      # monitors over K = 3..7 and the K-free monitor (Gaussian HMM)
     ... --part alarm      # online alarms: false alarms on successes, detection delay
+    ... --part default --shapes CShape Sine NShape JShape Leaf_1
+                          # the library's default monitor (goal_dims) against "auto" and the
+                          # thesis features, library-default models (C-FlowHMM capacity="auto"),
+                          # paired differences over shape x family x repeat units
     ... --part prior --shapes Sshape WShape Zshape PShape Khamesh
                           # the Gaussian HMM's covariance prior: fixed values and one chosen by
                           # leave-one-demo-out likelihood (PRIORS fixed from the CShape/Sine/NShape
@@ -177,6 +181,46 @@ def part_shift(args):
     table(rows, ("kind", "family", "monitor"), "per family", monitors=("in-sample thesis", "thesis full", "thesis folds", "predictive folds"))
 
 
+DEFAULT_MONITORS = {"default (goal_dims)": None, "auto": "auto", "thesis": "thesis"}
+
+
+def part_default(args):
+    rows = []
+    library = {"gaussian": cj.GaussianHMMConfig(num_states=5), "cflow": cj.CFlowHMMConfig(num_states=5)}
+    for kind, _, shape, family, seed, u in units(args):
+        key = jax.random.PRNGKey(seed)
+        model = cj.fit(library[kind], u["train_pos"], key, groups=u["train_ids"] if kind == "cflow" else None)
+        cache = {}
+
+        def fitter(fold, train):  # the chosen capacity level refitted, as the monitor's own refits do
+            if fold not in cache:
+                cache[fold] = cj.fit(model.config, train, key)
+            return cache[fold]
+
+        common = dict(groups=(u["train_ids"], u["train_ids"]), key=key, fold_fitter=fitter)
+        variants = {"in-sample thesis": cj.fit_monitor(model, u["train_pos"], u["train_neg"], cross_fit=False)}
+        for name, fs in DEFAULT_MONITORS.items():
+            variants[name] = cj.fit_monitor(model, u["train_pos"], u["train_neg"], feature_set=fs, **common)
+        for name, mon in variants.items():
+            rows.append(dict(kind=kind, shape=shape, family=family, seed=seed, monitor=name, **_test_eval(mon, u)))
+    table(rows, ("kind", "family", "monitor"), "library-default models and monitors (fitted F1, best-threshold F1, gap, AUC)")
+    by_unit = {}
+    for r in rows:
+        by_unit.setdefault((r["kind"], r["shape"], r["family"], r["seed"]), {})[r["monitor"]] = r
+    for other in ("auto", "thesis", "in-sample thesis"):
+        for metric in ("f1", "auc"):
+            for label, keep in (("pooled", lambda k: True),) + tuple((f"{fam}", lambda k, f=fam: k[2] == f) for fam in args.families):
+                diff = np.array([v["default (goal_dims)"][metric] - v[other][metric] for k, v in by_unit.items() if keep(k)])
+                half = 2.0 * diff.std(ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else float("nan")
+                print(f"default - {other} {metric} {label}: {diff.mean():+.3f} +- {half:.3f} ({len(diff)} units)")
+    for metric in ("f1", "auc"):
+        diff = np.array([v["default (goal_dims)"][metric] for k, v in by_unit.items() if k[0] == "cflow"])
+        base = np.array([by_unit[("gaussian",) + k[1:]]["default (goal_dims)"][metric] for k in by_unit if k[0] == "cflow" and ("gaussian",) + k[1:] in by_unit])
+        if len(base) == len(diff) and len(diff) > 1:
+            d = diff - base
+            print(f"C-FlowHMM - Gaussian HMM, default monitor, {metric}: {d.mean():+.3f} +- {2.0 * d.std(ddof=1) / np.sqrt(len(d)):.3f}")
+
+
 def part_kfree(args):
     rows = []
     ks = (3, 4, 5, 6, 7)
@@ -268,12 +312,12 @@ def table(rows, by, title, monitors=None):
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser()
-    p.add_argument("--part", choices=("shift", "kfree", "alarm", "prior"), required=True)
+    p.add_argument("--part", choices=("shift", "kfree", "alarm", "prior", "default"), required=True)
     p.add_argument("--shapes", nargs="+", default=list(SHAPES))
     p.add_argument("--families", nargs="+", default=list(FAMILIES))
     p.add_argument("--kinds", nargs="+", default=["gaussian", "cflow"])
     p.add_argument("--repeats", type=int, default=2)
     args = p.parse_args()
     START = time.time()
-    {"shift": part_shift, "kfree": part_kfree, "alarm": part_alarm, "prior": part_prior}[args.part](args)
+    {"shift": part_shift, "kfree": part_kfree, "alarm": part_alarm, "prior": part_prior, "default": part_default}[args.part](args)
     print(f"\n{time.time() - START:.0f}s")
