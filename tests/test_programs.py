@@ -194,3 +194,22 @@ def test_fit_programs_compile_with_legacy_emitters_unless_switched_off(tmp_path)
     assert runs["on"]["options"] == {"xla_cpu_use_fusion_emitters": False} and runs["off"]["options"] == {}
     np.testing.assert_allclose(runs["on"]["means"], runs["off"]["means"], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(runs["on"]["trace"], runs["off"]["trace"], rtol=1e-5)
+
+
+def test_a_checkpointed_fit_shares_its_chunk_program_across_stopping_rules(tmp_path):
+    seqs = _sequences(seed=5)
+    cj.fit(cj.GaussianHMMConfig(num_states=3, max_iters=30), seqs, key=0, checkpoint_path=tmp_path / "a", checkpoint_every=4)
+    before = em._em_continue_jit._cache_size()
+    config = cj.GaussianHMMConfig(num_states=3, max_iters=30, tol=1e-1, window=3, patience=2)
+    chunked = cj.fit(config, seqs, key=0, checkpoint_path=tmp_path / "b", checkpoint_every=4)
+    assert em._em_continue_jit._cache_size() == before  # the same chunk program for another rule
+    assert chunked.config == config and cj.load(tmp_path / "b").model.config == config
+    # the rule as constants of its own config, op by op: the same fit (to rounding)
+    d = cj.Demos.from_sequences(seqs)
+    model, z = em.starting_model(config, d, jax.random.PRNGKey(0), None)
+    state = em.em_init(model, z, jax.random.split(jax.random.PRNGKey(0))[1])
+    while not bool(em.em_done(state, config)):
+        state = em.em_continue(state, z, d.lengths, min(int(state.iteration) + 4, 30))
+    own = em.em_result(state)
+    assert int(own.info.iterations) == int(chunked.info.iterations) < 30
+    np.testing.assert_allclose(np.asarray(own.log_transition), np.asarray(chunked.log_transition), rtol=1e-6, atol=1e-7)
