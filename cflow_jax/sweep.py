@@ -38,7 +38,7 @@ from cflow_jax._progress import progress_bar
 from cflow_jax._side_by_side import map_side_by_side
 from cflow_jax._validation import as_demos, check_feature_dim, check_num_states
 from cflow_jax.data.demos import Demos
-from cflow_jax.em import _standardized, em_done, fit_standardizer
+from cflow_jax.em import _standardized, em_done, fit_standardizer, stopping_rule
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.emissions.gaussian import GaussianHMMConfig
 from cflow_jax.sweep_program import compiled, mean_log_likelihood_jit, put, to_host
@@ -129,7 +129,9 @@ def sweep(
         "shift": shift,
         "scale": scale,
         "x": x,
+        "rule": stopping_rule(config, x.dtype),  # traced: one program for every tol, window and patience
     }
+    program_config = config.canonical(config.STOPPING_FIELDS)
     if held_out is not None:
         held_out = as_demos(held_out)
         check_feature_dim(demos.num_features, held_out)
@@ -159,18 +161,18 @@ def sweep(
     shared = put(jax.device_get(shared), shared_sharding)
 
     if strategy == "loop":
-        model, train, held = _one_member_per_call(config, members, shared, count, progress)
+        model, train, held = _one_member_per_call(program_config, members, shared, count, progress)
     elif not progress:
-        model, train, held = compiled(config, "all", mesh)(members, shared)
+        model, train, held = compiled(program_config, "all", mesh)(members, shared)
     else:
         chunk = max(1, math.ceil(config.max_iters / 20))
         with progress_bar(config.max_iters, desc=f"sweep {type(cfg).__name__} x{count}") as bar:
-            states = compiled(config, "init", mesh)(members, shared)
-            cont = compiled(config, "continue", mesh)
+            states = compiled(program_config, "init", mesh)(members, shared)
+            cont = compiled(program_config, "continue", mesh)
             done_iters = 0
             while True:
                 it = np.asarray(to_host(states.iteration))[:count]
-                finished = np.asarray(to_host(em_done(states, config)))[:count]
+                finished = np.asarray(to_host(em_done(states, config, shared["rule"])))[:count]
                 bar.update(int(it.max()) - done_iters)
                 done_iters = int(it.max())
                 bar.set_postfix(running=int((~finished).sum()))
@@ -178,9 +180,9 @@ def sweep(
                     break
                 stop_at = put(np.asarray(done_iters + chunk, np.int32), shared_sharding)
                 states = cont(states, shared, stop_at)
-            model, train, held = compiled(config, "scores", mesh)(states, shared)
+            model, train, held = compiled(program_config, "scores", mesh)(states, shared)
 
-    model, train, held = to_host((model, train, held))
+    model, train, held = to_host((model.replace(config=config), train, held))
     shape = (len(num_states), len(seeds))
 
     def grid(leaf):

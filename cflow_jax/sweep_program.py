@@ -7,7 +7,9 @@ holds. With a ``Mesh``, the member axis is split over a 1-D mesh (``shard_map``:
 device runs its own members' loop, no communication between iterations).
 
 Stages: "all" (init + EM + scores, one program), or "init", "continue", "scores" for a
-sweep with a progress bar (EM in chunks between which the bar advances).
+sweep with a progress bar (EM in chunks between which the bar advances). ``shared["rule"]``
+(optional, ``em.StoppingRule``) gives the stopping rule as traced values: the program's config
+then holds the defaults, so sweeps that differ only in tol, window or patience share it.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ def _member_init(config, key, state_mask, shared):
 
 
 def _member_scores(state, shared):
-    model = em_result(state)
+    model = em_result(state, shared.get("rule"))
     train = _mean_log_likelihood(model, shared["x"], shared["lengths"])
     held = _mean_log_likelihood(model, shared["held_x"], shared["held_lengths"]) if "held_x" in shared else None
     return model, train, held
@@ -56,7 +58,7 @@ def _program(config: HMMConfig, stage: str):
         return jax.vmap(lambda k, m: _member_init(config, k, m, shared))(members["key"], members["state_mask"])
 
     def cont(states, shared, stop_at):
-        return jax.vmap(lambda s: em_continue(s, shared["z"], shared["lengths"], stop_at))(states)
+        return jax.vmap(lambda s: em_continue(s, shared["z"], shared["lengths"], stop_at, rule=shared.get("rule")))(states)
 
     def scores(states, shared):
         return jax.vmap(lambda s: _member_scores(s, shared))(states)

@@ -213,3 +213,19 @@ def test_a_checkpointed_fit_shares_its_chunk_program_across_stopping_rules(tmp_p
     own = em.em_result(state)
     assert int(own.info.iterations) == int(chunked.info.iterations) < 30
     np.testing.assert_allclose(np.asarray(own.log_transition), np.asarray(chunked.log_transition), rtol=1e-6, atol=1e-7)
+
+
+def test_a_sweep_shares_its_program_across_stopping_rules():
+    from cflow_jax import sweep_program
+
+    seqs = _sequences(seed=6)
+    cj.sweep(cj.GaussianHMMConfig(num_states=3, max_iters=30), seqs, num_states=(2, 3), seeds=(0,))
+    before = len(sweep_program._COMPILED), sum(f._cache_size() for f in sweep_program._COMPILED.values())
+    config = cj.GaussianHMMConfig(num_states=3, max_iters=30, tol=1e-1, window=3, patience=2)
+    res = cj.sweep(config, seqs, num_states=(2, 3), seeds=(0,))
+    assert (len(sweep_program._COMPILED), sum(f._cache_size() for f in sweep_program._COMPILED.values())) == before
+    for k in (2, 3):  # each member is still the fit with its own rule
+        member, own = res.model(num_states=k, seed=0), cj.fit(config.replace(num_states=k), seqs, key=0)
+        assert member.config == own.config
+        assert int(member.info.iterations) == int(own.info.iterations) < 30
+        np.testing.assert_allclose(np.asarray(member.log_transition), np.asarray(own.log_transition), rtol=1e-5, atol=1e-6)
