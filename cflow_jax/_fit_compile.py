@@ -13,6 +13,7 @@ program (one per config, run for every fold and level), checkpointed EM chunks a
 from __future__ import annotations
 
 import os
+import threading
 
 import jax
 
@@ -26,17 +27,20 @@ class fit_jit:
 
     def __init__(self, fun, **jit_kwargs):
         self._fun, self._jit_kwargs, self._jitted = fun, jit_kwargs, None
+        self._lock = threading.Lock()  # fits run side by side in threads: build one jitted function
 
     def _program(self):
         if self._jitted is None:
-            options = FIT_COMPILER_OPTIONS if jax.default_backend() == "cpu" else {}
-            self._jitted = jax.jit(self._fun, compiler_options=dict(options) or None, **self._jit_kwargs)
+            with self._lock:
+                if self._jitted is None:
+                    options = FIT_COMPILER_OPTIONS if jax.default_backend() == "cpu" else {}
+                    self._jitted = jax.jit(self._fun, compiler_options=dict(options) or None, **self._jit_kwargs)
         return self._jitted
 
     def __call__(self, *args, **kwargs):
         return self._program()(*args, **kwargs)
 
     def __getattr__(self, name):  # only names the instance lacks
-        if name in ("_fun", "_jit_kwargs", "_jitted"):
+        if name in ("_fun", "_jit_kwargs", "_jitted", "_lock"):
             raise AttributeError(name)
         return getattr(self._program(), name)
