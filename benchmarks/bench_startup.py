@@ -71,25 +71,26 @@ def _call(task):
     raise ValueError(task)
 
 
-def worker_first(task):
-    import jax
-
-    fn = _call(task)
-    t = time.perf_counter()
-    jax.block_until_ready(jax.tree_util.tree_leaves(fn()))
-    return {"first_s": time.perf_counter() - t}
-
-
-def worker_first_second(task):
+def _timed_calls(task, calls):
+    """Seconds of each of ``calls`` successive calls of a task's thunk, in one process."""
     import jax
 
     fn = _call(task)
     times = []
-    for _ in range(2):
+    for _ in range(calls):
         t = time.perf_counter()
         jax.block_until_ready(jax.tree_util.tree_leaves(fn()))
         times.append(time.perf_counter() - t)
-    return {"first_s": times[0], "second_s": times[1]}
+    return times
+
+
+def worker_first(task):
+    return {"first_s": _timed_calls(task, 1)[0]}
+
+
+def worker_first_second(task):
+    first, second = _timed_calls(task, 2)
+    return {"first_s": first, "second_s": second}
 
 
 def worker_hmmlearn():
@@ -130,8 +131,8 @@ def worker_stages():
     for name, (cfg, x) in data.items():
         demos = cj.Demos.from_sequences(x)
         model, _ = em.starting_model(cfg, demos, jax.random.PRNGKey(0), None)
-        fit_args = (cfg.canonical(cfg.STOPPING_FIELDS), jax.random.PRNGKey(0), demos.x, demos.lengths, *em.fit_standardizer(demos))
-        rule = em.stopping_rule(cfg, demos.x.dtype)
+        program_config, rule = em.stopping_program(cfg, demos.x.dtype)
+        fit_args = (program_config, jax.random.PRNGKey(0), demos.x, demos.lengths, *em.fit_standardizer(demos))
         for label, jitted, args, kwargs in (
             ("fit program", em._start_and_run_jit, fit_args, dict(freeze=(), progress=False, rule=rule)),
             ("forward program", hmm._log_likelihood, (hmm.scoring_model(model), demos), {}),

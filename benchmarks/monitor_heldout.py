@@ -207,18 +207,23 @@ def part_default(args):
     by_unit = {}
     for r in rows:
         by_unit.setdefault((r["kind"], r["shape"], r["family"], r["seed"]), {})[r["monitor"]] = r
+    default = "default (goal_dims)"
     for other in ("auto", "thesis", "in-sample thesis"):
         for metric in ("f1", "auc"):
-            for label, keep in (("pooled", lambda k: True),) + tuple((f"{fam}", lambda k, f=fam: k[2] == f) for fam in args.families):
-                diff = np.array([v["default (goal_dims)"][metric] - v[other][metric] for k, v in by_unit.items() if keep(k)])
-                half = 2.0 * diff.std(ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else float("nan")
-                print(f"default - {other} {metric} {label}: {diff.mean():+.3f} +- {half:.3f} ({len(diff)} units)")
+            for label, family in [("pooled", None)] + [(f, f) for f in args.families]:
+                diff = [v[default][metric] - v[other][metric] for k, v in by_unit.items() if family in (None, k[2])]
+                _print_paired(f"default - {other} {metric} {label}", diff)
+    flow, gauss = ({k[1:]: v for k, v in by_unit.items() if k[0] == kind} for kind in ("cflow", "gaussian"))
     for metric in ("f1", "auc"):
-        diff = np.array([v["default (goal_dims)"][metric] for k, v in by_unit.items() if k[0] == "cflow"])
-        base = np.array([by_unit[("gaussian",) + k[1:]]["default (goal_dims)"][metric] for k in by_unit if k[0] == "cflow" and ("gaussian",) + k[1:] in by_unit])
-        if len(base) == len(diff) and len(diff) > 1:
-            d = diff - base
-            print(f"C-FlowHMM - Gaussian HMM, default monitor, {metric}: {d.mean():+.3f} +- {2.0 * d.std(ddof=1) / np.sqrt(len(d)):.3f}")
+        diff = [flow[k][default][metric] - gauss[k][default][metric] for k in flow if k in gauss]
+        _print_paired(f"C-FlowHMM - Gaussian HMM, default monitor, {metric}", diff)
+
+
+def _print_paired(label: str, diff, t: float = 2.0) -> None:
+    """The mean of paired differences +- t x its standard error (t = 2.0: about 95 %)."""
+    diff = np.asarray(diff, np.float64)
+    half = t * diff.std(ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else float("nan")
+    print(f"{label}: {diff.mean():+.3f} +- {half:.3f} ({len(diff)} units)")
 
 
 def part_kfree(args):
@@ -289,9 +294,8 @@ def part_prior(args):
     for r in rows:
         by_unit.setdefault((r["shape"], r["family"], r["seed"]), {})[r["monitor"]] = r
     for metric in ("f1", "auc"):
-        diff = np.array([u["prior chosen"][metric] - u["prior 1.0"][metric] for u in by_unit.values()])
-        half = 2.045 * diff.std(ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else float("nan")
-        print(f"\nchosen - default (1.0) {metric}: {diff.mean():+.3f} +- {half:.3f} (95 % t, {len(diff)} units)")
+        print()
+        _print_paired(f"chosen - default (1.0) {metric} (95 % t)", [u["prior chosen"][metric] - u["prior 1.0"][metric] for u in by_unit.values()], t=2.045)
     print("chosen priors:", {p: chosen.count(p) for p in PRIORS})
 
 

@@ -53,6 +53,13 @@ def stopping_rule(config: HMMConfig, dtype) -> StoppingRule:
     return StoppingRule(jnp.asarray(config.tol, dtype), jnp.asarray(config.window, jnp.int32), jnp.asarray(config.patience, jnp.int32))
 
 
+def stopping_program(config: HMMConfig, dtype) -> tuple[HMMConfig, StoppingRule]:
+    """(the config an EM program is compiled for, the rule it is passed): the config with its
+    stopping fields at their defaults, and those fields as traced values, so that fits that
+    differ only in tol, window or patience share one program."""
+    return config.canonical(config.STOPPING_FIELDS), stopping_rule(config, dtype)
+
+
 def _criterion(trace: Array, i: Array, rule: StoppingRule) -> Array:
     """Whether iteration i is below tolerance: |moving-average change| < tol."""
     w = rule.window
@@ -160,8 +167,8 @@ def run_em_program(model: HMM, z: Array, lengths: Array, key, freeze: tuple = ()
     as traced values and the program's config holds their defaults, so fits that differ only
     there share one program (the result carries the model's own config)."""
     config = model.config
-    program = model.replace(config=config.canonical(config.STOPPING_FIELDS))
-    fitted = _run_em_jit(program, z, lengths, key, freeze=freeze, progress=progress, rule=stopping_rule(config, z.dtype))
+    program_config, rule = stopping_program(config, z.dtype)
+    fitted = _run_em_jit(model.replace(config=program_config), z, lengths, key, freeze=freeze, progress=progress, rule=rule)
     return fitted.replace(config=config)
 
 
@@ -184,8 +191,8 @@ _start_and_run_jit = fit_jit(start_and_run_em, static_argnames=("config", "freez
 def start_and_run_program(config: HMMConfig, demos: Demos, key, freeze: tuple = (), progress: bool = False) -> HMM:
     """``start_and_run_em`` compiled once for every stopping rule (as ``run_em_program``)."""
     shift, scale = fit_standardizer(demos)
-    fitted = _start_and_run_jit(config.canonical(config.STOPPING_FIELDS), key, demos.x, demos.lengths, shift, scale,
-                                freeze=freeze, progress=progress, rule=stopping_rule(config, demos.x.dtype))
+    program_config, rule = stopping_program(config, demos.x.dtype)
+    fitted = _start_and_run_jit(program_config, key, demos.x, demos.lengths, shift, scale, freeze=freeze, progress=progress, rule=rule)
     return fitted.replace(config=config)
 
 

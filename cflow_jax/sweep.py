@@ -38,7 +38,7 @@ from cflow_jax._progress import progress_bar
 from cflow_jax._side_by_side import map_side_by_side
 from cflow_jax._validation import as_demos, check_feature_dim, check_num_states
 from cflow_jax.data.demos import Demos
-from cflow_jax.em import _standardized, em_done, fit_standardizer, stopping_rule
+from cflow_jax.em import _standardized, em_done, fit_standardizer, stopping_program
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.emissions.gaussian import GaussianHMMConfig
 from cflow_jax.sweep_program import compiled, mean_log_likelihood_jit, put, to_host
@@ -129,9 +129,8 @@ def sweep(
         "shift": shift,
         "scale": scale,
         "x": x,
-        "rule": stopping_rule(config, x.dtype),  # traced: one program for every tol, window and patience
     }
-    program_config = config.canonical(config.STOPPING_FIELDS)
+    program_config, shared["rule"] = stopping_program(config, x.dtype)
     if held_out is not None:
         held_out = as_demos(held_out)
         check_feature_dim(demos.num_features, held_out)

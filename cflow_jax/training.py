@@ -120,8 +120,7 @@ def _checkpointed_fit(config: HMMConfig, demos: Demos, key, init_model, freeze: 
     every = int(every or config.max_iters)
     # The chunk program sees the stopping rule as traced values (as cj.fit's program does),
     # so fits that differ only in tol, window or patience share it; checkpoints keep the config.
-    rule = em.stopping_rule(config, z.dtype)
-    program_config = config.canonical(config.STOPPING_FIELDS)
+    program_config, rule = em.stopping_program(config, z.dtype)
     with progress_bar(config.max_iters, enabled=progress, desc=type(config).__name__) as bar:
         if bar is not None:
             bar.update(int(state.iteration))
