@@ -185,6 +185,12 @@ def _experiment(args) -> int:
             changes["target_demos"] = tuple(args.target_demos)
         if args.models:
             changes["models"] = tuple(args.models)
+        if args.families:
+            if len(args.families) != 1:
+                raise SystemExit("error: transfer takes one --families value (the near-miss family of every monitor's negatives)")
+            changes["near_miss"] = args.families[0]
+        if args.feature_set:
+            changes["feature_set"] = args.feature_set
         try:
             protocol = dataclasses.replace(protocol, **changes)
         except ValueError as e:
@@ -241,11 +247,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int)
     p.add_argument("--no-cross-fit", action="store_true", help="skip the cross-fitted monitors")
     p.add_argument("--feature-set", choices=FEATURE_SETS + ("auto",),
-                   help="monitoring: the thesis' two features (default), with the predictive ones, the goal one, the "
+                   help="monitoring and transfer: the thesis' two features (default), with the predictive ones, the goal one, the "
                    "goal one by dimension, all, "
-                   "or 'auto' (each cross-fitted monitor chooses its set on out-of-fold training features)")
+                   "or (monitoring only) 'auto' (each cross-fitted monitor chooses its set on out-of-fold training features)")
     p.add_argument("--families", nargs="+", choices=NEAR_MISS_FAMILIES, metavar="FAMILY",
-                   help=f"monitoring: near-miss families to report (default all: {' '.join(NEAR_MISS_FAMILIES)})")
+                   help=f"monitoring: near-miss families to report (default all: {' '.join(NEAR_MISS_FAMILIES)}); "
+                   "transfer: the one family of the monitors' negatives (default truncation)")
     p.add_argument("--pairs", nargs="+", help="transfer: SOURCE:TARGET shape pairs")
     p.add_argument("--target-demos", nargs="+", type=int, help="transfer: numbers of target training demos (default 1 2 3)")
     p.set_defaults(func=_experiment)

@@ -302,6 +302,35 @@ def test_experiment_models_name_the_rows_of_each_experiment(tmp_path, capsys):
         main(["experiment", "monitoring", "--models", "state traversal", "--out", str(tmp_path / "y")])
 
 
+def _transfer_unit_zero(near_miss="truncation"):
+    """Repeat 0 of the tiny JShape -> JShape_2 transfer run through the public API: the source's
+    training data, the one target demo's (successes, near-misses) and test_f1(monitor) on the last 4 demos."""
+    k_src, k_tgt, k_ssplit, k_order = jax.random.split(jax.random.PRNGKey(0), 4)
+    src_train, _ = cj.datasets.train_test_split(cj.datasets.lasa_keyframes("JShape", k_src), k_ssplit, 0.3)
+    target = cj.datasets.lasa_keyframes("JShape_2", k_tgt, near_miss=near_miss)
+    order = np.asarray(jax.random.permutation(k_order, 7))
+
+    def demos_of(ids):
+        return target.success[np.isin(target.success_ids, ids)], target.near_miss[np.isin(target.near_miss_ids, ids)]
+
+    test_s, test_nm = demos_of(order[3:])
+    y_true = np.r_[np.ones(len(test_s)), np.zeros(len(test_nm))].astype(bool)
+
+    def test_f1(mon):
+        return cj.metrics.macro_f1(y_true, np.r_[mon.predict(test_s), mon.predict(test_nm)])
+
+    return src_train, demos_of(order[:1]), test_f1
+
+
+def _target_only_f1(train_s, train_nm, test_f1, feature_set):
+    """The cross-fitted monitor of a Gaussian HMM on one target demo: 3 folds over its keyframe draws."""
+    hmm = cj.fit(cj.GaussianHMMConfig(num_states=3), train_s, key=0)
+    mon = cj.fit_monitor(hmm, train_s, train_nm, features="2d", feature_set=feature_set,
+                         groups=(np.arange(len(train_s)), np.arange(len(train_nm))), num_folds=3)
+    assert mon.info.num_refits == 3
+    return test_f1(mon)
+
+
 def test_experiment_transfer_tiny(tmp_path, capsys):
     out = tmp_path / "tr"
     args = ["experiment", "transfer", "--pairs", "JShape:JShape_2", "--num-states", "3", "--repeats", "1", "--target-demos", "1", "--out", str(out)]
@@ -316,23 +345,8 @@ def test_experiment_transfer_tiny(tmp_path, capsys):
     assert diff == pytest.approx(summary["by_n"]["1"]["state traversal"]["cross-fit f1"]["mean"] - summary["by_n"]["1"]["hmm target only"]["cross-fit f1"]["mean"])
     # Recomputed through the public API (repeat 0): the splits, State Traversal with one target
     # demo and its in-sample monitor, and the cross-fitted monitor of the target-only Gaussian HMM.
-    k_src, k_tgt, k_ssplit, k_order = jax.random.split(jax.random.PRNGKey(0), 4)
-    src_train, _ = cj.datasets.train_test_split(cj.datasets.lasa_keyframes("JShape", k_src), k_ssplit, 0.3)
-    target = cj.datasets.lasa_keyframes("JShape_2", k_tgt)
-    order = np.asarray(jax.random.permutation(k_order, 7))
+    src_train, (train_s, train_nm), test_f1 = _transfer_unit_zero()
     source = cj.fit(cj.GaussianHMMConfig(num_states=3), src_train.success, key=0)
-
-    def demos_of(ids):
-        s, n = np.isin(target.success_ids, ids), np.isin(target.near_miss_ids, ids)
-        return target.success[s], target.near_miss[n], target.success_ids[s], target.near_miss_ids[n]
-
-    train_s, train_nm, _, _ = demos_of(order[:1])
-    test_s, test_nm, _, _ = demos_of(order[3:])
-    y_true = np.r_[np.ones(len(test_s)), np.zeros(len(test_nm))].astype(bool)
-
-    def test_f1(mon):
-        return cj.metrics.macro_f1(y_true, np.r_[mon.predict(test_s), mon.predict(test_nm)])
-
     transferred = cj.state_traversal_transfer(source, train_s, key=0)
     stt = summary["by_n"]["1"]["state traversal"]
     assert stt["states"]["mean"] == transferred.num_states
@@ -341,15 +355,30 @@ def test_experiment_transfer_tiny(tmp_path, capsys):
     pooled_f1 = test_f1(cj.fit_monitor(pooled, train_s, train_nm, features="2d", cross_fit=False))
     assert pooled_f1 == pytest.approx(summary["by_n"]["1"]["hmm pooled"]["in-sample f1"]["mean"], abs=1e-9)
     # one demo: the experiment cross-fits over its keyframe draws, 3 folds
-    hmm = cj.fit(cj.GaussianHMMConfig(num_states=3), train_s, key=0)
-    mon = cj.fit_monitor(hmm, train_s, train_nm, features="2d", feature_set="thesis", groups=(np.arange(len(train_s)), np.arange(len(train_nm))), num_folds=3)
-    assert mon.info.num_refits == 3
-    assert test_f1(mon) == pytest.approx(summary["by_n"]["1"]["hmm target only"]["cross-fit f1"]["mean"], abs=1e-9)
+    assert _target_only_f1(train_s, train_nm, test_f1, "thesis") == pytest.approx(summary["by_n"]["1"]["hmm target only"]["cross-fit f1"]["mean"], abs=1e-9)
     assert (out / "table.md").exists() and (out / "transfer_cross-fit.png").exists() and (out / "transfer_in-sample.png").exists()
     with pytest.raises(SystemExit, match="one --num-states"):
         main(["experiment", "transfer", "--num-states", "3", "4", "--out", str(tmp_path / "x")])
     with pytest.raises(SystemExit, match="source shape, target shape"):
         main(["experiment", "transfer", "--pairs", "JShape", "--out", str(tmp_path / "x")])
+
+
+def test_experiment_transfer_takes_a_near_miss_family_and_a_feature_set(tmp_path, capsys):
+    out = tmp_path / "tr"
+    args = ["experiment", "transfer", "--pairs", "JShape:JShape_2", "--num-states", "3", "--repeats", "1", "--target-demos", "1",
+            "--models", "hmm target only", "--families", "end_offset", "--feature-set", "goal_dims", "--out", str(out)]
+    assert main(args) == 0
+    summary = json.loads((out / "results.json").read_text())
+    assert summary["protocol"]["near_miss"] == "end_offset" and summary["protocol"]["feature_set"] == "goal_dims"
+    assert "end_offset near-miss negatives, goal_dims features" in (out / "table.md").read_text()
+    _, (train_s, train_nm), test_f1 = _transfer_unit_zero("end_offset")
+    f1 = summary["by_n"]["1"]["hmm target only"]["cross-fit f1"]["mean"]
+    assert _target_only_f1(train_s, train_nm, test_f1, "goal_dims") == pytest.approx(f1, abs=1e-9)
+    assert _target_only_f1(train_s, train_nm, test_f1, "thesis") != pytest.approx(f1, abs=1e-9)  # the set reached the monitor
+    with pytest.raises(SystemExit, match="one --families"):
+        main(["experiment", "transfer", "--families", "detour", "end_offset", "--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit, match="feature_set must be one of"):
+        main(["experiment", "transfer", "--feature-set", "auto", "--out", str(tmp_path / "x")])
 
 
 def test_summary_averages_scalars_and_ignores_traces():

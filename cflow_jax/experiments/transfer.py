@@ -17,8 +17,9 @@ every n of a repeat). Models, each a procedure from the target training successe
                       training demos and the target's together (C-FlowHMM capacity chosen
                       by demo over both)
 
-Monitors (2-D, logistic on the thesis' two features, the target's near-misses as
-negatives), every model the same way:
+Monitors (2-D, logistic on ``feature_set``, by default the thesis' two features; the target's
+near-misses of the family ``near_miss`` (default "truncation") as negatives), every model the
+same way:
   cross-fit   the model's procedure is rerun without each fold of the target training
               successes; the classifier is trained on out-of-fold features and predicts with
               the fold models. Folds: leave one demo out for n >= 2; with one demo, 3 folds over
@@ -47,10 +48,12 @@ import jax
 import numpy as np
 
 from cflow_jax.data.lasa import LASA_NUM_DEMOS, LasaKeyframes, lasa_keyframes, train_test_split
+from cflow_jax.data.near_miss import check_family
 from cflow_jax.experiments.models import model_config
 from cflow_jax.experiments.monitoring import _progress
 from cflow_jax.experiments.monitoring_report import interval
 from cflow_jax.experiments.store import ResultStore, markdown_table, write_json
+from cflow_jax.monitoring_features import check_feature_set
 
 MODELS = ("state traversal", "cflow state traversal", "hmm fine-tuned", "cflow fine-tuned", "hmm target only", "cflow target only",
           "hmm source only", "cflow source only", "hmm pooled", "cflow pooled")
@@ -73,6 +76,8 @@ class TransferProtocol:
     source_fraction: float = 0.3
     models: tuple = MODELS
     traversal: tuple = ()  # extra keyword arguments of state_traversal_transfer, as (name, value) pairs
+    near_miss: str = "truncation"  # the near-miss family of every monitor's negatives (cflow_jax.data.near_miss)
+    feature_set: str = "thesis"  # the monitors' features (cflow_jax.monitoring_features.FEATURE_SETS)
     seed: int = 0
 
     def __post_init__(self):
@@ -82,6 +87,8 @@ class TransferProtocol:
         unknown = set(self.models) - set(MODELS)
         if unknown:
             raise ValueError(f"unknown transfer models {sorted(unknown)}; choose among {MODELS}")
+        check_family(self.near_miss)
+        check_feature_set(self.feature_set)
         if not self.target_demos or max(self.target_demos) + self.test_demos > LASA_NUM_DEMOS or min(self.target_demos) < 1:
             raise ValueError(f"need 1 <= target demos and max(target_demos) + test_demos <= {LASA_NUM_DEMOS}; got {self.target_demos}, {self.test_demos}")
 
@@ -145,7 +152,7 @@ def procedures(name: str, sources: dict, protocol: TransferProtocol, key, source
     return target_only
 
 
-def _evaluate(procedure, train: LasaKeyframes, test: LasaKeyframes) -> dict:
+def _evaluate(procedure, train: LasaKeyframes, test: LasaKeyframes, feature_set: str) -> dict:
     """{"cross-fit": {"f1", "auc"}, "in-sample": {...}, "states": K'} of one model procedure."""
     import cflow_jax as cj
     from cflow_jax import metrics
@@ -164,7 +171,7 @@ def _evaluate(procedure, train: LasaKeyframes, test: LasaKeyframes) -> dict:
     out = {}
     for monitor in MONITORS:
         crossed = monitor == "cross-fit"
-        mon = cj.fit_monitor(model, train.success, train.near_miss, features="2d", cross_fit=crossed, feature_set="thesis",
+        mon = cj.fit_monitor(model, train.success, train.near_miss, features="2d", cross_fit=crossed, feature_set=feature_set,
                              groups=(pos_ids, neg_ids) if crossed else None, num_folds=num_folds if crossed else None,
                              fold_fitter=fold_fitter if crossed else None)
         d = np.r_[np.asarray(mon.decision_function(test.success), np.float64), np.asarray(mon.decision_function(test.near_miss), np.float64)]
@@ -186,7 +193,7 @@ def run_unit(source: str, target: str, repeat: int, protocol: TransferProtocol) 
     needed = {_source_kind(name) for name in protocol.models} - {None}
     sources = {kind: cj.fit(model_config(kind, protocol.num_states), src_train.success, key=fit_key,
                             groups=src_train.success_ids if kind == "cflow" else None) for kind in sorted(needed)}
-    target_data = lasa_keyframes(target, k_tgt)
+    target_data = lasa_keyframes(target, k_tgt, near_miss=protocol.near_miss)
     order = np.asarray(jax.random.permutation(k_order, LASA_NUM_DEMOS))
     test = _subset(target_data, order[LASA_NUM_DEMOS - protocol.test_demos:])
     out = {}
@@ -195,7 +202,7 @@ def run_unit(source: str, target: str, repeat: int, protocol: TransferProtocol) 
         row = {}
         for name in protocol.models:
             procedure = procedures(name, sources, protocol, fit_key, (src_train.success, src_train.success_ids))
-            row[name] = _evaluate(procedure, train, test)
+            row[name] = _evaluate(procedure, train, test, protocol.feature_set)
             if name.endswith("state traversal"):  # every "new" traversal event adds one state
                 row[name]["opened"] = row[name]["states"] - int(np.sum(np.asarray(sources[_source_kind(name)].state_mask)))
         out[n] = row
@@ -208,7 +215,7 @@ def run(protocol: TransferProtocol, out, resume: bool = False, progress: bool = 
     bar = _progress(len(units), progress, "transfer")
     started = time.perf_counter()
     for (source, target), repeat in units:
-        unit_key = {"source": source, "target": target, "repeat": repeat}
+        unit_key = {"source": source, "target": target, "repeat": repeat, "near_miss": protocol.near_miss, "feature_set": protocol.feature_set}
         if not store.done(unit_key):
             result = run_unit(source, target, repeat, protocol)
             store.add(unit_key, {"by_n": {str(n): v for n, v in result.items()}})
@@ -270,7 +277,9 @@ def write_outputs(summary: dict, out: Path) -> None:
     from cflow_jax import plots
 
     write_json(out / "results.json", summary)
-    header = ("# transfer\n\nTest macro-F1 and ROC AUC (2-D monitor, near-miss negatives), mean ± 95 % t interval over "
+    protocol = summary.get("protocol", {})
+    negatives = f"{protocol.get('near_miss', 'truncation')} near-miss negatives, {protocol.get('feature_set', 'thesis')} features"
+    header = (f"# transfer\n\nTest macro-F1 and ROC AUC (2-D monitor, {negatives}), mean ± 95 % t interval over "
               f"{summary['units']} units (pairs x repeats).\n\n")
     (out / "table.md").write_text(header + tables(summary))
     ns = sorted(summary["by_n"], key=int)
