@@ -11,11 +11,14 @@ pooled over families and model kinds (per shape x repeat unit the mean over fami
 models, then the interval over those units). With ``--per-k`` also the mean F1 at every K.
 With ``--kfree`` instead: the K-free rows of every run, per model kind and family, as paired
 ensemble - select and as each rule against the best single K (the K with the best mean F1 over
-the units, chosen on the test labels), and ensemble - select pooled over families and runs.
+the units, chosen on the test labels), and ensemble - select pooled over families and runs. With ``--gaps`` instead: the threshold gap of
+every run, model kind and family, best-threshold F1 (the oracle threshold on the test
+decisions) - fitted F1, mean over K per unit, with the 95 % t interval over units.
 
     .venv/bin/python benchmarks/compare_monitoring_runs.py thesis=results/a goal=results/b auto=results/c \
         --baseline thesis --variant cross-fit-folds
     .venv/bin/python benchmarks/compare_monitoring_runs.py A=results/a B=results/b --kfree
+    .venv/bin/python benchmarks/compare_monitoring_runs.py A=results/a B=results/b --gaps
 """
 
 from __future__ import annotations
@@ -74,6 +77,21 @@ def kfree_report(records: dict, variant: str, negatives: str) -> None:
     print()
 
 
+def gap_report(records: dict, variant: str, negatives: str) -> None:
+    """Prints the threshold gaps (module docstring) of {run name: records}."""
+    print(f"threshold gap, monitor {variant}, {negatives} negatives, 2-D; intervals: 95 % t over units")
+    print("\n| run | model | family | units | fitted F1 | best-threshold F1 | gap | ROC AUC |\n|---|---|---|---|---|---|---|---|")
+    for name, recs in records.items():
+        for family in FAMILIES:
+            prefix = f"{family}/{negatives}/2d/{variant}"
+            fitted, best, auc = (per_unit(recs, f"{prefix}/{m}") for m in ("f1", "best_f1", "auc"))
+            for model in sorted({u[0] for u in fitted}):
+                units = sorted(u for u in fitted if u[0] == model and u in best)
+                f, b, a = ([np.mean(list(d[u].values())) for u in units] for d in (fitted, best, auc))
+                print(f"| {name} | {model} | {family} | {len(units)} | {_fmt(interval(f))} | {_fmt(interval(b))} | "
+                      f"{_fmt(interval(np.subtract(b, f)))} | {np.mean(a):.3f} |")
+
+
 def _fmt(iv: dict) -> str:
     return f"{iv['mean']:.3f}" + ("" if iv["ci95"] is None else f" ± {iv['ci95']:.3f}")
 
@@ -86,6 +104,7 @@ def main(argv=None) -> None:
     p.add_argument("--negatives", default="nm", choices=("nm", "reversed"))
     p.add_argument("--per-k", action="store_true", help="also the mean F1 at every K")
     p.add_argument("--kfree", action="store_true", help="the K-free rows instead: ensemble - select, and each against the best K")
+    p.add_argument("--gaps", action="store_true", help="the threshold gaps instead: best-threshold F1 - fitted F1")
     p.add_argument("--models", nargs=2, metavar=("A", "B"), default=("cflow", "hmm"),
                    help="also the paired difference A - B of two model kinds in every run (default cflow hmm)")
     args = p.parse_args(argv)
@@ -93,6 +112,9 @@ def main(argv=None) -> None:
     records = {name: load(Path(d)) for name, d in runs.items()}
     if args.kfree:
         kfree_report(records, args.variant, args.negatives)
+        return
+    if args.gaps:
+        gap_report(records, args.variant, args.negatives)
         return
     baseline = args.baseline or next(iter(runs))
     pooled: dict = defaultdict(lambda: defaultdict(list))
