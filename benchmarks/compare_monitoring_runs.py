@@ -90,6 +90,21 @@ def gap_report(records: dict, variant: str, negatives: str) -> None:
                 f, b, a = ([np.mean(list(d[u].values())) for u in units] for d in (fitted, best, auc))
                 print(f"| {name} | {model} | {family} | {len(units)} | {_fmt(interval(f))} | {_fmt(interval(b))} | "
                       f"{_fmt(interval(np.subtract(b, f)))} | {np.mean(a):.3f} |")
+    for target_auc in (0.5, 0.6):
+        print(f"\nthe oracle alone: Gaussian scores of AUC {target_auc} on 30 + 30 test sequences (the experiment's) give a "
+              f"best-threshold macro-F1 of {_oracle_of_weak_scores(target_auc):.3f} (mean of 2000 draws)")
+
+
+def _oracle_of_weak_scores(target_auc: float, num_each: int = 30, draws: int = 2000) -> float:
+    """Mean best-threshold macro-F1 of N(0, 1) negatives and N(delta, 1) positives, AUC = Phi(delta / sqrt 2)."""
+    from scipy.stats import norm
+
+    from cflow_jax import metrics
+
+    rng = np.random.default_rng(0)
+    y = np.r_[np.ones(num_each, bool), np.zeros(num_each, bool)]
+    delta = np.sqrt(2) * norm.ppf(target_auc)
+    return float(np.mean([metrics.best_threshold_macro_f1(y, rng.normal(size=2 * num_each) + delta * y) for _ in range(draws)]))
 
 
 def _fmt(iv: dict) -> str:
