@@ -341,8 +341,17 @@ def test_experiment_transfer_tiny(tmp_path, capsys):
     assert set(summary["by_n"]["1"]) == set(transfer.MODELS)
     cells = [c for models in summary["by_n"].values() for m in models.values() for k, c in m.items() if k.endswith(("f1", "auc"))]
     assert all(0.0 <= c["mean"] <= 1.0 for c in cells)
+    rows = summary["by_n"]["1"]
     diff = summary["paired"]["state traversal - hmm target only"]["1"]["mean"]
-    assert diff == pytest.approx(summary["by_n"]["1"]["state traversal"]["cross-fit f1"]["mean"] - summary["by_n"]["1"]["hmm target only"]["cross-fit f1"]["mean"])
+    assert diff == pytest.approx(rows["state traversal"]["cross-fit f1"]["mean"] - rows["hmm target only"]["cross-fit f1"]["mean"])
+    diff = summary["paired_auc"]["cflow fine-tuned - cflow target only"]["1"]["mean"]
+    assert diff == pytest.approx(rows["cflow fine-tuned"]["cross-fit auc"]["mean"] - rows["cflow target only"]["cross-fit auc"]["mean"])
+    best = summary["best"]["1"]  # the best transferred row (source-only rows are not transfers) against the best target-only row
+    transferred = [m for m in transfer.MODELS if m.endswith(("state traversal", "fine-tuned", "pooled"))]
+    assert best["transferred"] == max(transferred, key=lambda m: rows[m]["cross-fit f1"]["mean"])
+    assert best["target only"] == max(("hmm target only", "cflow target only"), key=lambda m: rows[m]["cross-fit f1"]["mean"])
+    assert best["mean"] == pytest.approx(rows[best["transferred"]]["cross-fit f1"]["mean"] - rows[best["target only"]]["cross-fit f1"]["mean"])
+    assert "## The best transferred row" in (out / "table.md").read_text()
     # Recomputed through the public API (repeat 0): the splits, State Traversal with one target
     # demo and its in-sample monitor, and the cross-fitted monitor of the target-only Gaussian HMM.
     src_train, (train_s, train_nm), test_f1 = _transfer_unit_zero()

@@ -242,14 +242,18 @@ def summarize(records) -> dict:
                             cell.setdefault(f"{metric} {score}", []).append(x)
                     else:
                         cell.setdefault(metric, []).append(v)
-    paired = {}
-    for a, b in COMPARISONS:
-        for n, models in values.items():
+    paired, paired_auc, best = {}, {}, {}
+    for n, models in values.items():
+        for a, b in COMPARISONS:
             if a in models and b in models:
-                diff = np.subtract(models[a]["cross-fit f1"], models[b]["cross-fit f1"])
-                paired.setdefault(f"{a} - {b}", {})[n] = interval(diff)
+                paired.setdefault(f"{a} - {b}", {})[n] = interval(np.subtract(models[a]["cross-fit f1"], models[b]["cross-fit f1"]))
+                paired_auc.setdefault(f"{a} - {b}", {})[n] = interval(np.subtract(models[a]["cross-fit auc"], models[b]["cross-fit auc"]))
+        groups = [[m for m in models if m.endswith(("state traversal", "fine-tuned", "pooled"))], [m for m in models if m.endswith("target only")]]
+        if all(groups):  # the check: the best transferred row against the best target-only row, paired
+            a, b = (max(g, key=lambda m: np.mean(models[m]["cross-fit f1"])) for g in groups)
+            best[n] = {"transferred": a, "target only": b, **interval(np.subtract(models[a]["cross-fit f1"], models[b]["cross-fit f1"]))}
     return {"by_n": {n: {name: {m: interval(v) for m, v in cell.items()} for name, cell in models.items()} for n, models in values.items()},
-            "paired": paired, "units": len(records)}
+            "paired": paired, "paired_auc": paired_auc, "best": best, "units": len(records)}
 
 
 def _cell(entry: dict) -> str:
@@ -266,10 +270,16 @@ def tables(summary: dict) -> str:
     stt = [[f"{name}: {m}"] + [_cell(summary["by_n"][n][name][m]) for n in ns] for name in names if name.endswith("state traversal") for m in ("states", "opened")]
     if stt:
         parts += ["## State Traversal", "", markdown_table([""] + [f"n={n}" for n in ns], stt), ""]
-    paired = [[name] + [_cell(diffs[n]) if n in diffs else "" for n in ns] for name, diffs in summary.get("paired", {}).items()]
-    if paired:
-        parts += ["## Paired differences of cross-fit F1 (a tie where the interval holds 0)", "",
-                  markdown_table(["transferred - target only"] + [f"n={n}" for n in ns], paired), ""]
+    for key, score in (("paired", "F1"), ("paired_auc", "ROC AUC")):
+        paired = [[name] + [_cell(diffs[n]) if n in diffs else "" for n in ns] for name, diffs in summary.get(key, {}).items()]
+        if paired:
+            parts += [f"## Paired differences of cross-fit {score} (a tie where the interval holds 0)", "",
+                      markdown_table(["transferred - target only"] + [f"n={n}" for n in ns], paired), ""]
+    best = summary.get("best", {})
+    if best:
+        rows = [[f"n={n}", best[n]["transferred"], best[n]["target only"], _cell(best[n])] for n in ns if n in best]
+        parts += ["## The best transferred row against the best target-only row (by mean cross-fit F1; paired F1 difference)", "",
+                  markdown_table(["", "best transferred", "best target only", "difference"], rows), ""]
     return "\n".join(parts)
 
 
