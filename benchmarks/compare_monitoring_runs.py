@@ -11,9 +11,11 @@ pooled over families and model kinds (per shape x repeat unit the mean over fami
 models, then the interval over those units). With ``--per-k`` also the mean F1 at every K.
 With ``--kfree`` instead: the K-free rows of every run, per model kind and family, as paired
 ensemble - select and as each rule against the best single K (the K with the best mean F1 over
-the units, chosen on the test labels), and ensemble - select pooled over families and runs. With ``--gaps`` instead: the threshold gap of
-every run, model kind and family, best-threshold F1 (the oracle threshold on the test
-decisions) - fitted F1, mean over K per unit, with the 95 % t interval over units.
+the units, chosen on the test labels), and ensemble - select pooled over families and runs.
+With ``--gaps`` instead: the threshold gap of every run, model kind and family,
+best-threshold F1 (the oracle threshold on the test decisions) - fitted F1, mean over K per
+unit, with the 95 % t interval over units, and what the oracle gains on scores with no or
+little signal.
 
     .venv/bin/python benchmarks/compare_monitoring_runs.py thesis=results/a goal=results/b auto=results/c \
         --baseline thesis --variant cross-fit-folds

@@ -29,8 +29,9 @@ same way:
               source-only models are unaffected).
   in-sample   the thesis: trained on the full model's features of its own training demos.
 Scores: test macro-F1 and ROC AUC (successes vs near-misses of the test demos), mean and
-95 % t interval over pairs x repeats. State Traversal also reports its state count and how
-many keyframes opened a state.
+95 % t interval over pairs x repeats; paired differences (transferred - target only, F1 and
+AUC) and the best transferred row against the best target-only row. State Traversal also
+reports its state count and how many keyframes opened a state.
 
 Tuning and reporting are separate: the State Traversal defaults (covariance floor, threshold
 coverage) were chosen on TUNE_PAIRS; the report pairs (``TransferProtocol.pairs``) were not
