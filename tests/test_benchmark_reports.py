@@ -1,0 +1,50 @@
+"""The report of ``benchmarks/compare_monitoring_runs.py --gaps`` that the README quotes."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "compare_monitoring_runs.py"
+
+
+@pytest.fixture(scope="module")
+def compare():
+    spec = importlib.util.spec_from_file_location("compare_monitoring_runs", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _write_run(directory: Path, values: dict) -> Path:
+    """results.jsonl of a monitoring run: {(shape, K): (f1, best_f1, auc)} of hmm's truncation fold-model monitor."""
+    directory.mkdir()
+    with open(directory / "results.jsonl", "w") as f:
+        for (shape, k), (f1, best, auc) in values.items():
+            prefix = "truncation/nm/2d/cross-fit-folds"
+            f.write(json.dumps({"key": {"shape": shape, "model": "hmm", "repeat": 0, "K": k},
+                                f"{prefix}/f1": f1, f"{prefix}/best_f1": best, f"{prefix}/auc": auc}) + "\n")
+        f.write(json.dumps({"key": {"shape": "a", "model": "hmm", "repeat": 0, "K": "ensemble"}, "truncation/nm/2d/cross-fit-folds/f1": 0.0}) + "\n")
+    return directory
+
+
+def test_gaps_are_best_minus_fitted_f1_per_unit_mean_over_k(compare, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(compare, "_oracle_of_weak_scores", lambda auc: 0.5)  # the simulation is tested below
+    run = _write_run(tmp_path / "r", {("a", 3): (0.8, 0.9, 0.95), ("a", 5): (0.6, 0.9, 0.85), ("b", 3): (0.9, 0.95, 0.99)})
+    compare.main([f"X={run}", "--gaps"])
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| X | hmm | truncation"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    gaps = [np.mean([0.1, 0.3]), 0.05]  # unit a: K=3 and K=5 averaged (the "ensemble" row is not a K); unit b
+    ci = 12.706 * np.std(gaps, ddof=1) / np.sqrt(2)
+    assert cells[3] == "2"
+    assert cells[4] == f"{np.mean([0.7, 0.9]):.3f} ± {12.706 * np.std([0.7, 0.9], ddof=1) / np.sqrt(2):.3f}"
+    assert cells[6] == f"{np.mean(gaps):.3f} ± {ci:.3f}"
+    assert cells[7] == f"{np.mean([0.9, 0.99]):.3f}"
+
+
+def test_the_oracle_is_optimistic_on_scores_without_signal(compare):
+    chance = compare._oracle_of_weak_scores(0.5, draws=300)
+    assert 0.52 < chance < 0.6  # above the 0.5 a fixed threshold would get
+    assert compare._oracle_of_weak_scores(0.9, draws=300) > chance + 0.2
