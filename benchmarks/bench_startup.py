@@ -44,6 +44,14 @@ def _gauss_data(n=200):
     return rng.normal(size=(n, 100, 8)) + np.linspace(0, 4, 100)[None, :, None]
 
 
+def _cflow_data():
+    """12 sequences x 10 keyframes x 4 features, a drift along time (4 demos of 3 sequences)."""
+    import numpy as np
+
+    rng = np.random.default_rng(1)
+    return rng.normal(size=(12, 10, 4)) + np.linspace(0, 3, 10)[None, :, None]
+
+
 def _call(task):
     """(the first call to time, as a thunk) for one task; data and untimed set-up done here."""
     import numpy as np
@@ -53,14 +61,11 @@ def _call(task):
     if task == "gauss_fit":
         demos = cj.Demos.from_sequences(_gauss_data())
         return lambda: cj.fit(cj.GaussianHMMConfig(num_states=9, max_iters=20, tol=0.0), demos, key=0)
-    if task == "cflow_fit":
-        rng = np.random.default_rng(1)
-        x = rng.normal(size=(12, 10, 4)) + np.linspace(0, 3, 10)[None, :, None]
+    if task in ("cflow_fit", "cflow_fixed_fit"):
+        x = _cflow_data()
+        if task == "cflow_fixed_fit":
+            return lambda: cj.fit(cj.CFlowHMMConfig(num_states=5, capacity="fixed"), x, key=0)
         return lambda: cj.fit(cj.CFlowHMMConfig(num_states=5), x, key=0, groups=np.repeat(np.arange(4), 3))
-    if task == "cflow_fixed_fit":
-        rng = np.random.default_rng(1)
-        x = rng.normal(size=(12, 10, 4)) + np.linspace(0, 3, 10)[None, :, None]
-        return lambda: cj.fit(cj.CFlowHMMConfig(num_states=5, capacity="fixed"), x, key=0)
     if task == "log_likelihood":
         model = cj.fit(cj.GaussianHMMConfig(num_states=9, max_iters=20, tol=0.0), _gauss_data(), key=0)
         test = _gauss_data(37) * 1.1

@@ -37,6 +37,7 @@ import numpy as np
 
 import cflow_jax as cj
 from cflow_jax.datasets import load_lasa_trajectories
+from cflow_jax.experiments.monitoring_report import interval
 from cflow_jax.monitor_classifier import fit_threshold
 
 SHAPES = ("CShape", "Sine", "NShape")
@@ -219,11 +220,10 @@ def part_default(args):
         _print_paired(f"C-FlowHMM - Gaussian HMM, default monitor, {metric}", diff)
 
 
-def _print_paired(label: str, diff, t: float = 2.0) -> None:
-    """The mean of paired differences +- t x its standard error (t = 2.0: about 95 %)."""
-    diff = np.asarray(diff, np.float64)
-    half = t * diff.std(ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else float("nan")
-    print(f"{label}: {diff.mean():+.3f} +- {half:.3f} ({len(diff)} units)")
+def _print_paired(label: str, diff) -> None:
+    """The mean of paired differences +- its 95 % t interval over the units."""
+    iv = interval(diff)
+    print(f"{label}: {iv['mean']:+.3f} +- {iv['ci95'] if iv['ci95'] is not None else float('nan'):.3f} ({iv['n']} units)")
 
 
 def part_kfree(args):
@@ -295,7 +295,7 @@ def part_prior(args):
         by_unit.setdefault((r["shape"], r["family"], r["seed"]), {})[r["monitor"]] = r
     for metric in ("f1", "auc"):
         print()
-        _print_paired(f"chosen - default (1.0) {metric} (95 % t)", [u["prior chosen"][metric] - u["prior 1.0"][metric] for u in by_unit.values()], t=2.045)
+        _print_paired(f"chosen - default (1.0) {metric} (95 % t)", [u["prior chosen"][metric] - u["prior 1.0"][metric] for u in by_unit.values()])
     print("chosen priors:", {p: chosen.count(p) for p in PRIORS})
 
 

@@ -21,7 +21,7 @@ from cflow_jax._fit_compile import fit_jit
 from cflow_jax._memory_maps import release_if_crowded
 from cflow_jax._progress import progress_bar, progress_callback
 from cflow_jax._validation import as_demos, as_key, check_fit_trace, check_num_states, warn_few_demos
-from cflow_jax.data.demos import Demos
+from cflow_jax.data.demos import Demos, length_mask
 from cflow_jax.em_start import (  # noqa: F401 (re-exported: where EM starts)
     _initial_model_jit,
     _standardized,
@@ -176,8 +176,7 @@ def start_and_run_em(config: HMMConfig, key, x: Array, lengths: Array, shift: Ar
                      freeze: tuple = (), progress: bool = False, rule: StoppingRule | None = None) -> HMM:
     """``starting_model`` (no init_model) and ``run_em`` in one program: raw (R, T, D) x and
     the standardiser's (D,) shift and scale -> the fitted model. Key use as ``fit_checked``'s."""
-    mask = jnp.arange(x.shape[1])[None, :] < lengths[:, None]
-    z = standardized(x, shift, scale, mask)
+    z = standardized(x, shift, scale, length_mask(lengths, x.shape[1]))
     k_init, k_em = jax.random.split(key)
     model = initial_model(config, k_init, z, lengths, shift, scale)
     return run_em(model, z, lengths, k_em, freeze=freeze, progress=progress, rule=rule)
@@ -198,6 +197,16 @@ def start_and_run_program(config: HMMConfig, demos: Demos, key, freeze: tuple = 
 
 _em_init_jit = fit_jit(em_init)
 _em_continue_jit = jax.jit(em_continue, static_argnames=("freeze", "progress"))
+
+
+def continue_em_program(state: EMState, z: Array, lengths: Array, stop_at, freeze: tuple = (), progress: bool = False) -> EMState:
+    """``em_continue`` up to iteration ``stop_at``, compiled once for every stopping rule (as
+    ``run_em_program``: the program's config holds the defaults, the state keeps its own)."""
+    config = state.model.config
+    program_config, rule = stopping_program(config, z.dtype)
+    program_state = state._replace(model=state.model.replace(config=program_config))
+    state = _em_continue_jit(program_state, z, lengths, stop_at, freeze=freeze, progress=progress, rule=rule)
+    return state._replace(model=state.model.replace(config=config))
 
 
 def validate_freeze(freeze) -> tuple:

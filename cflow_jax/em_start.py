@@ -14,7 +14,7 @@ import numpy as np
 
 from cflow_jax._fit_compile import fit_jit
 from cflow_jax._validation import check_feature_dim
-from cflow_jax.data.demos import Demos
+from cflow_jax.data.demos import Demos, length_mask
 from cflow_jax.em_steps import Statistics, closed_form_probabilities
 from cflow_jax.emissions import family_of
 from cflow_jax.emissions.base import HMMConfig
@@ -27,7 +27,7 @@ Array = jax.Array
 def fit_standardizer(demos: Demos) -> tuple[Array, Array]:
     """Mean and scale of the valid keyframes, (D,) each; constant features get scale 1."""
     x = np.asarray(demos.x, np.float64)
-    valid = np.arange(x.shape[1])[None, :] < np.asarray(demos.lengths)[:, None]  # demos.mask, without a jax op
+    valid = length_mask(np.asarray(demos.lengths), x.shape[1])  # demos.mask, without a jax op
     points = x[valid]
     mean = points.mean(axis=0)
     std = points.std(axis=0)
@@ -72,7 +72,7 @@ def initial_model(
     family = family_of(config)
     k = config.num_states
     state_mask = jnp.ones(k, bool) if state_mask is None else state_mask
-    mask = jnp.arange(z.shape[1])[None, :] < lengths[:, None]
+    mask = length_mask(lengths, z.shape[1])
     if seq_weights is not None:
         mask = mask & (seq_weights[:, None] > 0)
     k_init, k_emission = jax.random.split(key)

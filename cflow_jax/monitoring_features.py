@@ -181,16 +181,12 @@ def log_forward_batch(model: HMM, demos: Demos) -> inference.LogForwardResult:
     )
 
 
-def _mask(demos: Demos) -> Array:
-    return jnp.arange(demos.x.shape[1])[None, :] < demos.lengths[:, None]
-
-
 @jax.jit
 def _fit_progress(model: HMM, demos: Demos) -> ProgressModel:
     fwd = log_forward_batch(model, demos)
     c = fwd.log_normalizers  # (R, T)
-    w = jnp.exp(fwd.log_predicted) * _mask(demos)[..., None]  # (R, T, K)
-    valid = _mask(demos)
+    w = jnp.exp(fwd.log_predicted) * demos.mask[..., None]  # (R, T, K)
+    valid = demos.mask
     n = jnp.sum(valid)
     pooled_mean = jnp.sum(jnp.where(valid, c, 0.0)) / n
     pooled_var = jnp.sum(jnp.where(valid, (c - pooled_mean) ** 2, 0.0)) / n
@@ -251,7 +247,7 @@ def prefix_features_of(model: HMM, reference: Reference | None, demos: Demos, fe
     """
     fwd = log_forward_batch(model, demos)
     c = fwd.log_normalizers
-    valid = _mask(demos)
+    valid = demos.mask
     steps = jnp.minimum(jnp.arange(1, demos.x.shape[1] + 1), demos.lengths[:, None]).astype(c.dtype)
     columns = [
         jnp.cumsum(c, axis=1) / steps,

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cflow_jax.data.demos import Demos
+from cflow_jax.data.demos import Demos, length_mask
 from cflow_jax.fitted_monitor import Monitor
 from cflow_jax.monitoring_features import feature_names, prefix_features_of, prepare
 
@@ -75,7 +75,7 @@ def _first(flags: Array) -> Array:
 @jax.jit
 def _online(monitor: Monitor, features: Array, lengths: Array, deviation: Array, level: Array) -> OnlineResult:
     num_steps = features.shape[1]
-    mask = jnp.arange(num_steps)[None, :] < lengths[:, None]
+    mask = length_mask(lengths, num_steps)
     decision = monitor.decide(features)
     success = mask & (decision >= 0)
     final = jnp.take_along_axis(success, (lengths - 1)[:, None], axis=1)[:, 0]

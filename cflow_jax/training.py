@@ -118,16 +118,11 @@ def _checkpointed_fit(config: HMMConfig, demos: Demos, key, init_model, freeze: 
         model = state.model
         z = em._standardized(jnp.asarray(demos.x, model.shift.dtype), model.shift, model.scale, demos.mask)
     every = int(every or config.max_iters)
-    # The chunk program sees the stopping rule as traced values (as cj.fit's program does),
-    # so fits that differ only in tol, window or patience share it; checkpoints keep the config.
-    program_config, rule = em.stopping_program(config, z.dtype)
     with progress_bar(config.max_iters, enabled=progress, desc=type(config).__name__) as bar:
         if bar is not None:
             bar.update(int(state.iteration))
         while not bool(em.em_done(state, config)):
             stop_at = jnp.asarray(min(int(state.iteration) + every, config.max_iters), jnp.int32)
-            program_state = state._replace(model=state.model.replace(config=program_config))
-            state = em._em_continue_jit(program_state, z, demos.lengths, stop_at, freeze=freeze, progress=progress, rule=rule)
-            state = state._replace(model=state.model.replace(config=config))
+            state = em.continue_em_program(state, z, demos.lengths, stop_at, freeze=freeze, progress=progress)
             checkpoint_io.save_fit_state(state, path, fingerprint)
     return check_fit_trace(em.em_result(state))

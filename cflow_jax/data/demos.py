@@ -14,6 +14,15 @@ from cflow_jax.data.checks import check_sequences, is_integer
 Array = jax.Array
 
 
+def length_mask(lengths, num_steps: int):
+    """(R, num_steps) bool, True on the first lengths[r] steps of row r. (R,) int -> (R, num_steps).
+
+    numpy lengths give a numpy mask (no jax op, e.g. before a fit's one program); jax or
+    traced lengths give a jax one."""
+    xp = np if isinstance(lengths, np.ndarray) else jnp
+    return xp.arange(num_steps)[None, :] < lengths[:, None]
+
+
 def default_float_dtype():
     """float32, or float64 when ``jax_enable_x64`` is on."""
     return jnp.zeros(()).dtype
@@ -94,7 +103,7 @@ class Demos:
     @property
     def mask(self) -> Array:
         """(R, T_max) bool: True on real keyframes."""
-        return jnp.arange(self.x.shape[1])[None, :] < self.lengths[:, None]
+        return length_mask(self.lengths, self.x.shape[1])
 
     def __len__(self) -> int:
         return int(self.x.shape[0])
@@ -141,7 +150,7 @@ def as_demos(demos):
             raise ValueError(f"Demos lengths must lie in 1..{x.shape[1]}; got {lengths.min()}..{lengths.max()}")
         # A finite sum proves every value finite; only then is the slower masked check skipped.
         if not np.isfinite(x.sum(dtype=np.float64)):
-            valid = np.arange(x.shape[1])[None, :] < lengths[:, None]
+            valid = length_mask(lengths, x.shape[1])
             if not np.all(np.isfinite(x[valid])):
                 raise ValueError("Demos contain NaN or inf values: remove or impute them")
         return demos

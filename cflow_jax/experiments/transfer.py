@@ -243,18 +243,20 @@ def summarize(records) -> dict:
                             cell.setdefault(f"{metric} {score}", []).append(x)
                     else:
                         cell.setdefault(metric, []).append(v)
-    paired, paired_auc, best = {}, {}, {}
+    paired, best = {"f1": {}, "auc": {}}, {}
     for n, models in values.items():
         for a, b in COMPARISONS:
-            if a in models and b in models:
-                paired.setdefault(f"{a} - {b}", {})[n] = interval(np.subtract(models[a]["cross-fit f1"], models[b]["cross-fit f1"]))
-                paired_auc.setdefault(f"{a} - {b}", {})[n] = interval(np.subtract(models[a]["cross-fit auc"], models[b]["cross-fit auc"]))
+            if a not in models or b not in models:
+                continue
+            for score in paired:
+                diff = np.subtract(models[a][f"cross-fit {score}"], models[b][f"cross-fit {score}"])
+                paired[score].setdefault(f"{a} - {b}", {})[n] = interval(diff)
         groups = [[m for m in models if m.endswith(("state traversal", "fine-tuned", "pooled"))], [m for m in models if m.endswith("target only")]]
         if all(groups):  # the check: the best transferred row against the best target-only row, paired
             a, b = (max(g, key=lambda m: np.mean(models[m]["cross-fit f1"])) for g in groups)
             best[n] = {"transferred": a, "target only": b, **interval(np.subtract(models[a]["cross-fit f1"], models[b]["cross-fit f1"]))}
     return {"by_n": {n: {name: {m: interval(v) for m, v in cell.items()} for name, cell in models.items()} for n, models in values.items()},
-            "paired": paired, "paired_auc": paired_auc, "best": best, "units": len(records)}
+            "paired": paired["f1"], "paired_auc": paired["auc"], "best": best, "units": len(records)}
 
 
 def _cell(entry: dict) -> str:
