@@ -168,6 +168,7 @@ def _monitor(args) -> int:
 
 def _experiment(args) -> int:
     from cflow_jax.experiments import monitoring, transfer
+    from cflow_jax.experiments.store import ProtocolMismatchError
 
     out = Path(args.out or f"results/{args.name}")
     if args.name == "transfer":
@@ -181,6 +182,8 @@ def _experiment(args) -> int:
             changes["num_states"] = args.num_states[0]
         if args.pairs:
             changes["pairs"] = tuple(tuple(p.split(":")) for p in args.pairs)
+        if args.train_demos is not None:
+            raise SystemExit("error: transfer sets its target's training demos with --target-demos")
         if args.target_demos:
             changes["target_demos"] = tuple(args.target_demos)
         if args.models:
@@ -217,11 +220,16 @@ def _experiment(args) -> int:
             changes["near_miss_families"] = tuple(args.families)
         if args.feature_set:
             changes["feature_set"] = args.feature_set
+        if args.train_demos is not None:
+            changes["train_fraction"] = monitoring.train_demos(args.train_demos)
         try:
             protocol = dataclasses.replace(protocol, **changes)
         except ValueError as e:
             raise SystemExit(f"error: {e}") from None
-        summary = monitoring.run(protocol, out, resume=args.resume, name=args.name)
+        try:
+            summary = monitoring.run(protocol, out, resume=args.resume, name=args.name)
+        except ProtocolMismatchError as e:
+            raise SystemExit(f"error: {e}") from None
         print((out / "table.md").read_text())
     print(f"finished in {summary['seconds']:.0f} s; results, table and plots in {out}/")
     return 0
@@ -255,6 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "transfer: the one family of the monitors' negatives (default truncation)")
     p.add_argument("--pairs", nargs="+", help="transfer: SOURCE:TARGET shape pairs")
     p.add_argument("--target-demos", nargs="+", type=int, help="transfer: numbers of target training demos (default 1 2 3)")
+    p.add_argument("--train-demos", type=int, metavar="N",
+                   help="monitoring, multi-object: training demos per shape, 2 to 6 of its 7 (default 2, the thesis' 30 %%)")
     p.set_defaults(func=_experiment)
 
     p = sub.add_parser("fit", help="fit a model on demos in a .npz or .csv file and save it")

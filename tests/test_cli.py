@@ -283,8 +283,36 @@ def test_experiment_monitoring_writes_results_and_resumes(tmp_path, capsys):
         main(args)
     assert main(args + ["--resume"]) == 0
     assert (out / "results.jsonl").read_text().splitlines() == lines  # nothing redone
+    assert "Shapes Angle; 2 training demos per shape, 2 repeats, features thesis." in (out / "table.md").read_text()
+    with pytest.raises(SystemExit, match="another protocol .*num_states"):  # resumed under other settings: refused
+        main(args[:7] + ["3"] + args[9:] + ["--resume"])
+    assert (out / "results.jsonl").read_text().splitlines() == lines
     with pytest.raises(SystemExit):
         main(["experiment", "monitoring", "--families", "wobble", "--out", str(tmp_path / "x")])
+
+
+def test_experiment_monitoring_trains_on_the_demos_asked_for(tmp_path, capsys):
+    out = tmp_path / "mon3"
+    args = ["experiment", "monitoring", "--shapes", "Angle", "--models", "hmm", "--num-states", "3", "--repeats", "1",
+            "--families", "truncation", "--no-cross-fit", "--out", str(out)]
+    assert main(args + ["--train-demos", "3"]) == 0
+    assert "3 training demos per shape" in capsys.readouterr().out
+    rec = next(json.loads(line) for line in (out / "results.jsonl").read_text().splitlines())
+    k_data, k_split = jax.random.split(jax.random.PRNGKey(0))
+    data = cj.datasets.lasa_keyframes("Angle", k_data, near_miss="truncation")
+    train, test = cj.datasets.train_test_split(data, k_split, 3 / 7)
+    assert len(np.unique(train.success_ids)) == 3
+    model = cj.fit(cj.GaussianHMMConfig(num_states=3), train.success, key=0)
+    mon = cj.fit_monitor(model, train.success, train.near_miss, features="2d", cross_fit=False)
+    y_true = np.r_[np.ones(len(test.success)), np.zeros(len(test.near_miss))].astype(bool)
+    f1 = cj.metrics.macro_f1(y_true, np.r_[mon.predict(model, test.success), mon.predict(model, test.near_miss)])
+    assert rec["truncation/nm/2d/in-sample/f1"] == pytest.approx(f1, abs=1e-9)
+    with pytest.raises(SystemExit, match="cross-fitting needs 2"):
+        main(args[:-3] + ["--out", str(tmp_path / "one"), "--train-demos", "1"])
+    with pytest.raises(SystemExit, match="trains 7 of the 7"):
+        main(args + ["--train-demos", "7"])
+    with pytest.raises(SystemExit, match="--target-demos"):
+        main(["experiment", "transfer", "--train-demos", "3", "--out", str(tmp_path / "t")])
 
 
 def test_experiment_models_name_the_rows_of_each_experiment(tmp_path, capsys):

@@ -5,7 +5,8 @@ import pytest
 
 import cflow_jax as cj
 from cflow_jax.experiments.monitor_eval import Decisions, evaluate_family, k_free, monitor_decisions, score
-from cflow_jax.experiments.monitoring import MonitoringProtocol
+from cflow_jax.experiments.monitoring import GROWS, MonitoringProtocol, train_demos
+from cflow_jax.experiments.store import ProtocolMismatchError, ResultStore
 from cflow_jax.experiments.monitoring_report import interval, summarize
 from cflow_jax.monitor import fit_monitor_from_features
 from cflow_jax.monitor_feature_choice import CANDIDATES
@@ -132,6 +133,28 @@ def test_protocol_checks_families_and_kinds():
         MonitoringProtocol(near_miss_families=("detour", "detour"))
     with pytest.raises(ValueError, match="stored"):
         MonitoringProtocol(velocity="measured")
+
+
+def test_protocol_checks_the_number_of_training_demos():
+    assert train_demos(5) * 7 == pytest.approx(5) and MonitoringProtocol(train_fraction=train_demos(6)).train_fraction == 6 / 7
+    with pytest.raises(ValueError, match="cross-fitting needs 2"):
+        MonitoringProtocol(train_fraction=train_demos(1))
+    assert MonitoringProtocol(train_fraction=train_demos(1), cross_fit=False).cross_fit is False
+    with pytest.raises(ValueError, match="trains 7 of the 7"):
+        MonitoringProtocol(train_fraction=0.95)
+
+
+def test_a_resumed_store_refuses_another_protocol_except_growth(tmp_path):
+    base = {"shapes": ["Angle"], "repeats": 2, "num_states": [3, 5], "feature_set": "thesis"}
+    store = ResultStore(tmp_path, protocol=base, grows=GROWS)
+    store.add({"shape": "Angle", "repeat": 0}, {"f1": 0.5})
+    more = {**base, "shapes": ["Angle", "Sine"], "repeats": 4}
+    assert ResultStore(tmp_path, resume=True, protocol=more, grows=GROWS).done({"shape": "Angle", "repeat": 0})
+    for change in ({"num_states": [3]}, {"feature_set": "goal_dims"}):
+        with pytest.raises(ProtocolMismatchError, match=f"{next(iter(change))}: .* there, .* now"):
+            ResultStore(tmp_path, resume=True, protocol={**more, **change}, grows=GROWS)
+    (tmp_path / "results.jsonl").unlink()  # nothing to mix: a fresh run may use any protocol
+    assert not ResultStore(tmp_path, protocol={**base, "num_states": [7]}, grows=GROWS).records
 
 
 def test_cflow_thesis_kind_is_the_standard_base():

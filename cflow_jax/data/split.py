@@ -5,7 +5,12 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-__all__ = ["split_by_demo", "train_demo_ids"]
+__all__ = ["num_train_demos", "split_by_demo", "train_demo_ids"]
+
+
+def num_train_demos(train_fraction: float, num_demos: int) -> int:
+    """round(train_fraction * num_demos), halves up: how many of a group's demos train."""
+    return int(np.floor(float(train_fraction) * num_demos + 0.5))
 
 
 def train_demo_ids(ids, key, train_fraction: float, groups=None) -> np.ndarray:
@@ -32,7 +37,7 @@ def train_demo_ids(ids, key, train_fraction: float, groups=None) -> np.ndarray:
     chosen = []
     for g_index, g in enumerate(np.unique(demo_groups)):
         members = unique_ids[demo_groups == g]
-        num_train = int(np.floor(train_fraction * members.size + 0.5))
+        num_train = num_train_demos(train_fraction, members.size)
         if not (1 <= num_train < members.size):
             raise ValueError(
                 f"train_fraction={train_fraction} gives {num_train} of {members.size} demos for training "

@@ -23,8 +23,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from cflow_jax.data.lasa import lasa_keyframes, train_test_split
+from cflow_jax.data.lasa import LASA_NUM_DEMOS, lasa_keyframes, train_test_split
 from cflow_jax.data.near_miss import NEAR_MISS_FAMILIES, check_family, check_velocity
+from cflow_jax.data.split import num_train_demos
 from cflow_jax.monitor_crossfit import assign_folds
 from cflow_jax.monitor_feature_choice import AUTO
 from cflow_jax.monitoring_features import check_feature_set
@@ -41,6 +42,7 @@ __all__ = [
     "run",
     "run_unit",
     "summarize",
+    "train_demos",
 ]
 
 
@@ -58,6 +60,9 @@ class MonitoringProtocol:
     ``cflow_jax.monitoring_features.FEATURE_SETS``), or "auto": every column is computed and each
     2-D cross-fitted monitor chooses its set as ``cj.fit_monitor(feature_set="auto")`` does, on
     the out-of-fold training features; its in-sample monitor uses the same choice.
+    train_fraction: the share of each shape's 7 demonstrations that train, round(0.3 * 7) = 2
+    by default (the thesis' 30 %); ``train_demos(n)`` gives the fraction for n demos
+    (``--train-demos`` of the CLI). 1 to 6 demos; cross-fitting needs 2.
     """
 
     shapes: tuple = ("Angle", "Multi_Models_1")
@@ -83,8 +88,18 @@ class MonitoringProtocol:
         for family in families:
             check_family(family)
         check_velocity(self.velocity)
+        num_train = num_train_demos(self.train_fraction, LASA_NUM_DEMOS)
+        if not 1 <= num_train < LASA_NUM_DEMOS:
+            raise ValueError(f"train_fraction {self.train_fraction} trains {num_train} of the {LASA_NUM_DEMOS} demos of a shape: keep 1 to {LASA_NUM_DEMOS - 1}")
+        if self.cross_fit and num_train < 2:
+            raise ValueError("cross-fitting needs 2 or more training demos: raise train_fraction (e.g. train_demos(2)) or set cross_fit=False")
         if self.feature_set != AUTO:
             check_feature_set(self.feature_set)
+
+
+def train_demos(n: int) -> float:
+    """The ``train_fraction`` that trains n of a shape's 7 demonstrations."""
+    return n / LASA_NUM_DEMOS
 
 
 FULL_PROTOCOL = MonitoringProtocol(
@@ -181,10 +196,16 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
     return records
 
 
+GROWS = ("shapes", "models", "repeats")
+"""Protocol fields a resumed run may change: they add (shape, model, repeat) units; any other
+change would mix units computed under different settings (``ResultStore`` refuses it)."""
+
+
 def run(protocol: MonitoringProtocol, out, resume: bool = False, progress: bool = True, name: str = "monitoring") -> dict:
     """Runs the protocol, writing each finished unit to ``out/results.jsonl``; then the summary
-    (``results.json``), a Markdown table (``table.md``) and plots. Returns the summary."""
-    store = ResultStore(out, resume=resume)
+    (``results.json``), a Markdown table (``table.md``) and plots. Returns the summary.
+    A resumed run (``resume=True``) must keep every field outside ``GROWS``: ValueError otherwise."""
+    store = ResultStore(out, resume=resume, protocol=dataclasses.asdict(protocol), grows=GROWS)
     units = [(s, m, r) for s in protocol.shapes for m in protocol.models for r in range(protocol.repeats)]
     rows = (*protocol.num_states, *K_FREE)
     bar = _progress(len(units), progress, name)

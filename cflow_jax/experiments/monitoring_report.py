@@ -15,6 +15,8 @@ from typing import Sequence
 
 import numpy as np
 
+from cflow_jax.data.lasa import LASA_NUM_DEMOS
+from cflow_jax.data.split import num_train_demos
 from cflow_jax.experiments.monitor_eval import FEATURES, K_FREE, NEGATIVES, VARIANTS
 from cflow_jax.experiments.store import markdown_table, write_json
 
@@ -161,6 +163,12 @@ def write_outputs(summary: dict, out: Path, title: str) -> None:
 
     write_json(out / "results.json", summary)
     parts = [f"# {title}", "", f"Test scores, mean ± half-width of the {INTERVAL}.", ""]
+    protocol = summary.get("protocol")
+    if protocol:
+        shapes = ", ".join(s if isinstance(s, str) else "+".join(s) for s in protocol["shapes"])
+        num_train = num_train_demos(protocol["train_fraction"], LASA_NUM_DEMOS)
+        parts += [f"Shapes {shapes}; {num_train} training demos per shape, {protocol['repeats']} repeats, "
+                  f"features {protocol['feature_set']}.", ""]
     parts += ["## macro-F1 of every family (2-D monitor, near-miss negatives, mean over K)", "", overview_table(summary), ""]
     parts += ["## ROC AUC of every family (mean over K)", "", overview_table(summary, "auc"), ""]
     for family in summary["families"]:

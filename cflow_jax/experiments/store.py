@@ -2,7 +2,9 @@
 
 Each finished unit of work is one JSON line in ``results.jsonl`` under the output folder,
 identified by a key (a dict of its coordinates). A rerun with ``resume=True`` skips keys
-already there.
+already there. Given a protocol, the store keeps it in ``protocol.json`` and refuses to
+resume under another one, except for the fields that only add units (e.g. more repeats):
+a unit's key does not name the settings it was computed with.
 """
 
 from __future__ import annotations
@@ -17,17 +19,45 @@ def _key_string(key: dict) -> str:
     return json.dumps(key, sort_keys=True)
 
 
-class ResultStore:
-    """Append-only store of result records under ``out/results.jsonl``."""
+class ProtocolMismatchError(ValueError):
+    """A resumed run's settings differ from those its folder was started with."""
 
-    def __init__(self, out: str | os.PathLike, resume: bool = False):
+
+def _check_protocol(out: Path, protocol: dict, grows: tuple, resuming: bool) -> None:
+    """Writes ``protocol`` (JSON-able) to out/protocol.json; when resuming, first checks it
+    against the one there: every field but those in ``grows`` must be equal, else ValueError."""
+    path = out / "protocol.json"
+    now = json.loads(json.dumps(protocol))
+    if resuming and path.exists():
+        before = json.loads(path.read_text())
+        changed = sorted(k for k in set(before) | set(now) if k not in grows and before.get(k) != now.get(k))
+        if changed:
+            what = "; ".join(f"{k}: {before.get(k)!r} there, {now.get(k)!r} now" for k in changed)
+            raise ProtocolMismatchError(
+                f"{out} holds a run of another protocol ({what}): resume it with the same settings "
+                f"(only {', '.join(grows) or 'nothing'} may change), or choose another --out"
+            )
+    write_json(path, now)
+
+
+class ResultStore:
+    """Append-only store of result records under ``out/results.jsonl``.
+
+    protocol: the run's settings as a dict, kept in ``out/protocol.json``; resuming under
+    settings that differ outside ``grows`` (fields that only add units) raises
+    ProtocolMismatchError (a ValueError).
+    """
+
+    def __init__(self, out: str | os.PathLike, resume: bool = False, protocol: dict | None = None, grows: tuple = ()):
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
         self.path = self.out / "results.jsonl"
         self.records: list[dict] = []
+        if self.path.exists() and not resume:
+            raise FileExistsError(f"{self.path} exists: pass --resume to continue that run, or choose another --out")
+        if protocol is not None:
+            _check_protocol(self.out, protocol, grows, resuming=self.path.exists())
         if self.path.exists():
-            if not resume:
-                raise FileExistsError(f"{self.path} exists: pass --resume to continue that run, or choose another --out")
             with open(self.path) as f:
                 for line in f:
                     line = line.strip()
