@@ -6,7 +6,8 @@ units pair up. For each model kind and near-miss family this prints, for one mon
 variant: each run's macro-F1 (mean over K, then over units, with the 95 % t interval over
 units), its ROC AUC, and the paired difference to the baseline run (mean ± 95 % t interval
 over units; an interval that holds 0 is a tie), and in every run the paired difference of two
-model kinds (``--models``, default cflow - hmm); last, each run's difference to the baseline
+model kinds (``--models``, default cflow - hmm), and that difference pooled over families (per
+unit the mean over families) beside the held-out log-likelihood per keyframe; last, each run's difference to the baseline
 pooled over families and model kinds (per shape x repeat unit the mean over families and
 models, then the interval over those units). With ``--per-k`` also the mean F1 at every K.
 With ``--kfree`` instead: the K-free rows of every run, per model kind and family, as paired
@@ -109,6 +110,16 @@ def _oracle_of_weak_scores(target_auc: float, num_each: int = 30, draws: int = 2
     return float(np.mean([metrics.best_threshold_macro_f1(y, rng.normal(size=2 * num_each) + delta * y) for _ in range(draws)]))
 
 
+def _model_pairs(by_unit: dict, a: str, b: str) -> list:
+    """The (shape, repeat) units that both model kinds ran, of a per_unit mapping."""
+    return sorted({u[1:] for u in by_unit if u[0] == a} & {u[1:] for u in by_unit if u[0] == b})
+
+
+def _model_difference(by_unit: dict, a: str, b: str, unit) -> float:
+    """Mean over K of model kind a minus that of b, on one (shape, repeat) unit."""
+    return float(np.mean(list(by_unit[(a, *unit)].values())) - np.mean(list(by_unit[(b, *unit)].values())))
+
+
 def _fmt(iv: dict) -> str:
     return f"{iv['mean']:.3f}" + ("" if iv["ci95"] is None else f" ± {iv['ci95']:.3f}")
 
@@ -135,6 +146,7 @@ def main(argv=None) -> None:
         return
     baseline = args.baseline or next(iter(runs))
     pooled: dict = defaultdict(lambda: defaultdict(list))
+    by_model: dict = defaultdict(lambda: defaultdict(list))  # run -> (shape, repeat) -> A - B of each family
     print(f"monitor: {args.variant}, {args.negatives} negatives, 2-D; intervals: 95 % t over units; baseline {baseline}")
     for family in FAMILIES:
         prefix = f"{family}/{args.negatives}/2d/{args.variant}"
@@ -161,10 +173,12 @@ def main(argv=None) -> None:
                 print(row)
         a, b = args.models
         for name in runs:
-            pairs = sorted({u[1:] for u in f1[name] if u[0] == a} & {u[1:] for u in f1[name] if u[0] == b})
+            pairs = _model_pairs(f1[name], a, b)
             if pairs:
-                d = [np.mean(list(f1[name][(a, *u)].values())) - np.mean(list(f1[name][(b, *u)].values())) for u in pairs]
+                d = [_model_difference(f1[name], a, b, u) for u in pairs]
                 print(f"\n{name}: F1 {a} - {b}, paired over {len(pairs)} units: {_fmt(interval(d))}", end="")
+                for u, v in zip(pairs, d):
+                    by_model[name][u].append(v)
         print()
         for name in runs:  # per (shape, repeat): the family's differences of every model kind, for the pooled line
             for u in f1[name]:
@@ -178,6 +192,14 @@ def main(argv=None) -> None:
     for name, by_unit in pooled.items():
         d = [np.mean(v) for v in by_unit.values()]
         print(f"\n{name} - {baseline}, pooled over families and models, paired over {len(d)} units: {_fmt(interval(d))}")
+    for name, by_unit in by_model.items():
+        d = [np.mean(v) for v in by_unit.values()]
+        ll = per_unit(records[name], "test_ll_per_kf")
+        line = f"\n{name}: F1 {a} - {b}, pooled over families, paired over {len(d)} units: {_fmt(interval(d))}"
+        ll_pairs = _model_pairs(ll, a, b)
+        if ll_pairs:
+            line += f"; held-out log-likelihood per keyframe {a} - {b}: {_fmt(interval([_model_difference(ll, a, b, u) for u in ll_pairs]))}"
+        print(line)
 
 
 if __name__ == "__main__":

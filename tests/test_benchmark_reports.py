@@ -48,3 +48,24 @@ def test_the_oracle_is_optimistic_on_scores_without_signal(compare):
     chance = compare._oracle_of_weak_scores(0.5, draws=300)
     assert 0.52 < chance < 0.6  # above the 0.5 a fixed threshold would get
     assert compare._oracle_of_weak_scores(0.9, draws=300) > chance + 0.2
+
+
+def test_the_model_difference_is_pooled_over_families_per_unit(compare, tmp_path, capsys):
+    """cflow - hmm per (shape, repeat): mean over K, then over families; the held-out LL likewise."""
+    f1 = {("hmm", "a"): {"truncation": 0.8, "detour": 0.6}, ("cflow", "a"): {"truncation": 0.9, "detour": 0.6},
+          ("hmm", "b"): {"truncation": 0.7, "detour": 0.5}, ("cflow", "b"): {"truncation": 0.6, "detour": 0.9}}
+    ll = {("hmm", "a"): -3.0, ("cflow", "a"): -2.5, ("hmm", "b"): -4.0, ("cflow", "b"): -4.5}
+    run = tmp_path / "r"
+    run.mkdir()
+    with open(run / "results.jsonl", "w") as f:
+        for (model, shape), by_family in f1.items():
+            for k, shift in ((3, 0.05), (5, -0.05)):  # the mean over K is the value itself
+                rec = {"key": {"shape": shape, "model": model, "repeat": 0, "K": k}, "test_ll_per_kf": ll[(model, shape)] + shift}
+                rec.update({f"{fam}/nm/2d/cross-fit-folds/{m}": v + shift for fam, v in by_family.items() for m in ("f1", "auc")})
+                f.write(json.dumps(rec) + "\n")
+    compare.main([f"X={run}"])
+    line = next(x for x in capsys.readouterr().out.splitlines() if "pooled over families, paired over 2 units" in x)
+    pooled = [np.mean([0.1, 0.0]), np.mean([-0.1, 0.4])]
+    lls = [0.5, -0.5]
+    want = [f"{np.mean(v):.3f} ± {12.706 * np.std(v, ddof=1) / np.sqrt(2):.3f}" for v in (pooled, lls)]
+    assert line == f"X: F1 cflow - hmm, pooled over families, paired over 2 units: {want[0]}; held-out log-likelihood per keyframe cflow - hmm: {want[1]}"
