@@ -69,3 +69,28 @@ def test_the_model_difference_is_pooled_over_families_per_unit(compare, tmp_path
     lls = [0.5, -0.5]
     want = [f"{np.mean(v):.3f} ± {12.706 * np.std(v, ddof=1) / np.sqrt(2):.3f}" for v in (pooled, lls)]
     assert line == f"X: F1 cflow - hmm, pooled over families, paired over 2 units: {want[0]}; held-out log-likelihood per keyframe cflow - hmm: {want[1]}"
+
+
+def test_the_rules_probe_scores_the_librarys_rule_as_the_experiment_does(capsys, rng):
+    """benchmarks/probe_monitor_rules.py on kept features: its LR row is the experiment's fold-model monitor."""
+    from cflow_jax import metrics
+    from cflow_jax.experiments.monitor_eval import monitor_decisions
+
+    spec = importlib.util.spec_from_file_location("probe_monitor_rules", SCRIPT.parent / "probe_monitor_rules.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+
+    def feats(n, shift):
+        return rng.normal(size=(n, 2)) + shift
+
+    oof = {"pos": {3: feats(12, 1.0)}, "nm/truncation": {3: feats(12, -1.0)}}
+    folds = [{"test/pos": {3: feats(20, 0.5)}, "test/nm/truncation": {3: feats(20, -0.5)}} for _ in range(2)]
+    kept = {("Angle", "hmm", 0, "truncation"): dict(oof=oof, folds=folds, num_states=(3,), num_test=(20, 20), feature_set="thesis")}
+    probe.report(kept)
+    out = capsys.readouterr().out
+    y = np.r_[np.ones(20, bool), np.zeros(20, bool)]
+    tests = [np.concatenate([f["test/pos"][3], f["test/nm/truncation"][3]]) for f in folds]
+    want = metrics.macro_f1(y, monitor_decisions(oof["pos"][3], oof["nm/truncation"][3], tests, "2d", 40).test >= 0)
+    assert f"| LR (the library's rule) | {want:.3f} |" in out
+    assert sum(line.startswith("| ") for line in out.splitlines()) == 1 + 14  # the header, then the 14 rules
+    assert "- truncation:" in out
