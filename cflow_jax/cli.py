@@ -264,7 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pairs", nargs="+", help="transfer: SOURCE:TARGET shape pairs")
     p.add_argument("--target-demos", nargs="+", type=int, help="transfer: numbers of target training demos (default 1 2 3)")
     p.add_argument("--train-demos", type=int, metavar="N",
-                   help="monitoring, multi-object: training demos per shape, 2 to 6 of its 7 (default 2, the thesis' 30 %%)")
+                   help="monitoring, multi-object: training demos per shape, 1 to 6 of its 7, 2 or more when cross-fitting "
+                   "(default 2, the thesis' 30 %%)")
     p.set_defaults(func=_experiment)
 
     p = sub.add_parser("fit", help="fit a model on demos in a .npz or .csv file and save it")
