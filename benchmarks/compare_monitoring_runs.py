@@ -16,12 +16,15 @@ the units, chosen on the test labels), and ensemble - select pooled over familie
 With ``--gaps`` instead: the threshold gap of every run, model kind and family,
 best-threshold F1 (the oracle threshold on the test decisions) - fitted F1, mean over K per
 unit, with the 95 % t interval over units, and what the oracle gains on scores with no or
-little signal.
+little signal. With ``--curve`` instead (runs named by their ``--train-demos``, e.g. ``2=DIR
+5=DIR``): F1, AUC and threshold gap of every model kind and family against the number of
+training demonstrations, and with ``--plot PATH`` its figure.
 
     .venv/bin/python benchmarks/compare_monitoring_runs.py thesis=results/a goal=results/b auto=results/c \
         --baseline thesis --variant cross-fit-folds
     .venv/bin/python benchmarks/compare_monitoring_runs.py A=results/a B=results/b --kfree
     .venv/bin/python benchmarks/compare_monitoring_runs.py A=results/a B=results/b --gaps
+    .venv/bin/python benchmarks/compare_monitoring_runs.py 2=results/n2 5=results/n5 --curve --plot demos.png
 """
 
 from __future__ import annotations
@@ -98,6 +101,44 @@ def gap_report(records: dict, variant: str, negatives: str) -> None:
               f"best-threshold macro-F1 of {_oracle_of_weak_scores(target_auc):.3f} (mean of 2000 draws)")
 
 
+def curve_report(records: dict, variant: str, negatives: str, plot: str | None) -> None:
+    """Prints (and with ``plot`` draws) F1 against the number of training demos: {run name = that number: records}."""
+    from cflow_jax.data.lasa import LASA_NUM_DEMOS, LASA_SEQUENCES_PER_DEMO
+
+    demos = sorted(records, key=int)
+    print(f"F1 against training demos, monitor {variant}, {negatives} negatives, 2-D; mean over K per unit, 95 % t over units")
+    print("\n| model | family | " + " | ".join(f"{n} demos: F1 (AUC, gap)" for n in demos) + " |\n|---|---|" + "---|" * len(demos))
+    panels: dict = defaultdict(dict)
+    for family in FAMILIES:
+        prefix = f"{family}/{negatives}/2d/{variant}"
+        by_run = {n: [per_unit(records[n], f"{prefix}/{m}") for m in ("f1", "auc", "best_f1")] for n in demos}
+        for model in sorted({u[0] for n in demos for u in by_run[n][0]}):
+            cells, curve = [], ([], [], [])
+            for n in demos:
+                f1, auc, best = ({u: np.mean(list(v.values())) for u, v in d.items() if u[0] == model} for d in by_run[n])
+                if not f1:
+                    cells.append("-")
+                    continue
+                iv = interval(list(f1.values()))
+                gap = np.mean([best[u] - f1[u] for u in f1])
+                cells.append(f"{_fmt(iv)} ({np.mean(list(auc.values())):.3f}, {gap:.3f})")
+                for values, v in zip(curve, (int(n), iv["mean"], iv["ci95"] or 0.0)):
+                    values.append(v)
+            if any(c != "-" for c in cells):
+                print(f"| {model} | {family} | " + " | ".join(cells) + " |")
+                panels[family][model] = curve
+    for n in demos:
+        test_each = (LASA_NUM_DEMOS - int(n)) * LASA_SEQUENCES_PER_DEMO
+        print(f"\nthe oracle alone with {n} training demos ({test_each} + {test_each} test sequences): scores of AUC 0.5 give a "
+              f"best-threshold macro-F1 of {_oracle_of_weak_scores(0.5, num_each=test_each):.3f}", end="")
+    print()
+    if plot:
+        from cflow_jax import plots
+
+        plots.save(plots.f1_against_training_demos(panels, title=f"{variant} monitor, 95 % t intervals over units"), plot)
+        print(f"figure: {plot}")
+
+
 def _oracle_of_weak_scores(target_auc: float, num_each: int = 30, draws: int = 2000) -> float:
     """Mean best-threshold macro-F1 of N(0, 1) negatives and N(delta, 1) positives, AUC = Phi(delta / sqrt 2)."""
     from scipy.stats import norm
@@ -133,6 +174,9 @@ def main(argv=None) -> None:
     p.add_argument("--per-k", action="store_true", help="also the mean F1 at every K")
     p.add_argument("--kfree", action="store_true", help="the K-free rows instead: ensemble - select, and each against the best K")
     p.add_argument("--gaps", action="store_true", help="the threshold gaps instead: best-threshold F1 - fitted F1")
+    p.add_argument("--curve", action="store_true",
+                   help="F1 against the number of training demos instead: name each run by it (2=DIR 5=DIR)")
+    p.add_argument("--plot", help="with --curve: write the figure here (PNG)")
     p.add_argument("--models", nargs=2, metavar=("A", "B"), default=("cflow", "hmm"),
                    help="also the paired difference A - B of two model kinds in every run (default cflow hmm)")
     args = p.parse_args(argv)
@@ -143,6 +187,11 @@ def main(argv=None) -> None:
         return
     if args.gaps:
         gap_report(records, args.variant, args.negatives)
+        return
+    if args.curve:
+        if not all(name.isdigit() for name in runs):
+            raise SystemExit("--curve names each run by its number of training demos: 2=DIR 5=DIR")
+        curve_report(records, args.variant, args.negatives, args.plot)
         return
     baseline = args.baseline or next(iter(runs))
     pooled: dict = defaultdict(lambda: defaultdict(list))

@@ -94,3 +94,20 @@ def test_the_rules_probe_scores_the_librarys_rule_as_the_experiment_does(capsys,
     assert f"| LR (the library's rule) | {want:.3f} |" in out
     assert sum(line.startswith("| ") for line in out.splitlines()) == 1 + 14  # the header, then the 14 rules
     assert "- truncation:" in out
+
+
+def test_the_curve_gives_f1_per_number_of_training_demos(compare, tmp_path, capsys):
+    runs = {"2": {("a", 3): (0.6, 0.8, 0.7), ("a", 5): (0.8, 0.8, 0.9), ("b", 3): (0.7, 0.9, 0.8)},
+            "5": {("a", 3): (0.9, 1.0, 1.0), ("b", 3): (1.0, 1.0, 1.0)}}
+    dirs = {n: _write_run(tmp_path / f"n{n}", values) for n, values in runs.items()}
+    plot = tmp_path / "curve.png"
+    compare.main([f"{n}={d}" for n, d in dirs.items()] + ["--curve", "--plot", str(plot)])
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if line.startswith("| hmm | truncation"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    two = [0.7, 0.7]  # unit a: K=3 and K=5 averaged; unit b (values are (f1, best_f1, auc))
+    assert cells[2] == f"{np.mean(two):.3f} ± 0.000 ({np.mean([0.8, 0.8]):.3f}, {np.mean([0.1, 0.2]):.3f})"  # AUC: (0.7 + 0.9) / 2 and 0.8
+    assert cells[3].startswith(f"{0.95:.3f} ± {12.706 * np.std([0.9, 1.0], ddof=1) / np.sqrt(2):.3f} (1.000, 0.050)")
+    assert "(30 + 30 test sequences)" in out and "(12 + 12 test sequences)" in out and plot.stat().st_size > 0
+    with pytest.raises(SystemExit, match="number of training demos"):
+        compare.main([f"A={dirs['2']}", "--curve"])

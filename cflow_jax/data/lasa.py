@@ -54,6 +54,7 @@ __all__ = [
     "NEAR_MISS_FAMILIES",
     "LASA_NUM_DEMOS",
     "LASA_NUM_SAMPLES",
+    "LASA_SEQUENCES_PER_DEMO",
     "LasaKeyframes",
     "lasa_time_steps",
     "load_lasa_trajectories",
@@ -75,6 +76,10 @@ LASA_NUM_DEMOS = 7
 
 LASA_NUM_SAMPLES = 1000
 """Samples per LASA demonstration."""
+
+LASA_SEQUENCES_PER_DEMO = 6
+"""Keyframe sequences ``lasa_keyframes`` draws from each demonstration by default (successes,
+and as many near-misses)."""
 
 
 def _lasa_module():
@@ -196,7 +201,7 @@ def _gather(trajectories: np.ndarray, indices: np.ndarray) -> np.ndarray:
 def lasa_keyframes(
     shape: str | Sequence[str],
     key,
-    sequences_per_demo: int = 6,
+    sequences_per_demo: int = LASA_SEQUENCES_PER_DEMO,
     min_keyframes: int = 5,
     max_keyframes: int = 8,
     near_miss_range: tuple[float, float] = TRUNCATION_RANGE,

@@ -1,4 +1,4 @@
-"""Matplotlib figures: monitoring F1 against K (thesis figures 5.5-5.8), log-likelihood traces
+"""Matplotlib figures: monitoring F1 against K (thesis figures 5.5-5.8) or training demos, log-likelihood traces
 (figure 5.9), densities and samples in 2-D (figures 5.11-5.13)."""
 
 from __future__ import annotations
@@ -27,20 +27,38 @@ def _in_notebook() -> bool:
         return False
 
 
-def f1_against_k(curves: Mapping[str, tuple[Sequence[int], Sequence[float], Sequence[float]]], title: str = "", ax=None):
-    """One line per model: curves[name] = (Ks, mean F1, std F1). Returns the figure."""
-    plt = _pyplot()
-    fig, ax = (ax.figure, ax) if ax is not None else plt.subplots(figsize=(5.5, 3.8))
-    for name, (ks, mean, std) in curves.items():
-        ks, mean, std = (np.asarray(v, float) for v in (ks, mean, std))
-        ax.plot(ks, mean, marker="o", label=name)
-        ax.fill_between(ks, mean - std, mean + std, alpha=0.15)
-    ax.set_xlabel("number of hidden states K")
+def _f1_lines(ax, curves, xlabel: str, title: str) -> None:
+    """One line per name with its band: curves[name] = (x, mean F1, half-width)."""
+    for name, (xs, mean, half) in curves.items():
+        xs, mean, half = (np.asarray(v, float) for v in (xs, mean, half))
+        ax.plot(xs, mean, marker="o", label=name)
+        ax.fill_between(xs, mean - half, mean + half, alpha=0.15)
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("macro-F1 (test)")
     ax.set_ylim(0.0, 1.02)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+
+
+def f1_against_k(curves: Mapping[str, tuple[Sequence[int], Sequence[float], Sequence[float]]], title: str = "", ax=None):
+    """One line per model: curves[name] = (Ks, mean F1, std F1). Returns the figure."""
+    plt = _pyplot()
+    fig, ax = (ax.figure, ax) if ax is not None else plt.subplots(figsize=(5.5, 3.8))
+    _f1_lines(ax, curves, "number of hidden states K", title)
+    fig.tight_layout()
+    return fig
+
+
+def f1_against_training_demos(panels: Mapping[str, Mapping[str, tuple[Sequence[int], Sequence[float], Sequence[float]]]], title: str = ""):
+    """One panel per near-miss family, one line per model: panels[family][model] = (numbers of
+    training demos, mean F1, half-width of its interval). Returns the figure."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 3.4), squeeze=False)
+    for ax, (family, curves) in zip(axes[0], panels.items()):
+        _f1_lines(ax, curves, "training demonstrations", family)
+    if title:
+        fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return fig
 
