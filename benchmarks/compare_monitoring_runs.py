@@ -7,9 +7,9 @@ variant: each run's macro-F1 (mean over K, then over units, with the 95 % t inte
 units), its ROC AUC, and the paired difference to the baseline run (mean ± 95 % t interval
 over units; an interval that holds 0 is a tie), and in every run the paired difference of two
 model kinds (``--models``, default cflow - hmm), and that difference pooled over families (per
-unit the mean over families) beside the held-out log-likelihood per keyframe; last, each run's difference to the baseline
-pooled over families and model kinds (per shape x repeat unit the mean over families and
-models, then the interval over those units). With ``--per-k`` also the mean F1 at every K.
+unit the mean over families) beside the held-out log-likelihood per keyframe; last, each run's
+difference to the baseline pooled over families and model kinds (per shape x repeat unit the
+mean over families and models, then the interval over those units). With ``--per-k`` also the mean F1 at every K.
 With ``--kfree`` instead: the K-free rows of every run, per model kind and family, as paired
 ensemble - select and as each rule against the best single K (the K with the best mean F1 over
 the units, chosen on the test labels), and ensemble - select pooled over families and runs.
