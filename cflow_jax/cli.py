@@ -198,7 +198,10 @@ def _experiment(args) -> int:
             protocol = dataclasses.replace(protocol, **changes)
         except ValueError as e:
             raise SystemExit(f"error: {e}") from None
-        summary = transfer.run(protocol, out, resume=args.resume)
+        try:
+            summary = transfer.run(protocol, out, resume=args.resume)
+        except ProtocolMismatchError as e:
+            raise SystemExit(f"error: {e}") from None
         print((out / "table.md").read_text())
     else:
         if args.name == "monitoring":

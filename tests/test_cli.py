@@ -412,6 +412,8 @@ def test_experiment_transfer_takes_a_near_miss_family_and_a_feature_set(tmp_path
     f1 = summary["by_n"]["1"]["hmm target only"]["cross-fit f1"]["mean"]
     assert _target_only_f1(train_s, train_nm, test_f1, "goal_dims") == pytest.approx(f1, abs=1e-9)
     assert _target_only_f1(train_s, train_nm, test_f1, "thesis") != pytest.approx(f1, abs=1e-9)  # the set reached the monitor
+    with pytest.raises(SystemExit, match="another protocol .*near_miss: 'end_offset' there, 'detour' now"):
+        main([a if a != "end_offset" else "detour" for a in args] + ["--resume"])  # one table, one family
     with pytest.raises(SystemExit, match="one --families"):
         main(["experiment", "transfer", "--families", "detour", "end_offset", "--out", str(tmp_path / "x")])
     with pytest.raises(SystemExit, match="feature_set must be one of"):

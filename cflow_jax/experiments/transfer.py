@@ -210,8 +210,13 @@ def run_unit(source: str, target: str, repeat: int, protocol: TransferProtocol) 
     return out
 
 
+GROWS = ("pairs", "repeats")
+"""Protocol fields a resumed run may change (they add units); a unit holds every model and
+target-demo count of its protocol, so any other change is refused (``ResultStore``)."""
+
+
 def run(protocol: TransferProtocol, out, resume: bool = False, progress: bool = True) -> dict:
-    store = ResultStore(out, resume=resume)
+    store = ResultStore(out, resume=resume, protocol=dataclasses.asdict(protocol), grows=GROWS)
     units = [(pair, r) for pair in protocol.pairs for r in range(protocol.repeats)]
     bar = _progress(len(units), progress, "transfer")
     started = time.perf_counter()
