@@ -204,7 +204,8 @@ change would mix units computed under different settings (``ResultStore`` refuse
 def run(protocol: MonitoringProtocol, out, resume: bool = False, progress: bool = True, name: str = "monitoring") -> dict:
     """Runs the protocol, writing each finished unit to ``out/results.jsonl``; then the summary
     (``results.json``), a Markdown table (``table.md``) and plots. Returns the summary.
-    A resumed run (``resume=True``) must keep every field outside ``GROWS``: ValueError otherwise."""
+    A resumed run (``resume=True``) must keep every field outside ``GROWS``: else
+    ``ProtocolMismatchError`` (a ValueError)."""
     store = ResultStore(out, resume=resume, protocol=dataclasses.asdict(protocol), grows=GROWS)
     units = [(s, m, r) for s in protocol.shapes for m in protocol.models for r in range(protocol.repeats)]
     rows = (*protocol.num_states, *K_FREE)

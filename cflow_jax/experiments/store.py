@@ -25,7 +25,8 @@ class ProtocolMismatchError(ValueError):
 
 def _check_protocol(out: Path, protocol: dict, grows: tuple, resuming: bool) -> None:
     """Writes ``protocol`` (JSON-able) to out/protocol.json; when resuming, first checks it
-    against the one there: every field but those in ``grows`` must be equal, else ValueError."""
+    against the one there: every field but those in ``grows`` must be equal, else
+    ProtocolMismatchError."""
     path = out / "protocol.json"
     now = json.loads(json.dumps(protocol))
     if resuming and path.exists():

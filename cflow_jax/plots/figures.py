@@ -1,5 +1,6 @@
-"""Matplotlib figures: monitoring F1 against K (thesis figures 5.5-5.8) or training demos, log-likelihood traces
-(figure 5.9), densities and samples in 2-D (figures 5.11-5.13)."""
+"""Matplotlib figures: monitoring F1 against K (thesis figures 5.5-5.8) or the number of
+training demos, log-likelihood traces (figure 5.9), densities and samples in 2-D (figures
+5.11-5.13)."""
 
 from __future__ import annotations
 
