@@ -1,7 +1,8 @@
 """Matplotlib figures. ``figures``: the experiments' figures (monitoring F1 against K, thesis
 figures 5.5-5.8, and against the number of training demos; log-likelihood traces, figure 5.9;
-2-D densities and samples, figures 5.11-5.13). ``tutorials``: the panels the tutorial notebooks draw (data, posteriors,
-samples, monitoring features and decision boundaries, online monitoring, sweeps, transfer).
+2-D densities and samples, figures 5.11-5.13). ``tutorials``: the panels the tutorial
+notebooks draw (data, posteriors, samples, monitoring features and decision boundaries,
+online monitoring, sweeps, transfer).
 matplotlib is imported on first use."""
 
 from cflow_jax.plots.figures import density_2d, f1_against_k, f1_against_training_demos, log_likelihood_traces, save
