@@ -105,8 +105,8 @@ def test_the_curve_gives_f1_per_number_of_training_demos(compare, tmp_path, caps
     out = capsys.readouterr().out
     row = next(line for line in out.splitlines() if line.startswith("| hmm | truncation"))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    two = [0.7, 0.7]  # unit a: K=3 and K=5 averaged; unit b (values are (f1, best_f1, auc))
-    assert cells[2] == f"{np.mean(two):.3f} ± 0.000 ({np.mean([0.8, 0.8]):.3f}, {np.mean([0.1, 0.2]):.3f})"  # AUC: (0.7 + 0.9) / 2 and 0.8
+    # 2 demos, values (f1, best_f1, auc): unit a averages K=3 and K=5 (F1 0.7, AUC 0.8, gap 0.1), unit b (0.7, 0.8, 0.2)
+    assert cells[2] == f"{0.7:.3f} ± 0.000 ({0.8:.3f}, {np.mean([0.1, 0.2]):.3f})"
     assert cells[3].startswith(f"{0.95:.3f} ± {12.706 * np.std([0.9, 1.0], ddof=1) / np.sqrt(2):.3f} (1.000, 0.050)")
     assert "(30 + 30 test sequences)" in out and "(12 + 12 test sequences)" in out and plot.stat().st_size > 0
     with pytest.raises(SystemExit, match="number of training demos"):
