@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from cflow_jax import metrics
-from cflow_jax.monitor_classifier import MIN_FEATURE_SCALE
+from cflow_jax.monitor_classifier import DEFAULT_L2, feature_scaling
 
 FAMILIES = ("truncation", "end_offset", "detour", "time_warp")
 
@@ -69,11 +69,9 @@ def monitors(kept: dict):
 
 
 def _standardised(pos, neg, test):
-    both = np.concatenate([pos, neg])
-    mean, scale = both.mean(0), np.maximum(both.std(0), MIN_FEATURE_SCALE)
-    zp, zn, zt = (pos - mean) / scale, (neg - mean) / scale, (test - mean) / scale
-    zb = np.concatenate([zp, zn])
-    return zp, zn, np.clip(zt, zb.min(0), zb.max(0))
+    """The rows standardised as the library's "2d" rule does, test rows clipped to the training range."""
+    mean, scale, low, high = feature_scaling(np.concatenate([pos, neg]))
+    return (pos - mean) / scale, (neg - mean) / scale, (np.clip(test, low, high) - mean) / scale
 
 
 def lda(pos, neg, test, shrinkage):
@@ -115,20 +113,20 @@ def report(kept: dict) -> None:
         def score(name, decision):
             f1[(model, family, name)].append(metrics.macro_f1(y, decision >= 0))
 
-        for l2 in (1e-2, 1e-1, 1.0):
+        def lr_decisions(rows, l2=DEFAULT_L2):
             mon = fit_monitor_from_features(pos, neg, features="2d", l2=l2, feature_set=feature_set)
-            d = np.asarray(mon.decide(test), np.float64)
-            if l2 != 1e-2:
-                score(f"LR, L2 {l2:g}", d)
-                continue
-            score("LR (the library's rule)", d)
-            f1[(model, family, "oracle: best threshold on the test decisions")].append(metrics.best_threshold_macro_f1(y, d))
-            train_pos, train_neg = (np.asarray(mon.decide(a), np.float64) for a in (pos, neg))
-            for name, c in thresholds(train_pos, train_neg).items():
-                score(name, d - c)
-            false_success, false_failure = ~y & (d >= 0), y & (d < 0)
-            errors[(model, family)] += [false_success.sum(), (false_success & np.any(test > neg.max(0), axis=1)).sum(),
-                                        false_failure.sum(), (false_failure & np.any(test < pos.min(0), axis=1)).sum()]
+            return [np.asarray(mon.decide(r), np.float64) for r in rows]
+
+        d, train_pos, train_neg = lr_decisions((test, pos, neg))
+        score("LR (the library's rule)", d)
+        f1[(model, family, "oracle: best threshold on the test decisions")].append(metrics.best_threshold_macro_f1(y, d))
+        for name, c in thresholds(train_pos, train_neg).items():
+            score(name, d - c)
+        false_success, false_failure = ~y & (d >= 0), y & (d < 0)
+        errors[(model, family)] += [false_success.sum(), (false_success & np.any(test > neg.max(0), axis=1)).sum(),
+                                    false_failure.sum(), (false_failure & np.any(test < pos.min(0), axis=1)).sum()]
+        for l2 in (1e-1, 1.0):
+            score(f"LR, L2 {l2:g}", lr_decisions((test,), l2)[0])
         for s in (0.1, 0.5, 0.9):
             score(f"LDA, shrinkage {s:g}", lda(pos, neg, test, s))
         for floor in (0.01, 0.1, 1.0):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import sys
 from pathlib import Path
 
@@ -194,15 +195,7 @@ def _experiment(args) -> int:
             changes["near_miss"] = args.families[0]
         if args.feature_set:
             changes["feature_set"] = args.feature_set
-        try:
-            protocol = dataclasses.replace(protocol, **changes)
-        except ValueError as e:
-            raise SystemExit(f"error: {e}") from None
-        try:
-            summary = transfer.run(protocol, out, resume=args.resume)
-        except ProtocolMismatchError as e:
-            raise SystemExit(f"error: {e}") from None
-        print((out / "table.md").read_text())
+        run = transfer.run
     else:
         if args.name == "monitoring":
             protocol = monitoring.FULL_PROTOCOL if args.full else monitoring.MonitoringProtocol()
@@ -225,15 +218,16 @@ def _experiment(args) -> int:
             changes["feature_set"] = args.feature_set
         if args.train_demos is not None:
             changes["train_fraction"] = monitoring.train_demos(args.train_demos)
-        try:
-            protocol = dataclasses.replace(protocol, **changes)
-        except ValueError as e:
-            raise SystemExit(f"error: {e}") from None
-        try:
-            summary = monitoring.run(protocol, out, resume=args.resume, name=args.name)
-        except ProtocolMismatchError as e:
-            raise SystemExit(f"error: {e}") from None
-        print((out / "table.md").read_text())
+        run = functools.partial(monitoring.run, name=args.name)
+    try:
+        protocol = dataclasses.replace(protocol, **changes)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    try:
+        summary = run(protocol, out, resume=args.resume)
+    except ProtocolMismatchError as e:
+        raise SystemExit(f"error: {e}") from None
+    print((out / "table.md").read_text())
     print(f"finished in {summary['seconds']:.0f} s; results, table and plots in {out}/")
     return 0
 

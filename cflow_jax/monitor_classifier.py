@@ -131,10 +131,13 @@ def fit_rule(kind: str, features: np.ndarray, labels: np.ndarray, l2: float, dty
             )
         threshold = fit_threshold(features.sum(axis=1), labels)
         return LinearRule(jnp.ones(2, dtype), jnp.asarray(-threshold, dtype), jnp.zeros(2, dtype), jnp.ones(2, dtype))
-    mean = features.mean(axis=0)
-    std = features.std(axis=0)
-    scale = np.maximum(std, MIN_FEATURE_SCALE)
+    mean, scale, low, high = feature_scaling(features)
     z = jnp.asarray((features - mean) / scale, dtype)
     theta = fit_logistic(z, jnp.asarray(labels), jnp.asarray(l2, dtype))
-    return LinearRule(theta[:num_features], theta[num_features], jnp.asarray(mean, dtype), jnp.asarray(scale, dtype),
-                      jnp.asarray(features.min(axis=0), dtype), jnp.asarray(features.max(axis=0), dtype))
+    return LinearRule(theta[:num_features], theta[num_features], *(jnp.asarray(a, dtype) for a in (mean, scale, low, high)))
+
+
+def feature_scaling(features: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The "2d" rule's standardisation of (N, F) training features: mean, scale (the std
+    floored at MIN_FEATURE_SCALE), and the low / high of the clip, each (F,)."""
+    return features.mean(axis=0), np.maximum(features.std(axis=0), MIN_FEATURE_SCALE), features.min(axis=0), features.max(axis=0)

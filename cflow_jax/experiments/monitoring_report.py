@@ -165,7 +165,7 @@ def write_outputs(summary: dict, out: Path, title: str) -> None:
     parts = [f"# {title}", "", f"Test scores, mean ± half-width of the {INTERVAL}.", ""]
     protocol = summary.get("protocol")
     if protocol:
-        shapes = ", ".join(s if isinstance(s, str) else "+".join(s) for s in protocol["shapes"])
+        shapes = ", ".join(shape_name(s) for s in protocol["shapes"])
         num_train = num_train_demos(protocol["train_fraction"], LASA_NUM_DEMOS)
         parts += [f"Shapes {shapes}; {num_train} training demos per shape, {protocol['repeats']} repeats, "
                   f"features {protocol['feature_set']}.", ""]
