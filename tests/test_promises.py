@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import cflow_jax as cj
@@ -83,8 +83,11 @@ def stop_by_em(trace, tol, window, patience):
     patience=st.integers(1, 4),
 )
 def test_em_stops_exactly_when_the_moving_average_change_stayed_below_tol(steps, tol, window, patience):
+    trace = np.cumsum(np.concatenate([[-10.0], steps]))
+    # A change of exactly tol is below it or not by rounding alone (the two sides sum in another order).
+    changes = (trace[window:] - trace[:-window]) / window
+    assume(np.all(np.abs(np.abs(changes) - tol) > 1e-9))
     with jax.enable_x64(True):
-        trace = np.cumsum(np.concatenate([[-10.0], steps]))
         n = stop_by_em(trace, tol, window, patience)
     assert n == stop_by_hand(trace, tol, window, patience)
     if n < len(trace):  # stopped by the criterion: never before window + patience iterations
