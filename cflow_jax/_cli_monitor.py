@@ -82,7 +82,8 @@ def run_monitor(args, model) -> int:
         margin = np.asarray(mon.decision_function(test.demos), np.float64)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    verdict = margin >= 0
+    proba = np.asarray(mon.probability(margin), np.float64)
+    verdict = proba >= 0.5
     num_neg = len(positives) if isinstance(negatives, str) else len(negatives)
     mode = f"cross-fitted, {int(mon.info.num_refits)} refits over {num_groups} demonstration groups" if cross_fit else "in-sample"
     chosen = " (chosen on cross-fitted folds)" if mon.info.feature_scores is not None else ""
@@ -94,10 +95,10 @@ def run_monitor(args, model) -> int:
     truth = None if test.labels is None else success_labels(test.labels, args.test)
     ids = [str(i) for i in test.demo_ids.tolist()]
     width = max(7, *(len(i) for i in ids))
-    print(f"{'demo_id':>{width}} {'label':>8} {'verdict':>8} {'margin':>8} {'loglik/kf':>10} {'log terminal':>13}")
+    print(f"{'demo_id':>{width}} {'label':>8} {'verdict':>8} {'p_success':>9} {'margin':>8} {'loglik/kf':>10} {'log terminal':>13}")
     for r, demo_id in enumerate(ids):
         label = "-" if truth is None else ("success" if truth[r] else "failure")
-        print(f"{demo_id:>{width}} {label:>8} {'success' if verdict[r] else 'failure':>8} {margin[r]:>8.3f} "
+        print(f"{demo_id:>{width}} {label:>8} {'success' if verdict[r] else 'failure':>8} {proba[r]:>9.3f} {margin[r]:>8.3f} "
               f"{features[r, 0]:>10.3f} {features[r, 1]:>13.3f}")
     if truth is not None:
         wrong = int(np.sum(truth != verdict))

@@ -7,6 +7,7 @@
   cflow-jax score --model MODEL_DIR --data demos.npz|.csv [--csv scores.csv]
   cflow-jax monitor --model MODEL_DIR --train labelled.csv --test test.csv
   cflow-jax monitor --model MODEL_DIR --positives pos.npz --negatives neg.npz|reversed --test test.npz
+  cflow-jax monitor --monitor MONITOR_DIR --stream   (keyframes on stdin, one JSON verdict per line out)
   cflow-jax demo      (a Gaussian HMM on an embedded example, in seconds)
 
 Files: .npz (cj.save_npz) or long-format .csv (demo_id, keyframe, features..., and optional
@@ -28,7 +29,7 @@ REFERENCE_KINDS = ("hmmlearn",)
 # The near-miss families of cflow_jax.data.near_miss, likewise (a test checks they agree).
 NEAR_MISS_FAMILIES = ("truncation", "end_offset", "detour", "time_warp")
 # The monitoring feature sets of cflow_jax.monitoring_features, likewise.
-FEATURE_SETS = ("thesis", "predictive", "goal", "goal_dims", "all")
+FEATURE_SETS = ("thesis", "predictive", "goal", "goal_dims", "all", "path", "contrast")
 
 
 def _embedded_example():
@@ -67,22 +68,23 @@ def _print_scores(model, demos, demo_ids, csv_path=None, monitor=None) -> None:
     paths = np.asarray(cj.viterbi(model, demos))
     lengths = np.asarray(demos.lengths)
     margin = None if monitor is None else np.asarray(monitor.decision_function(demos), np.float64)
+    proba = None if monitor is None else np.asarray(monitor.probability(margin), np.float64)
     rows = []
     width = max(7, *(len(str(i)) for i in demo_ids))
-    verdict_head = "" if margin is None else f" {'verdict':>8} {'margin':>8}"
+    verdict_head = "" if margin is None else f" {'verdict':>8} {'p_success':>9} {'margin':>8}"
     print(f"{'demo_id':>{width}} {'T':>3} {'loglik':>10} {'loglik/kf':>10} {'terminal':>9}{verdict_head}  viterbi")
     for r, demo_id in enumerate(demo_ids):
         path = " ".join(str(s) for s in paths[r, : lengths[r]])
-        verdict = "" if margin is None else f" {'success' if margin[r] >= 0 else 'failure':>8} {margin[r]:>8.3f}"
+        verdict = "" if margin is None else f" {'success' if proba[r] >= 0.5 else 'failure':>8} {proba[r]:>9.3f} {margin[r]:>8.3f}"
         print(f"{demo_id!s:>{width}} {lengths[r]:>3} {ll[r]:>10.3f} {ll[r] / lengths[r]:>10.3f} {term[r]:>9.3f}{verdict}  {path}")
-        extra = () if margin is None else (bool(margin[r] >= 0), margin[r])
+        extra = () if margin is None else (bool(proba[r] >= 0.5), proba[r], margin[r])
         rows.append((demo_id, lengths[r], ll[r], ll[r] / lengths[r], term[r], *extra, path))
     if csv_path:
         import csv
 
         with open(csv_path, "w", newline="") as f:
             w = csv.writer(f)
-            extra = [] if margin is None else ["success", "margin"]
+            extra = [] if margin is None else ["success", "p_success", "margin"]
             w.writerow(["demo_id", "length", "log_likelihood", "log_likelihood_per_keyframe", "terminal_probability", *extra, "viterbi"])
             w.writerows(rows)
         print(f"scores written to {csv_path}")
@@ -162,6 +164,18 @@ def _score(args) -> int:
 
 
 def _monitor(args) -> int:
+    if args.stream:
+        if args.monitor is None:
+            raise SystemExit("error: --stream needs --monitor DIR, a monitor saved by cflow-jax monitor --save")
+        from cflow_jax._cli_stream import run_stream
+        from cflow_jax.fitted_monitor import Monitor
+
+        monitor = _load_model(args.monitor)
+        if not isinstance(monitor, Monitor):
+            raise SystemExit(f"error: {args.monitor} holds a {type(monitor).__name__}, not a monitor saved by cflow-jax monitor --save")
+        return run_stream(monitor)
+    if args.model is None or args.test is None:
+        raise SystemExit("error: monitor needs --model MODEL_DIR and --test FILE (or --monitor DIR --stream)")
     from cflow_jax._cli_monitor import run_monitor
 
     return run_monitor(args, _load_model(args.model))
@@ -291,7 +305,11 @@ def build_parser() -> argparse.ArgumentParser:
         "cross-fitted by default: each training demonstration (its demo_id, or its group column) is scored by a model "
         "refitted without it. Then classifies the test demos and, if they are labelled, prints the macro-F1.",
     )
-    p.add_argument("--model", required=True, help="checkpoint of the goal model (cflow-jax fit)")
+    p.add_argument("--model", help="checkpoint of the goal model (cflow-jax fit)")
+    p.add_argument("--monitor", help="with --stream: a saved monitor (cflow-jax monitor --save)")
+    p.add_argument("--stream", action="store_true",
+                   help="judge keyframes piped to stdin one by one (CSV values per line, a blank line ends an execution); "
+                   "one JSON line per keyframe: p_success, alarm, belief")
     p.add_argument("--train", help="one labelled file: label 1 = successes (positives), 0 = failures (negatives)")
     p.add_argument("--positives", help="successful training demos (instead of --train)")
     p.add_argument("--negatives", help="failed training demos, or 'reversed' for the reversed positives")
@@ -304,7 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-cross-fit", action="store_true", help="fit the classifier on in-sample features")
     p.add_argument("--num-folds", type=int, help="cross-fit folds (default: leave one demonstration out)")
     p.add_argument("--seed", type=int, default=0, help="key of the cross-fit refits: the model's own fit --seed")
-    p.add_argument("--test", required=True, help="demos to classify (labels in the file, if any, give the F1)")
+    p.add_argument("--test", help="demos to classify (labels in the file, if any, give the F1)")
     p.add_argument("--save", help="save the fitted monitor (with its model and fold models) here, for score --monitor")
     p.add_argument("--overwrite", action="store_true", help="replace an existing monitor checkpoint at --save")
     p.set_defaults(func=_monitor)

@@ -15,8 +15,9 @@ from flax import struct
 
 from cflow_jax._validation import as_demos
 from cflow_jax.hmm import HMM
+from cflow_jax.monitor_alarm import alarm_flags
 from cflow_jax.monitor_classifier import linear_decision
-from cflow_jax.monitoring_features import bucketed_features, monitor_features, needs_reference
+from cflow_jax.monitoring_features import bucketed_features, feature_names, monitor_features, needs_reference
 
 Array = jax.Array
 
@@ -73,7 +74,11 @@ class Monitor:
     predict_with: "full" (score with ``model``), "folds" (decide on the fold models' mean
         features) or "calibrated" (``model``'s features minus ``calibration``).
     calibration: (F,) shift for "calibrated", or None.
-    alarm_level: () level of the online deviation alarm ("predictive" or "all"), or None.
+    alarm_level: (A,) levels of the alarm columns ``alarm_columns`` (``cflow_jax.monitor_alarm``),
+        fitted on out-of-fold successes; None or (0,) when the set has no alarm column.
+    alarm_columns: the names of the A alarm columns (static).
+    proba_slope, proba_intercept: () p(success) = sigmoid(slope * decision + intercept)
+        (``predict_proba``), fitted on held-out decisions; None: uncalibrated (slope 1).
     """
 
     kind: str = struct.field(pytree_node=False)
@@ -92,6 +97,9 @@ class Monitor:
     alarm_level: Any = None
     feature_low: Any = None
     feature_high: Any = None
+    alarm_columns: tuple = struct.field(pytree_node=False, default=())
+    proba_slope: Any = None
+    proba_intercept: Any = None
 
     @property
     def threshold(self) -> float:
@@ -150,6 +158,39 @@ class Monitor:
         """Signed score of each demo: (demos) or (model, demos) -> (R,); >= 0 means success."""
         return self.decide(self.scoring_features(*args))
 
+    def probability(self, decisions) -> Array:
+        """p(success) of decision values: sigmoid(proba_slope * d + proba_intercept). (...) -> (...)."""
+        slope = 1.0 if self.proba_slope is None else self.proba_slope
+        intercept = 0.0 if self.proba_intercept is None else self.proba_intercept
+        return jax.nn.sigmoid(slope * jnp.asarray(decisions) + intercept)
+
+    def predict_proba(self, *args) -> Array:
+        """Calibrated p(success) of each demo: (demos) or (model, demos) -> (R,).
+
+        Platt's scaling of the decision values, fitted on decisions of training executions
+        the rule was not fitted on (``monitor_classifier.fit_platt``; module
+        ``cflow_jax.monitor``)."""
+        return self.probability(self.decision_function(*args))
+
     def predict(self, *args) -> Array:
-        """(demos) or (model, demos) -> (R,) bool, True = success."""
-        return self.decision_function(*args) >= 0
+        """(demos) or (model, demos) -> (R,) bool, True = success: ``predict_proba >= 0.5``."""
+        return self.predict_proba(*args) >= 0.5
+
+    def alarm_positions(self, num_features: int) -> tuple[int, ...]:
+        """Where the alarm columns sit among the feature columns (data dimension ``num_features``)."""
+        names = feature_names(self.feature_set, num_features)
+        return tuple(names.index(c) for c in self.alarm_columns)
+
+    def alarm(self, features, num_features: int) -> Array:
+        """(..., F) scoring features -> (...) bool: has the execution left the success path
+        (some alarm column below its level)? False everywhere without alarm columns."""
+        levels = jnp.zeros(0) if self.alarm_level is None else self.alarm_level
+        return alarm_flags(jnp.asarray(features), self.alarm_positions(num_features), levels)
+
+    def stream(self, state=None):
+        """A stream over one execution at a time, keyframe by keyframe (``cflow_jax.monitor_stream``):
+        ``out = stream.step(x_t)`` gives ``out.p_success``, ``out.alarm``, ``out.belief``; ``stream.reset()``
+        starts the next execution. state: a ``stream.state()`` snapshot to continue from."""
+        from cflow_jax.monitor_stream import MonitorStream
+
+        return MonitorStream(self, state=state)

@@ -44,6 +44,7 @@ from cflow_jax.emissions.gaussian import GaussianHMMConfig
 from cflow_jax._validation import as_demos
 from cflow_jax.hmm import HMM
 from cflow_jax.fitted_monitor import Monitor
+from cflow_jax.monitor_alarm import ALARM_MARGIN
 from cflow_jax.monitor_classifier import DEFAULT_L2
 from cflow_jax.monitor_fit import _auto_cross_fit, fit_model_monitor
 
@@ -147,7 +148,7 @@ def fit_kfree_monitor(
     l2: float = DEFAULT_L2,
     feature_set: str | None = None,
     predict_with: str = "folds",
-    alarm_false_rate: float = 0.05,
+    alarm_margin: float = ALARM_MARGIN,
     cross_fit: bool | str = "auto",
 ) -> KFreeMonitor:
     """Fits one monitor per K and combines them (module docstring).
@@ -192,7 +193,7 @@ def fit_kfree_monitor(
         mon = fit_model_monitor(
             by_k[k], positives, negatives, features=features, cross_fit=cross_fit, groups=groups,
             num_folds=num_folds, key=jax.random.PRNGKey(seed_of[k]), refit_config=None, l2=l2, feature_set=feature_set,
-            predict_with=predict_with, alarm_false_rate=alarm_false_rate, fold_fitter=fitter,
+            predict_with=predict_with, alarm_margin=alarm_margin, fold_fitter=fitter,
         )
         members.append(mon)
         f1.append(float(mon.info.train_macro_f1))

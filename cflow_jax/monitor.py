@@ -32,6 +32,7 @@ from __future__ import annotations
 from cflow_jax import kfree
 from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo  # noqa: F401 (re-exported)
 from cflow_jax.hmm import HMM
+from cflow_jax.monitor_alarm import ALARM_MARGIN
 from cflow_jax.monitor_classifier import DEFAULT_L2
 from cflow_jax.monitor_fit import (  # noqa: F401 (re-exported)
     FEATURE_NAMES,
@@ -72,7 +73,7 @@ def fit_monitor(
     l2: float = DEFAULT_L2,
     feature_set: str | None = None,
     predict_with: str = "folds",
-    alarm_false_rate: float = 0.05,
+    alarm_margin: float = ALARM_MARGIN,
     fold_fitter=None,
     **kfree_kwargs,
 ) -> Monitor:
@@ -105,8 +106,9 @@ def fit_monitor(
         Gaussian has seen every training end point).
     predict_with: with cross-fitting, "folds" (default), "full" or "calibrated" (module
         docstring); ignored without cross-fitting (the model itself scores).
-    alarm_false_rate: with feature_set "predictive" or "all", the online deviation alarm's level is
-        this quantile of the training positives' (out-of-fold) worst progress deviation.
+    alarm_margin: the alarm's levels lie this many spreads below the worst out-of-fold training
+        success of each alarm column (progress deviation, worst stretch, the ratio's CUSUM, those
+        the feature set has; ``cflow_jax.monitor_alarm``).
     fold_fitter: optional (fold index, training positives) -> model, used for the fold
         models instead of ``cj.fit(refit_config, train, key)`` (e.g. sweep members).
     Returns a Monitor bound to ``model``; ``monitor.info`` holds the training features,
@@ -118,14 +120,14 @@ def fit_monitor(
                 raise ValueError("key, refit_config and fold_fitter are for one model: a sweep's fold models use each member's own config and seed")
             return kfree.fit_kfree_monitor(model, positives, negatives, features=features, groups=groups, num_folds=num_folds, cross_fit=cross_fit,
                                            l2=l2, feature_set=feature_set, predict_with=predict_with,
-                                           alarm_false_rate=alarm_false_rate, **kfree_kwargs)
+                                           alarm_margin=alarm_margin, **kfree_kwargs)
         raise ValueError(f"model must be a fitted HMM (cj.fit) or a cj.sweep result; got {type(model).__name__}")
     if kfree_kwargs:
         raise TypeError(f"unexpected arguments {sorted(kfree_kwargs)} (they are for a sweep result)")
     return fit_model_monitor(
         model, positives, negatives, features=features, cross_fit=cross_fit, groups=groups, num_folds=num_folds, key=key,
         refit_config=refit_config, l2=l2, feature_set=feature_set, predict_with=predict_with,
-        alarm_false_rate=alarm_false_rate, fold_fitter=fold_fitter,
+        alarm_margin=alarm_margin, fold_fitter=fold_fitter,
     )
 
 

@@ -33,7 +33,8 @@ from cflow_jax.monitoring_features import GoalModel, ProgressModel, Reference, n
 __all__ = ["is_monitor", "is_monitor_checkpoint", "load_monitor", "save_monitor"]
 
 KINDS = ("monitor", "kfree_monitor")
-_RULE = ("weights", "bias", "feature_mean", "feature_scale", "feature_low", "feature_high", "calibration", "alarm_level")
+_RULE = ("weights", "bias", "feature_mean", "feature_scale", "feature_low", "feature_high", "calibration", "alarm_level",
+         "proba_slope", "proba_intercept")
 
 
 def is_monitor(obj) -> bool:
@@ -62,8 +63,10 @@ def _write(mon: Monitor, directory: Path) -> dict:
             arrays[f"progress_{i}_mean"], arrays[f"progress_{i}_spread"] = np.asarray(ref.progress.mean), np.asarray(ref.progress.spread)
         if ref is not None and ref.goal is not None:
             arrays[f"goal_{i}_mean"], arrays[f"goal_{i}_scale_tril"] = np.asarray(ref.goal.mean), np.asarray(ref.goal.scale_tril)
+        if ref is not None and ref.negative is not None:
+            checkpoint_io.save_tree(ref.negative, directory / f"negative_{i}")
     meta = {"kind": "monitor", "classifier": mon.kind, "feature_set": mon.feature_set, "predict_with": mon.predict_with,
-            "num_folds": len(mon.fold_models or ()), "info": None}
+            "num_folds": len(mon.fold_models or ()), "info": None, "alarm_columns": list(mon.alarm_columns)}
     if mon.info is not None:
         for name in ("features", "labels", "folds"):
             arrays[f"info_{name}"] = np.asarray(getattr(mon.info, name))
@@ -90,7 +93,10 @@ def _read(directory: Path, meta: dict) -> Monitor:
             progress = ProgressModel(arrays[f"progress_{i}_mean"], arrays[f"progress_{i}_spread"])
         if f"goal_{i}_mean" in arrays:
             goal = GoalModel(arrays[f"goal_{i}_mean"], arrays[f"goal_{i}_scale_tril"])
-        return None if progress is None and goal is None else Reference(progress=progress, goal=goal)
+        negative = checkpoint_io.load_tree(directory / f"negative_{i}") if (directory / f"negative_{i}").exists() else None
+        if progress is None and goal is None and negative is None:
+            return None
+        return Reference(progress=progress, goal=goal, negative=negative)
 
     model = checkpoint_io.load_tree(directory / "model")
     width = num_columns(meta["feature_set"], model.num_features)
@@ -105,8 +111,12 @@ def _read(directory: Path, meta: dict) -> Monitor:
         info = MonitorFitInfo(arrays["info_features"], arrays["info_labels"], arrays["info_folds"],
                               num_refits=meta["info"]["num_refits"], train_macro_f1=meta["info"]["train_macro_f1"],
                               feature_scores=_scores(meta["info"].get("feature_scores")))
+    rule = {name: arrays.get(name) for name in _RULE}
+    alarm_columns = tuple(meta.get("alarm_columns", ()))
+    if "alarm_columns" not in meta and rule["alarm_level"] is not None:  # saved when the one alarm watched the progress deviation
+        alarm_columns, rule["alarm_level"] = ("progress_deviation",), rule["alarm_level"].reshape(1)
     return Monitor(
-        kind=meta["classifier"], **{name: arrays.get(name) for name in _RULE}, info=info,
+        kind=meta["classifier"], **rule, alarm_columns=alarm_columns, info=info,
         feature_set=meta["feature_set"], model=model, reference=reference(0),
         fold_models=folds, fold_reference=None if folds is None else tuple(reference(i + 1) for i in range(len(folds))),
         predict_with=meta["predict_with"],

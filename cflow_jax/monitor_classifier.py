@@ -14,6 +14,9 @@ decision >= 0 meaning success:
           goal, two demonstrations against five new ones) can otherwise reach tens of
           standardised units at test time and outvote the columns that separate; clipped,
           it counts at most as much as on the rows the weights were fitted on.
+
+Probabilities (``fit_platt``): p(success) = sigmoid(a * decision + b), Platt's scaling fitted
+on decisions the rule did not see while it was fitted (nested folds, ``nested_decisions``).
 """
 
 from __future__ import annotations
@@ -38,6 +41,11 @@ exactly) is not blown up into a large standardised signal, so differences below 
 (a likelihood ratio of 1.1) between executions do not swing the decision."""
 
 KINDS = ("1d", "2d")
+
+PROBA_INTERCEPT = False
+"""Whether ``predict_proba``'s Platt scaling has an intercept. Without one it is a temperature
+on the decision (p = sigmoid(a d)): p >= 1/2 exactly where the rule says success, so the
+probability and the verdict never disagree (docs: the calibration measurement)."""
 
 _NEWTON_ITERS = 50
 _STEP_SIZES = 2.0 ** -np.arange(16)
@@ -141,3 +149,59 @@ def feature_scaling(features: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     """The "2d" rule's standardisation of (N, F) training features: mean, scale (the std
     floored at MIN_FEATURE_SCALE), and the low / high of the clip, each (F,)."""
     return features.mean(axis=0), np.maximum(features.std(axis=0), MIN_FEATURE_SCALE), features.min(axis=0), features.max(axis=0)
+
+
+def nested_decisions(features: np.ndarray, labels: np.ndarray, folds: np.ndarray, l2: float, dtype, kind: str = "2d") -> np.ndarray:
+    """(N,) decision of each held-out row by a rule fitted without its fold (NaN: not held out).
+
+    features (N, F), labels (N,) bool, folds (N,) int (-1: held by no fold, always used for
+    fitting). A fold whose other folds lack a class is not judged (NaN rows)."""
+    out = np.full(len(labels), np.nan)
+    for fold in np.unique(folds[folds >= 0]):
+        held = folds == fold
+        train = ~held
+        if labels[train].all() or not labels[train].any():
+            continue
+        out[held] = fit_rule(kind, features[train], labels[train], l2, dtype).decide(features[held])
+    return out
+
+
+def platt_targets(labels: np.ndarray) -> np.ndarray:
+    """Platt's (1999) smoothed targets: (N+ + 1) / (N+ + 2) for successes, 1 / (N- + 2) for failures,
+    which keep the fitted slope finite on separable decisions."""
+    num_pos, num_neg = int(labels.sum()), int((~labels).sum())
+    return np.where(labels, (num_pos + 1.0) / (num_pos + 2.0), 1.0 / (num_neg + 2.0))
+
+
+def fit_platt(decisions: np.ndarray, labels: np.ndarray, intercept: bool = False) -> tuple[float, float]:
+    """(a, b) of p = sigmoid(a d + b) minimising the class-balanced cross-entropy against Platt's
+    targets (each class weighs the same, as in the rule's own fit), by Newton steps in float64.
+
+    intercept False fixes b = 0 (a temperature: the decision's sign, hence the verdict, is kept).
+    a >= 0: decisions that rank the wrong way get a = 0 (p = 1/2 everywhere, no confidence)."""
+    d = np.asarray(decisions, np.float64)
+    y = np.asarray(labels, bool)
+    if d.size == 0 or y.all() or not y.any():
+        raise ValueError("calibration needs held-out decisions of both classes")
+    t = platt_targets(y)
+    w = np.where(y, 0.5 / y.sum(), 0.5 / (~y).sum())
+    x = np.stack([d, np.ones_like(d)], axis=1) if intercept else d[:, None]
+    theta = np.zeros(x.shape[1])
+
+    def loss(th):
+        z = x @ th
+        return float(np.sum(w * (np.logaddexp(0.0, z) - t * z)))
+
+    for _ in range(100):
+        p = 1.0 / (1.0 + np.exp(-(x @ theta)))
+        grad = x.T @ (w * (p - t))
+        hess = (x * (w * p * (1 - p))[:, None]).T @ x + 1e-12 * np.eye(x.shape[1])
+        step = np.linalg.solve(hess, grad)
+        current, scale = loss(theta), 1.0
+        while scale > 1e-8 and loss(theta - scale * step) > current:
+            scale *= 0.5
+        theta = theta - scale * step
+        if np.max(np.abs(scale * step)) < 1e-10:
+            break
+    a = max(float(theta[0]), 0.0)
+    return a, float(theta[1]) if intercept else 0.0

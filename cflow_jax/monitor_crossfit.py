@@ -14,9 +14,9 @@ from typing import NamedTuple
 import numpy as np
 
 from cflow_jax import training
-from cflow_jax.monitoring_features import fit_reference, numpy_features
+from cflow_jax.monitoring_features import fit_reference, needs_negative, numpy_features
 
-__all__ = ["CrossFit", "assign_folds", "check_ids", "cross_fit", "fold_assignment", "resolve_groups"]
+__all__ = ["CrossFit", "assign_folds", "check_ids", "cross_fit", "fit_negative_model", "fold_assignment", "resolve_groups"]
 
 
 class CrossFit(NamedTuple):
@@ -84,13 +84,30 @@ def fold_assignment(pos_ids: np.ndarray, num_folds: int | None) -> dict:
     return {u.item(): i % int(num_folds) for i, u in enumerate(unique)}
 
 
-def assign_folds(pos_ids: np.ndarray, neg_ids: np.ndarray, num_folds: int | None) -> tuple[np.ndarray, np.ndarray]:
+def assign_folds(pos_ids: np.ndarray, neg_ids: np.ndarray, num_folds: int | None,
+                 fold_unmatched: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(pos_fold (R_pos,), neg_fold (R_neg,)) int: every sequence's fold by its demonstration id
-    (``fold_assignment``); -1 for a negative whose id no positive has (no fold holds it out)."""
+    (``fold_assignment``); -1 for a negative whose id no positive has (no fold holds it out).
+    fold_unmatched: deal those negatives' own ids to the folds round robin instead (a negative
+    model is trained on negatives, so each must be held out by one fold to be scored out of fold)."""
     fold_of_id = fold_assignment(np.asarray(pos_ids), num_folds)
     pos_fold = np.array([fold_of_id[i.item()] for i in np.asarray(pos_ids)])
     neg_fold = np.array([fold_of_id.get(i.item(), -1) for i in np.asarray(neg_ids)], dtype=int)
+    if fold_unmatched and (neg_fold < 0).any():
+        count = max(fold_of_id.values()) + 1
+        unmatched = np.unique(np.asarray(neg_ids)[neg_fold < 0])
+        extra = {u.item(): i % count for i, u in enumerate(unmatched)}
+        neg_fold = np.array([f if f >= 0 else extra[i.item()] for f, i in zip(neg_fold, np.asarray(neg_ids))], dtype=int)
     return pos_fold, neg_fold
+
+
+def fit_negative_model(config, negatives, key):
+    """The negative model of a "contrast" monitor: a model of ``config`` fitted on the negatives
+    (``cj.fit``; a flow's config is the capacity level its goal model chose)."""
+    if len(negatives) == 0:
+        raise ValueError("the negative model needs training negatives: every negative is held out by this fold "
+                         "(give negatives from two or more demonstrations)")
+    return training.fit(config, negatives, key)
 
 
 def cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, feature_set: str, fit_fold=None) -> CrossFit:
@@ -99,7 +116,8 @@ def cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, fe
     fit_fold: optional (fold index, training positives) -> model, in place of
     ``training.fit(config, train, key)`` (``cj.fit``) (e.g. one member of a sweep over the fold's positives).
     """
-    pos_fold, neg_fold = assign_folds(pos_ids, neg_ids, num_folds)
+    contrast = needs_negative(feature_set)
+    pos_fold, neg_fold = assign_folds(pos_ids, neg_ids, num_folds, fold_unmatched=contrast)
     num_folds = int(pos_fold.max()) + 1
     pos_f = neg_f = None
     models, references, train_folds = [], [], []
@@ -110,9 +128,10 @@ def cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, fe
         train = positives[np.flatnonzero(in_train)]
         try:
             refit = training.fit(config, train, key) if fit_fold is None else fit_fold(fold, train)
+            negative = fit_negative_model(refit.config, negatives[np.flatnonzero(neg_fold != fold)], key) if contrast else None
         except ValueError as e:
             raise ValueError(f"cross-fitting: refitting without fold {fold} failed: {e}") from e
-        reference = fit_reference(refit, train, feature_set)
+        reference = fit_reference(refit, train, feature_set, negative_model=negative)
         f_pos = numpy_features(refit, reference, positives[held_pos], feature_set)
         if pos_f is None:
             pos_f = np.full((len(positives), f_pos.shape[1]), np.nan)

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from cflow_jax import metrics
-from cflow_jax.monitor_classifier import fit_rule
+from cflow_jax.monitor_classifier import nested_decisions
 from cflow_jax.monitoring_features import Reference, feature_names, fixed_columns, needs_goal, needs_progress
 
 __all__ = ["AUTO", "CANDIDATES", "FeatureChoice", "choose_feature_set", "columns", "dim_of", "restrict_reference"]
@@ -51,18 +51,6 @@ def dim_of(num_all_columns: int) -> int:
     return num_all_columns - _FIXED
 
 
-def _nested_decisions(features: np.ndarray, labels: np.ndarray, folds: np.ndarray, l2: float, dtype) -> np.ndarray:
-    """(N,) decision of each held-out row by a classifier fitted without its fold (NaN: not held)."""
-    out = np.full(len(labels), np.nan)
-    for fold in np.unique(folds[folds >= 0]):
-        held = folds == fold
-        train = ~held
-        if labels[train].all() or not labels[train].any():
-            continue  # the other folds lack a class: this fold cannot be judged
-        out[held] = fit_rule("2d", features[train], labels[train], l2, dtype).decide(features[held])
-    return out
-
-
 def choose_feature_set(features: np.ndarray, labels: np.ndarray, folds: np.ndarray, l2: float, dtype,
                        fallback: str | None = None) -> FeatureChoice:
     """The candidate set whose classifier scores best on folds it was not fitted on.
@@ -82,7 +70,7 @@ def choose_feature_set(features: np.ndarray, labels: np.ndarray, folds: np.ndarr
         # changes nothing else, and one width compiles one classifier program per fold size.
         mask = np.zeros(features.shape[1])
         mask[columns(name, dim)] = 1.0
-        d = _nested_decisions(features * mask, labels, folds, l2, dtype)
+        d = nested_decisions(features * mask, labels, folds, l2, dtype)
         judged = np.isfinite(d)
         y = labels[judged]
         if not (y.any() and not y.all()):

@@ -20,7 +20,8 @@ from cflow_jax import monitor_crossfit
 from cflow_jax._validation import as_demos, as_key, check_feature_dim
 from cflow_jax.data.demos import Demos
 from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
-from cflow_jax.monitor_classifier import DEFAULT_L2, KINDS, fit_rule
+from cflow_jax.monitor_alarm import fit_alarm_levels
+from cflow_jax.monitor_classifier import DEFAULT_L2, KINDS, PROBA_INTERCEPT, fit_platt, fit_rule, nested_decisions
 from cflow_jax.monitor_feature_choice import AUTO, choose_feature_set, columns, restrict_reference
 from cflow_jax.monitoring_features import (
     FEATURE_SETS,
@@ -31,7 +32,7 @@ from cflow_jax.monitoring_features import (
     fit_reference,
     monitor_features,
     needs_goal_dims,
-    needs_progress,
+    needs_negative,
     numpy_features,
 )
 
@@ -57,13 +58,30 @@ def _check_kind(kind, l2):
         raise ValueError(f"l2 must be >= 0; got {l2}")
 
 
-def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", l2: float = DEFAULT_L2, dtype=None, feature_set=None) -> Monitor:
+def calibrate(kind: str, features: np.ndarray, labels: np.ndarray, folds, l2: float, dtype, rule) -> tuple[float, float]:
+    """(slope, intercept) of ``predict_proba``: Platt's scaling of the decisions of rules fitted
+    without each row's fold (``nested_decisions``), or of ``rule``'s own in-sample decisions
+    where the folds give no held-out decisions of both classes (an in-sample monitor:
+    over-confident, as its features are)."""
+    d = np.full(len(labels), np.nan)
+    if folds is not None and len(np.unique(folds[folds >= 0])) >= 2:
+        d = nested_decisions(features, labels, folds, l2, dtype, kind)
+    judged = np.isfinite(d)
+    if not (labels[judged].any() and not labels[judged].all()):
+        d, judged = rule.decide(features), np.ones(len(labels), bool)
+    return fit_platt(d[judged], labels[judged], intercept=PROBA_INTERCEPT)
+
+
+def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", l2: float = DEFAULT_L2, dtype=None, feature_set=None,
+                              folds=None) -> Monitor:
     """The classifier of ``fit_monitor`` fitted on given features. (R_pos, F), (R_neg, F) -> Monitor.
 
     Use it with features computed elsewhere (cached, or from ``monitor_features``).
     feature_set: the set the columns come from (default: the one set of fixed width with F
-    columns: "thesis" 2, "goal" 3, "predictive" 5; name "goal_dims" (2 + D) or "all" (6 + D));
+    columns: "thesis" 2, "goal" 3, "predictive" 5; name the sets whose width depends on D);
     it must match F.
+    folds: (R_pos + R_neg,) int fold of each row (-1: none), for the probability's calibration
+    on decisions of rules fitted without each fold (default: in-sample decisions).
     """
     _check_kind(features, l2)
     pos_f = np.asarray(pos_features, np.float64)
@@ -93,13 +111,16 @@ def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", 
         )
     dtype = jnp.zeros(()).dtype if dtype is None else dtype
     rule = fit_rule(features, train_features, labels, l2, dtype)
+    folds = None if folds is None else np.asarray(folds)
+    slope, intercept = calibrate(features, train_features, labels, folds, l2, dtype, rule)
     mon = Monitor(kind=features, weights=rule.weights, bias=rule.bias, feature_mean=rule.mean, feature_scale=rule.scale,
-                  feature_low=rule.low, feature_high=rule.high, feature_set=feature_set)
+                  feature_low=rule.low, feature_high=rule.high, feature_set=feature_set,
+                  proba_slope=jnp.asarray(slope, dtype), proba_intercept=jnp.asarray(intercept, dtype))
     train_f1 = _metrics.macro_f1(labels, np.asarray(mon.decide(jnp.asarray(train_features, dtype))) >= 0)
     info = MonitorFitInfo(
         features=jnp.asarray(train_features, dtype),
         labels=jnp.asarray(labels),
-        folds=jnp.full(len(labels), -1, jnp.int32),
+        folds=jnp.asarray(np.full(len(labels), -1) if folds is None else folds, jnp.int32),
         train_macro_f1=float(train_f1),
     )
     return mon.replace(info=info)
@@ -120,7 +141,7 @@ def _auto_cross_fit(groups) -> bool:
 
 
 def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, groups, num_folds, key, refit_config,
-                      l2: float, feature_set: str, predict_with: str, alarm_false_rate: float, fold_fitter) -> Monitor:
+                      l2: float, feature_set: str, predict_with: str, alarm_margin: float, fold_fitter) -> Monitor:
     """``cj.fit_monitor`` for one fitted HMM ``model`` (the arguments: ``cflow_jax.monitor.fit_monitor``)."""
     _check_kind(features, l2)
     if feature_set not in (None, AUTO):
@@ -152,7 +173,10 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
             "naming two or more training demonstrations (and keep cross_fit on), or name a feature set"
         )
     computed = "all" if auto else feature_set
-    reference = fit_reference(model, positives, computed)
+    key = as_key(key)
+    config = model.config if refit_config is None else refit_config
+    negative_model = monitor_crossfit.fit_negative_model(config, negatives, key) if needs_negative(computed) else None
+    reference = fit_reference(model, positives, computed, negative_model=negative_model)
     extra = {}
     if not cross_fit:
         if num_folds is not None:
@@ -163,8 +187,6 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         num_refits = 0
     else:
         pos_ids, neg_ids = monitor_crossfit.resolve_groups(groups, len(positives), len(negatives), reversed_mode)
-        key = as_key(key)
-        config = model.config if refit_config is None else refit_config
         cf = monitor_crossfit.cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, computed, fold_fitter)
         pos_f, neg_f = cf.pos_features, cf.neg_features
         extra = dict(predict_with=predict_with, fold_models=cf.models, fold_reference=cf.reference)
@@ -188,12 +210,10 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         if "calibration" in extra:
             extra["calibration"] = extra["calibration"][jnp.asarray(kept)]
 
-    if needs_progress(feature_set):
-        if not 0.0 <= alarm_false_rate <= 1.0:
-            raise ValueError(f"alarm_false_rate must lie in [0, 1]; got {alarm_false_rate}")
-        column = feature_names(feature_set, model.num_features).index("progress_deviation")
-        extra["alarm_level"] = jnp.asarray(np.quantile(pos_f[:, column], alarm_false_rate), model.shift.dtype)
-    mon = fit_monitor_from_features(pos_f, neg_f, features=features, l2=l2, dtype=model.shift.dtype, feature_set=feature_set)
+    alarm_columns, levels = fit_alarm_levels(pos_f, feature_names(feature_set, model.num_features), alarm_margin)
+    if alarm_columns:
+        extra.update(alarm_columns=alarm_columns, alarm_level=jnp.asarray(levels, model.shift.dtype))
+    mon = fit_monitor_from_features(pos_f, neg_f, features=features, l2=l2, dtype=model.shift.dtype, feature_set=feature_set, folds=folds)
     info = mon.info.replace(folds=jnp.asarray(folds, jnp.int32), num_refits=int(num_refits),
                             feature_scores=None if choice is None else choice.scores)
     return mon.replace(info=info, model=model, reference=reference, **extra)

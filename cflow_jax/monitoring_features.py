@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from cflow_jax import inference
+from cflow_jax import inference, monitoring_steps
 from cflow_jax._validation import as_demos, check_feature_dim
 from cflow_jax.data.demos import Demos
 from cflow_jax.hmm import HMM, emission_log_likes, score_batched, scoring_model
@@ -76,12 +76,16 @@ __all__ = [
     "fit_progress",
     "fit_reference",
     "log_forward_batch",
+    "needs_negative",
+    "step_function",
     "monitor_features",
     "prefix_features_of",
 ]
 
 _THESIS = ("log_likelihood_per_keyframe", "log_terminal_probability")
 _PREDICTIVE = _THESIS + ("min_predictive_log_likelihood", "last_predictive_log_likelihood", "progress_deviation")
+_PATH = ("progress_deviation", "worst_stretch_deviation", "goal_model_log_likelihood")
+_CONTRAST = ("log_likelihood_ratio_per_keyframe", "min_log_likelihood_ratio", "log_likelihood_ratio_cusum")
 GOAL_DIMENSIONS = "goal_log_likelihood_by_dimension"
 """Stands for D columns in ``FEATURE_SETS``, "goal_log_likelihood_0" .. "_{D-1}"."""
 FEATURE_SETS: dict[str, tuple[str, ...]] = {
@@ -90,8 +94,15 @@ FEATURE_SETS: dict[str, tuple[str, ...]] = {
     "goal": _THESIS + ("goal_log_likelihood",),
     "goal_dims": _THESIS + (GOAL_DIMENSIONS,),
     "all": _PREDICTIVE + ("goal_log_likelihood", GOAL_DIMENSIONS),
+    "path": _THESIS + (GOAL_DIMENSIONS,) + _PATH,
+    "contrast": _THESIS + (GOAL_DIMENSIONS,) + _CONTRAST,
 }
-"""Column names of every feature set (``GOAL_DIMENSIONS``: one column per data dimension)."""
+"""Column names of every feature set (``GOAL_DIMENSIONS``: one column per data dimension).
+"all" holds every column of the goal model's thesis, predictive and goal families (as it did
+before "path" and "contrast"); "path" adds to "goal_dims" where the execution leaves the
+success path and the goal under the model's own emission; "contrast" adds to "goal_dims" the
+log-likelihood ratio against a negative model (the same kind fitted on the training
+negatives): its mean, its worst keyframe and its CUSUM."""
 
 PRIOR_COUNT = 1.0
 """Pseudo-observations that shrink each state's expectation toward the pooled one (states a
@@ -137,14 +148,19 @@ def needs_progress(feature_set: str) -> bool:
     return "progress_deviation" in FEATURE_SETS[feature_set]
 
 
+def needs_negative(feature_set: str) -> bool:
+    """Whether the set has columns of a negative model (the log-likelihood ratio)."""
+    return "log_likelihood_ratio_per_keyframe" in FEATURE_SETS[feature_set]
+
+
 def needs_goal(feature_set: str) -> bool:
     """Whether the set has a column of the goal Gaussian (whole or by dimension)."""
     return "goal_log_likelihood" in FEATURE_SETS[feature_set] or needs_goal_dims(feature_set)
 
 
 def needs_reference(feature_set: str) -> bool:
-    """Whether the set has columns fitted on training positives (a Reference)."""
-    return needs_progress(feature_set) or needs_goal(feature_set)
+    """Whether the set has columns fitted on training data (a Reference)."""
+    return needs_progress(feature_set) or needs_goal(feature_set) or needs_negative(feature_set)
 
 
 @struct.dataclass
@@ -160,10 +176,15 @@ class ProgressModel:
 
 @struct.dataclass
 class Reference:
-    """What a feature set fits on the training positives of one model (None parts unused)."""
+    """What a feature set fits on the training data of one model (None parts unused).
+
+    progress: per-state expectations (positives); goal: the goal Gaussian (positives);
+    negative: the negative model, an HMM of the goal model's kind fitted on the negatives.
+    """
 
     progress: ProgressModel | None = None
     goal: GoalModel | None = None
+    negative: HMM | None = None
 
 
 def prepare(model: HMM, demos) -> Demos:
@@ -217,24 +238,58 @@ def fit_goal(model: HMM, positives) -> GoalModel:
     return fit_goal_standardised(scored.shift, scored.scale, prepare(model, positives))
 
 
-def fit_reference(model: HMM, positives, feature_set: str) -> Reference | None:
-    """The Reference a feature set needs, fitted on positives (None for "thesis")."""
+def fit_reference(model: HMM, positives, feature_set: str, negative_model: HMM | None = None) -> Reference | None:
+    """The Reference a feature set needs, fitted on positives (None for "thesis").
+
+    negative_model: the set's negative model (required by "contrast"; fitted by the caller on
+    the negatives, ``cflow_jax.monitor_crossfit.fit_negative_model``)."""
     if not needs_reference(check_feature_set(feature_set)):
         return None
+    if needs_negative(feature_set):
+        if not isinstance(negative_model, HMM):
+            raise ValueError(f"feature set {feature_set!r} contrasts the goal model with a negative model: pass negative_model, "
+                             "a model of the same kind fitted on the negatives")
+        if negative_model.num_features != model.num_features:
+            raise ValueError(f"the negative model has {negative_model.num_features} features, the goal model {model.num_features}: fit both on the same data")
     return Reference(
         progress=fit_progress(model, positives) if needs_progress(feature_set) else None,
         goal=fit_goal(model, positives) if needs_goal(feature_set) else None,
+        negative=scoring_model(negative_model) if needs_negative(feature_set) else None,
     )
 
 
-def _cummin(a: Array) -> Array:
-    return jax.lax.cummin(a, axis=1)
+def _goal_columns(model: HMM, reference: Reference | None, feature_set: str):
+    """x (D,) -> {goal column: value} for the set's goal Gaussian columns, or None."""
+    names = FEATURE_SETS[feature_set]
+    whole, dims = "goal_log_likelihood" in names, needs_goal_dims(feature_set)
+    if not (whole or dims):
+        return None
+
+    def columns(x):
+        out = {}
+        if whole:
+            out["goal_log_likelihood"] = goal_log_likelihood(model.shift, model.scale, reference.goal, x[None, None])[0, 0]
+        if dims:
+            g = goal_dimension_log_likelihoods(model.shift, model.scale, reference.goal, x)
+            out.update({f"goal_log_likelihood_{d}": g[d] for d in range(x.shape[-1])})
+        return out
+
+    return columns
 
 
-def _hold_last(a: Array, valid: Array, last_index: Array) -> Array:
-    """a (R, T, ...) with the rows past each demo's length set to its last valid one."""
-    extra = (None,) * (a.ndim - 2)
-    return jnp.where(valid[(...,) + extra], a, jnp.take_along_axis(a, last_index[(...,) + extra], axis=1))
+def step_function(model: HMM, reference: Reference | None, feature_set: str):
+    """(carry, x (D,), log_like (K,), negative log_like (K',) or None) -> (carry, (F,), (K,) log belief):
+    one keyframe of the set's features (``monitoring_steps.feature_step``)."""
+    names = feature_names(feature_set, model.num_features)
+    goal = _goal_columns(model, reference, feature_set)
+    return partial(monitoring_steps.feature_step, model, reference, names, goal)
+
+
+def negative_log_likes(reference: Reference | None, x: Array):
+    """The negative model's emission log-likelihoods (..., D) -> (..., K'), or None without one."""
+    if reference is None or reference.negative is None:
+        return None
+    return emission_log_likes(reference.negative, x)
 
 
 @partial(jax.jit, static_argnames="feature_set")
@@ -243,36 +298,29 @@ def prefix_features_of(model: HMM, reference: Reference | None, demos: Demos, fe
 
     Row t (0-based) equals ``features_of`` of the demo truncated to t + 1 keyframes; rows
     past a length repeat the last valid one. Pure and jittable (no input checks), so it
-    vmaps over stacked models. ``reference`` may be None for "thesis".
+    vmaps over stacked models. ``reference`` may be None for "thesis". The emissions of every
+    keyframe are evaluated at once; the recurrence (``monitoring_steps``) is scanned over time.
     """
-    fwd = log_forward_batch(model, demos)
-    c = fwd.log_normalizers
-    valid = demos.mask
-    steps = jnp.minimum(jnp.arange(1, demos.x.shape[1] + 1), demos.lengths[:, None]).astype(c.dtype)
-    columns = [
-        jnp.cumsum(c, axis=1) / steps,
-        jax.nn.logsumexp(fwd.log_filtered + model.log_end, axis=-1),
-    ]
-    last_index = (demos.lengths - 1)[:, None]
-    if needs_progress(feature_set):
-        progress = reference.progress
-        big = jnp.asarray(jnp.inf, c.dtype)
-        belief = jnp.exp(fwd.log_predicted)
-        expected = belief @ progress.mean
-        spread = jnp.sqrt(belief @ progress.spread**2)
-        z = (c - expected) / spread
-        columns += [
-            _cummin(jnp.where(valid, c, big)),
-            _hold_last(c, valid, last_index),
-            _cummin(jnp.where(valid, z, big)),
-        ]
-    if "goal_log_likelihood" in FEATURE_SETS[feature_set]:
-        g = goal_log_likelihood(model.shift, model.scale, reference.goal, demos.x)
-        columns.append(_hold_last(g, valid, last_index))
-    if needs_goal_dims(feature_set):
-        g = goal_dimension_log_likelihoods(model.shift, model.scale, reference.goal, demos.x)
-        columns += list(jnp.moveaxis(_hold_last(g, valid, last_index), -1, 0))
-    return jnp.stack(columns, axis=-1)
+    step = step_function(model, reference, feature_set)
+    log_likes = emission_log_likes(model, demos.x)  # (R, T, K)
+    negative = negative_log_likes(reference, demos.x)
+    start = monitoring_steps.init_carry(model, reference)
+    width = len(feature_names(feature_set, model.num_features))
+
+    def one(x, ll, nll, valid):
+        def body(state, inputs):
+            carry, last = state
+            x_t, ll_t, nll_t, valid_t = inputs
+            new, f, _ = step(carry, x_t, ll_t, nll_t)
+            keep = lambda a, b: jnp.where(valid_t, a, b)  # noqa: E731 (padding changes nothing)
+            carry = jax.tree_util.tree_map(keep, new, carry)
+            f = keep(f, last)
+            return (carry, f), f
+
+        _, rows = jax.lax.scan(body, (start, jnp.zeros(width, ll.dtype)), (x, ll, nll, valid))
+        return rows
+
+    return jax.vmap(one)(demos.x, log_likes, negative, demos.mask)
 
 
 @partial(jax.jit, static_argnames="feature_set")

@@ -8,14 +8,18 @@ failure) fires early on successes too. Two alarms one can act on:
 * ``settled_alarm``: the first keyframe after which the verdict never recovers (-1 when the
   execution ends as a success). It needs the whole execution, so it localises a failure
   after the fact: where the execution left the success path for good.
-* ``deviation_alarm`` (feature_set "predictive" or "all"): fires at the first keyframe t whose
-  progress-aware deviation (c_t - E_t) / S_t falls below the monitor's ``alarm_level``,
-  fitted on the out-of-fold training positives (their ``alarm_false_rate`` quantile of the
-  worst deviation): a keyframe far less likely than keyframes at that point of the task are.
+* ``deviation_alarm``: the first keyframe at which the execution has left the success path:
+  one of the monitor's alarm columns (progress deviation, worst stretch, the CUSUM of the
+  log-likelihood ratio; ``cflow_jax.monitor_alarm``) falls below its level, fitted on the
+  out-of-fold training successes. -1 for a set without alarm columns.
+
+``probability`` is ``predict_proba`` of every prefix; a stream (``monitor.stream()``) gives the
+same values one keyframe at a time.
 """
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -24,7 +28,7 @@ import numpy as np
 
 from cflow_jax.data.demos import Demos, length_mask
 from cflow_jax.fitted_monitor import Monitor
-from cflow_jax.monitoring_features import feature_names, prefix_features_of, prepare
+from cflow_jax.monitoring_features import prefix_features_of, prepare
 
 Array = jax.Array
 
@@ -44,8 +48,9 @@ class OnlineResult(NamedTuple):
     final_success: (R,) bool, the verdict on the whole execution (= monitor.predict).
     settled_alarm: (R,) int32, the first keyframe from which every prefix is classified as
         failure; -1 when the whole execution is a success.
-    deviation_alarm: (R,) int32, the first keyframe whose progress-aware deviation is below
-        ``monitor.alarm_level``; -1 if none is, or if the monitor has no alarm level.
+    deviation_alarm: (R,) int32, the first keyframe at which ``alarm`` is raised; -1 if none is.
+    probability: (R, T_max) calibrated p(success) of each prefix; NaN past each length.
+    alarm: (R, T_max) bool, the monitor's alarm after each keyframe (latched); False past each length.
     """
 
     features: Array
@@ -56,6 +61,8 @@ class OnlineResult(NamedTuple):
     final_success: Array
     settled_alarm: Array
     deviation_alarm: Array
+    probability: Array
+    alarm: Array
 
 
 def prefix_scoring_features(monitor: Monitor, demos: Demos) -> Array:
@@ -72,11 +79,12 @@ def _first(flags: Array) -> Array:
     return jnp.where(jnp.any(flags, axis=1), jnp.argmax(flags, axis=1), -1).astype(jnp.int32)
 
 
-@jax.jit
-def _online(monitor: Monitor, features: Array, lengths: Array, deviation: Array, level: Array) -> OnlineResult:
+@partial(jax.jit, static_argnames="num_features")
+def _online(monitor: Monitor, features: Array, lengths: Array, num_features: int) -> OnlineResult:
     num_steps = features.shape[1]
     mask = length_mask(lengths, num_steps)
     decision = monitor.decide(features)
+    alarm = mask & monitor.alarm(features, num_features)
     success = mask & (decision >= 0)
     final = jnp.take_along_axis(success, (lengths - 1)[:, None], axis=1)[:, 0]
     last_success = jnp.max(jnp.where(success, jnp.arange(num_steps)[None, :], -1), axis=1)
@@ -90,7 +98,9 @@ def _online(monitor: Monitor, features: Array, lengths: Array, deviation: Array,
         first_alarm=_first(mask & (decision < 0)),
         final_success=final,
         settled_alarm=settled,
-        deviation_alarm=_first(mask & (deviation < level)),
+        deviation_alarm=_first(alarm),
+        probability=jnp.where(mask, monitor.probability(decision), nan),
+        alarm=alarm,
     )
 
 
@@ -120,18 +130,14 @@ def monitor_online(*args) -> OnlineResult:
     else:
         monitor_used = monitor
     features = prefix_scoring_features(monitor_used, demos).astype(monitor.weights.dtype)
-    names = feature_names(monitor.feature_set, model.num_features)
-    level = monitor.alarm_level
-    if "progress_deviation" in names and level is not None:
-        deviation = features[..., names.index("progress_deviation")]
-    else:
-        deviation, level = jnp.zeros(features.shape[:2], features.dtype), -jnp.inf
     # Only the linear rule enters the jitted part: info carries static floats (NaN != NaN
     # would defeat jit's cache) and the models are not needed there.
     rule = Monitor(kind=monitor.kind, weights=monitor.weights, bias=monitor.bias,
                    feature_mean=monitor.feature_mean, feature_scale=monitor.feature_scale,
-                   feature_low=monitor.feature_low, feature_high=monitor.feature_high)
-    result = _online(rule, features, demos.lengths, deviation, jnp.asarray(level, features.dtype))
+                   feature_low=monitor.feature_low, feature_high=monitor.feature_high, feature_set=monitor.feature_set,
+                   alarm_level=monitor.alarm_level, alarm_columns=monitor.alarm_columns,
+                   proba_slope=monitor.proba_slope, proba_intercept=monitor.proba_intercept)
+    result = _online(rule, features, demos.lengths, model.num_features)
     if single:
         result = OnlineResult(*(a[0] for a in result))
     return result

@@ -84,9 +84,10 @@ def test_a_saved_monitor_scores_new_files(demo_files, capsys):
     scored = [line.split() for line in out[start + 1 : start + 21]]
     # The saved monitor gives the verdicts and margins the fitting run printed.
     assert [r[5] for r in scored] == [r[2] for r in rows]
-    np.testing.assert_allclose([float(r[6]) for r in scored], [float(r[3]) for r in rows], atol=2e-3)
+    np.testing.assert_allclose([float(r[6]) for r in scored], [float(r[3]) for r in rows], atol=2e-3)  # p_success
+    np.testing.assert_allclose([float(r[7]) for r in scored], [float(r[4]) for r in rows], atol=2e-3)  # margin
     header = (d / "s.csv").read_text().splitlines()[0]
-    assert header.split(",")[5:7] == ["success", "margin"]
+    assert header.split(",")[5:8] == ["success", "p_success", "margin"]
     with pytest.raises(SystemExit, match="one of them"):
         main(["score", "--data", str(d / "test.csv")])
     with pytest.raises(SystemExit, match="not a monitor"):
@@ -168,7 +169,7 @@ def test_parsing_imports_no_jax_and_help_is_fast():
 
 def _monitor_rows(out: str):
     lines = out.strip().splitlines()
-    start = next(i for i, line in enumerate(lines) if line.split()[:4] == ["demo_id", "label", "verdict", "margin"])
+    start = next(i for i, line in enumerate(lines) if line.split()[:5] == ["demo_id", "label", "verdict", "p_success", "margin"])
     return [line.split() for line in lines[start + 1 : -1]], lines[-1], lines[:start]
 
 
@@ -188,7 +189,8 @@ def test_monitor_cross_fits_one_labelled_file_by_demo_id(demo_files, capsys):
     mon = cj.fit_monitor(model, demos[pos], demos[neg], cross_fit=True, groups=(ids[pos], ids[neg]), key=0)
     test, _, test_labels = cj.load_csv(d / "test.csv")
     margin = np.asarray(mon.decision_function(test))  # what the monitor decides (its fold models, averaged)
-    np.testing.assert_allclose([float(r[3]) for r in rows], margin, atol=1e-3)
+    np.testing.assert_allclose([float(r[4]) for r in rows], margin, atol=1e-3)
+    np.testing.assert_allclose([float(r[3]) for r in rows], np.asarray(mon.predict_proba(test)), atol=1e-3)
     assert [r[2] for r in rows] == ["success" if m >= 0 else "failure" for m in margin]
     f1 = cj.metrics.macro_f1(test_labels == 1, margin >= 0)
     assert last.endswith(f"macro-F1 against the file's labels: {f1:.3f}")
@@ -213,7 +215,7 @@ def test_monitor_group_column_and_in_sample_option(demo_files, capsys):
     assert api.feature_set == "goal_dims" and api.info.feature_scores is None and "'goal_dims' features fitted" in out
     rows, _, _ = _monitor_rows(out)
     expected = np.asarray(api.decision_function(cj.load_csv(d / "test.csv")[0]))
-    np.testing.assert_allclose([float(r[3]) for r in rows], expected, atol=1e-3)
+    np.testing.assert_allclose([float(r[4]) for r in rows], expected, atol=1e-3)
     assert main(args + ["--feature-set", "auto"]) == 0
     auto = cj.fit_monitor(model, demos[pos], demos[neg], groups=(groups[pos], groups[neg]), key=0, feature_set="auto")
     assert f"{auto.feature_set!r} features (chosen on cross-fitted folds)" in capsys.readouterr().out
@@ -222,7 +224,7 @@ def test_monitor_group_column_and_in_sample_option(demo_files, capsys):
     assert head[-1].endswith("in-sample") and "'thesis' features fitted" in head[-1]
     mon = cj.fit_monitor(model, demos[pos], demos[neg], cross_fit=False)
     expected = np.asarray(mon.decide(cj.monitor_features(model, cj.load_csv(d / "test.csv")[0])))
-    np.testing.assert_allclose([float(r[3]) for r in rows], expected, atol=1e-3)
+    np.testing.assert_allclose([float(r[4]) for r in rows], expected, atol=1e-3)
 
 
 def test_monitor_argument_errors(demo_files):

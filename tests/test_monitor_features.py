@@ -80,8 +80,9 @@ class FeatureJitTest(chex.TestCase):
         train, _ = skill(rng, [0, 1])
         model = cj.fit(CONFIG, train, jax.random.PRNGKey(0))
         demos = mf.prepare(model, train)
+        negative = cj.fit(CONFIG, train.reversed(), jax.random.PRNGKey(0))
         for fs in FEATURE_SETS:
-            progress = mf.fit_reference(model, train, fs)
+            progress = mf.fit_reference(model, train, fs, negative_model=negative)
             f = self.variant(mf.features_of, static_argnames="feature_set")(model, progress, demos, feature_set=fs)
             p = self.variant(mf.prefix_features_of, static_argnames="feature_set")(model, progress, demos, feature_set=fs)
             width = mf.num_columns(fs, model.num_features)

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
+from cflow_jax.monitor_alarm import ALARM_MARGIN, MIN_ALARM_SPREAD
 from test_monitor import CONFIG, skill_sets
 
 
@@ -36,7 +37,10 @@ def test_deviation_alarm_level_and_firing(data):
     column = cj.monitor.FEATURE_SETS["predictive"].index("progress_deviation")
     n_pos = int(np.sum(np.asarray(mon.info.labels)))
     oof_pos = np.asarray(mon.info.features, np.float64)[:n_pos, column]
-    np.testing.assert_allclose(float(mon.alarm_level), np.quantile(oof_pos, 0.05), rtol=1e-5)
+    # one alarm column: one spread below the worst out-of-fold success (monitor_alarm)
+    level = oof_pos.min() - ALARM_MARGIN * max(oof_pos.std(ddof=1), MIN_ALARM_SPREAD)
+    assert mon.alarm_columns == ("progress_deviation",)
+    np.testing.assert_allclose(np.asarray(mon.alarm_level), [level], rtol=1e-5)
     # one keyframe of each test success is pushed off the path: the alarm fires there or later
     seqs = data["test"].to_sequences()
     where = [len(s) // 2 for s in seqs]
@@ -47,12 +51,12 @@ def test_deviation_alarm_level_and_firing(data):
     assert fired.mean() >= 0.9 and np.mean(np.asarray(ok.deviation_alarm) >= 0) <= 0.5
     dev = np.asarray(bad.features)[..., column]
     for r, (a, w) in enumerate(zip(first, where)):
-        hits = np.flatnonzero(dev[r, : len(seqs[r])] < float(mon.alarm_level))
+        hits = np.flatnonzero(dev[r, : len(seqs[r])] < level)
         assert a == (hits[0] if hits.size else -1)
     assert np.mean(first[fired] == np.asarray(where)[fired]) >= 0.8  # mostly at the detour itself
     # a thesis monitor has no deviation alarm
     thesis = cj.fit_monitor(model, data["train"], "reversed")
     assert thesis.alarm_level is None
     np.testing.assert_array_equal(np.asarray(cj.monitor_online(thesis, detoured).deviation_alarm), -1)
-    with pytest.raises(ValueError, match="alarm_false_rate"):
-        cj.fit_monitor(model, data["train"], "reversed", feature_set="predictive", alarm_false_rate=1.5)
+    with pytest.raises(ValueError, match="alarm_margin"):
+        cj.fit_monitor(model, data["train"], "reversed", feature_set="predictive", alarm_margin=-1.0)

@@ -28,7 +28,7 @@ from cflow_jax.data.near_miss import NEAR_MISS_FAMILIES, check_family, check_vel
 from cflow_jax.data.split import num_train_demos
 from cflow_jax.monitor_crossfit import assign_folds
 from cflow_jax.monitor_feature_choice import AUTO
-from cflow_jax.monitoring_features import check_feature_set
+from cflow_jax.monitoring_features import check_feature_set, needs_negative
 from cflow_jax.experiments.models import check_kinds, chooses_capacity, fit_over_k
 from cflow_jax.experiments.monitor_eval import K_FREE, evaluate_family
 from cflow_jax.experiments.monitoring_report import shape_name, summarize, write_outputs
@@ -95,6 +95,9 @@ class MonitoringProtocol:
             raise ValueError("cross-fitting needs 2 or more training demos: raise train_fraction (e.g. train_demos(2)) or set cross_fit=False")
         if self.feature_set != AUTO:
             check_feature_set(self.feature_set)
+            if needs_negative(self.feature_set):
+                raise ValueError(f"feature_set {self.feature_set!r} needs a negative model per family and fold, which the experiment's "
+                                 "feature tables do not fit: use the library's default monitor row, or a set of one model")
 
 
 def train_demos(n: int) -> float:

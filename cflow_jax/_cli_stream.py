@@ -1,0 +1,53 @@
+"""``cflow-jax monitor --monitor DIR --stream``: a saved monitor judging keyframes piped in as they come.
+
+Standard input: one keyframe per line, its D values separated by commas (or spaces); a blank
+line ends the execution (the next line starts a new one). Standard output: one JSON object per
+keyframe, written as soon as it is read::
+
+    {"execution": 0, "keyframe": 3, "p_success": 0.91, "alarm": false, "belief": [0.0, 0.1, 0.9]}
+
+A line that is not a keyframe of the monitor's dimension gets {"execution", "keyframe", "error"}
+instead, and the execution goes on as if it had not been sent. The process pays start-up and
+compilation once and then answers each keyframe in about a millisecond.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+
+def parse_keyframe(line: str, dim: int) -> list[float]:
+    """The D values of one input line. Raises ValueError with what to send."""
+    parts = [p for p in line.replace(",", " ").split()]
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise ValueError(f"a keyframe line holds {dim} numbers separated by commas; got {line.strip()!r}") from None
+    if len(values) != dim:
+        raise ValueError(f"a keyframe line holds {dim} numbers (one per feature of the model); got {len(values)}: {line.strip()!r}")
+    return values
+
+
+def run_stream(monitor, lines=None, out=None) -> int:
+    """Streams ``lines`` (default stdin) through ``monitor.stream()``, writing JSON lines to ``out``."""
+    lines = sys.stdin if lines is None else lines
+    out = sys.stdout if out is None else out
+    stream = monitor.stream()
+    dim = stream.num_features
+    execution = 0
+    for line in lines:
+        if not line.strip():
+            if stream.keyframe:
+                stream.reset()
+                execution += 1
+            continue
+        record = {"execution": execution, "keyframe": stream.keyframe}
+        try:
+            step = stream.step(parse_keyframe(line, dim))
+            record.update(p_success=round(step.p_success, 6), alarm=step.alarm, belief=[round(float(b), 6) for b in step.belief])
+        except ValueError as e:
+            record["error"] = str(e)
+        out.write(json.dumps(record) + "\n")
+        out.flush()
+    return 0
