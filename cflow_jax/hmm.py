@@ -281,20 +281,20 @@ def _log_probs(p, name: str, shape) -> Array:
         return jnp.asarray(np.log(p), default_float_dtype())
 
 
-def gaussian_hmm(initial_probs, transition_matrix, means, covariances, end_probs=None, **config_kwargs) -> HMM:
+def gaussian_hmm(initial_probs, transition_matrix, means, covariances, end_probs=None, covariance_type: str = "full", **config_kwargs) -> HMM:
     """A Gaussian HMM from given parameters (no standardisation).
 
-    Shapes: (K,), (K, K), (K, D), (K, D, D), optional (K,) (default uniform).
+    Shapes: (K,), (K, K), (K, D), covariances in hmmlearn's shape of ``covariance_type``
+    ("full" (K, D, D), "diag" (K, D), "spherical" (K,), "tied" (D, D)), optional (K,)
+    end_probs (default uniform). config_kwargs go to GaussianHMMConfig.
     """
-    from cflow_jax.emissions.gaussian import GaussianHMMConfig, GaussianParams
+    from cflow_jax.emissions.gaussian import GaussianHMMConfig, GaussianParams, full_covariances
 
     means = np.asarray(means, dtype=np.float64)
     if means.ndim != 2:
         raise ValueError(f"means must have shape (K, D); got {means.shape}")
     k, d = means.shape
-    covariances = np.asarray(covariances, dtype=np.float64)
-    if covariances.shape != (k, d, d):
-        raise ValueError(f"covariances must have shape {(k, d, d)}; got {covariances.shape}")
+    covariances = full_covariances(covariances, covariance_type, k, d)
     try:
         trils = np.linalg.cholesky(0.5 * (covariances + np.swapaxes(covariances, -1, -2)))
     except np.linalg.LinAlgError:
@@ -302,7 +302,7 @@ def gaussian_hmm(initial_probs, transition_matrix, means, covariances, end_probs
     end_probs = np.full(k, 1.0 / k) if end_probs is None else end_probs
     dtype = default_float_dtype()
     return HMM(
-        config=GaussianHMMConfig(num_states=k, **config_kwargs),
+        config=GaussianHMMConfig(num_states=k, covariance_type=covariance_type, **config_kwargs),
         log_initial=_log_probs(initial_probs, "initial_probs", (k,)),
         log_transition=_log_probs(transition_matrix, "transition_matrix", (k, k)),
         log_end=_log_probs(end_probs, "end_probs", (k,)),

@@ -4,7 +4,7 @@ Models store their emissions on standardised data z = (x - shift) / scale. This 
 reads them back as plain numpy arrays, converted to the user's units where the
 parameter has units:
 
-* Gaussian HMM: the state means and covariances,
+* Gaussian HMM: the state means and covariances (full matrices for every covariance type),
   mean_x = mean_z * scale + shift, cov_x = diag(scale) cov_z diag(scale).
 * C-FlowHMM with ``base="gaussian_init"``: the state-conditioned affine layer
   z_0 = P_k (z - mu_k) before the couplings is the Gaussian N(mu_k, (P_k^T P_k)^{-1}) in
@@ -41,7 +41,7 @@ def _gaussian(model, active, shift, scale) -> dict:
     means_z = np.asarray(g.means, np.float64)[active]
     trils = np.asarray(g.scale_trils, np.float64)[active]
     means, covs = _to_data_units(means_z, trils @ np.swapaxes(trils, -1, -2), shift, scale)
-    return {"means": means, "covariances": covs}
+    return {"covariance_type": model.config.covariance_type, "means": means, "covariances": covs}
 
 
 def _cflow(model, active, shift, scale) -> dict:
@@ -82,7 +82,10 @@ def emission_parameters(model) -> dict:
 
     Every kind: "kind" ("gaussian", "cflow" or "genhmm"), "shift" and "scale" (D,), the
     standardisation z = (x - shift) / scale the model works on.
-    Gaussian HMM: "means" (K, D) and "covariances" (K, D, D) in the data's units.
+    Gaussian HMM: "covariance_type", "means" (K, D) and "covariances" (K, D, D) in the data's
+        units, whatever the type (as hmmlearn's ``covars_``); the type holds in standardised
+        units, so a "spherical" state is diagonal in the data's units, with variances
+        proportional to scale**2 ("diag" stays diagonal, "tied" stays shared).
     C-FlowHMM: "base"; "couplings", a dict of the coupling layers' weights (CouplingParams
         field -> array with a leading layer axis; they act on standardised units after the
         affine layer); with base="gaussian_init" also "means" (K, D) and "covariances"

@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["DEFAULT_COVARIANCE_FLOOR", "DEFAULT_COVERAGE", "TraversalResult", "default_log_prob_threshold", "traverse_states"]
+__all__ = ["DEFAULT_COVARIANCE_FLOOR", "DEFAULT_COVERAGE", "TraversalResult", "default_log_prob_threshold", "structured_covariance", "traverse_states"]
 
 DEFAULT_COVERAGE = 0.99999
 """Coverage of the default State Traversal threshold (see ``default_log_prob_threshold``):
@@ -80,8 +80,27 @@ def _floored(cov: np.ndarray, ref_chol: np.ndarray, floor: float) -> np.ndarray:
     return 0.5 * (out + out.T)
 
 
+def structured_covariance(cov: np.ndarray, covariance_type: str, scale: np.ndarray) -> np.ndarray:
+    """The covariance of ``covariance_type`` nearest to cov (D, D), data units, the type
+    holding in the units x / scale (scale (D,)): "diag" keeps the diagonal, "spherical"
+    the mean of the standardised variances, "full" and "tied" all of it. (D, D)."""
+    if covariance_type == "diag":
+        return np.diag(np.diag(cov))
+    if covariance_type == "spherical":
+        return np.mean(np.diag(cov) / scale**2) * np.diag(scale**2)
+    return cov
+
+
 def traverse_states(
-    means, covariances, sequences, alpha: float, log_prob_threshold: float, assign: str = "keyframe", covariance_floor: float = 0.0
+    means,
+    covariances,
+    sequences,
+    alpha: float,
+    log_prob_threshold: float,
+    assign: str = "keyframe",
+    covariance_floor: float = 0.0,
+    covariance_type: str = "full",
+    scale=None,
 ) -> TraversalResult:
     """The emission part of Algorithm 1, in numpy (sequential, with a growing state set).
 
@@ -98,7 +117,15 @@ def traverse_states(
     covariance_floor: after an update, Z_b is kept >= covariance_floor x its reference
     (source covariance, or the one it opened with) in the Loewner order; 0 (default here) is
     the thesis' update.
+    covariance_type: the source's (``GaussianHMMConfig``); an update keeps it: after the
+    update "diag" and "spherical" keep the nearest covariance of their type
+    (``structured_covariance``, in the units x / scale, scale (D,) default ones), and
+    "tied" gives the updated covariance to every state (one shared covariance that every
+    keyframe moves; its floor's reference is the source's). The floor keeps each type.
     """
+    from cflow_jax.emissions.gaussian import check_covariance_type
+
+    check_covariance_type(covariance_type)
     if assign not in ("keyframe", "demo"):
         raise ValueError(f"assign must be 'keyframe' or 'demo'; got {assign!r}")
     floor = float(covariance_floor)
@@ -106,6 +133,7 @@ def traverse_states(
         raise ValueError(f"covariance_floor must lie in [0, 1] (a fraction of each state's reference covariance); got {covariance_floor!r}")
     mus = [np.array(m, np.float64) for m in np.asarray(means, np.float64)]
     zs = [np.array(z, np.float64) for z in np.asarray(covariances, np.float64)]
+    scale = np.ones(len(mus[0])) if scale is None else np.asarray(scale, np.float64)
     refs = [np.linalg.cholesky(z) for z in zs] if floor > 0 else None
     num_source = len(mus)
     events = []
@@ -119,15 +147,17 @@ def traverse_states(
             if log_probs[best] >= log_prob_threshold:
                 mus[best] = mus[best] + alpha * (kf - mus[best])
                 diff = (mus[best] - kf)[:, None]
-                zs[best] = zs[best] + alpha * (diff @ diff.T - zs[best])
+                zs[best] = structured_covariance(zs[best] + alpha * (diff @ diff.T - zs[best]), covariance_type, scale)
                 if refs is not None:
-                    zs[best] = _floored(zs[best], refs[best], floor)
+                    zs[best] = structured_covariance(_floored(zs[best], refs[best], floor), covariance_type, scale)
+                if covariance_type == "tied":
+                    zs = [zs[best].copy() for _ in zs]
                 events.append((r, t, best, "update"))
             else:
-                new_cov = np.mean(np.stack(zs), axis=0)
+                new_cov = zs[0].copy() if covariance_type == "tied" else np.mean(np.stack(zs), axis=0)
                 mus.append(kf.copy())
                 zs.append(new_cov)
                 if refs is not None:
-                    refs.append(np.linalg.cholesky(new_cov))
+                    refs.append(refs[0] if covariance_type == "tied" else np.linalg.cholesky(new_cov))
                 events.append((r, t, len(mus) - 1, "new"))
     return TraversalResult(np.stack(mus), np.stack(zs), events, num_source)

@@ -35,8 +35,15 @@ import numpy as np
 from cflow_jax import em
 from cflow_jax._validation import as_demos, as_key, check_feature_dim, check_fit_trace, check_int
 from cflow_jax.hmm import HMM
-from cflow_jax.traversable import check_traversable, state_gaussians, with_state_gaussians
-from cflow_jax.state_traversal import DEFAULT_COVARIANCE_FLOOR, DEFAULT_COVERAGE, TraversalResult, default_log_prob_threshold, traverse_states
+from cflow_jax.traversable import check_traversable, covariance_type_of, state_gaussians, with_state_gaussians
+from cflow_jax.state_traversal import (
+    DEFAULT_COVARIANCE_FLOOR,
+    DEFAULT_COVERAGE,
+    TraversalResult,
+    default_log_prob_threshold,
+    structured_covariance,
+    traverse_states,
+)
 
 __all__ = [
     "DEFAULT_COVARIANCE_FLOOR",
@@ -95,7 +102,10 @@ def traverse_source_states(
         if not (0.0 < float(coverage) < 1.0):
             raise ValueError(f"coverage must lie in (0, 1) (the share of a state's mass inside the contour that explains a keyframe); got {coverage!r}")
         log_prob_threshold = default_log_prob_threshold(means_x, covs_x, float(coverage))
-    return traverse_states(means_x, covs_x, target.to_sequences(), float(alpha), float(log_prob_threshold), assign, covariance_floor)
+    return traverse_states(
+        means_x, covs_x, target.to_sequences(), float(alpha), float(log_prob_threshold), assign, covariance_floor,
+        covariance_type_of(source_model), np.asarray(source_model.scale, np.float64),
+    )
 
 
 def state_traversal_transfer(
@@ -112,9 +122,10 @@ def state_traversal_transfer(
 ) -> HMM:
     """State Traversal Transfer (thesis Algorithm 1) of a Gaussian HMM to target demos.
 
-    source_model: a Gaussian HMM (cj.fit with GaussianHMMConfig, or cj.gaussian_hmm), or a
-        C-FlowHMM with base="gaussian_init" and base_components=1, whose affine layer's
-        Gaussians are traversed (``cflow_jax.traversable``); inactive states are dropped.
+    source_model: a Gaussian HMM (cj.fit with GaussianHMMConfig, or cj.gaussian_hmm) of any
+        covariance type, which the traversal keeps (``traverse_states``), or a C-FlowHMM with
+        base="gaussian_init" and base_components=1, whose affine layer's Gaussians are
+        traversed (``cflow_jax.traversable``); inactive states are dropped.
     target_demos: Demos or a list of (T_i, D) arrays of the target skill.
     alpha: step size in (0, 1] of the mean and covariance updates.
     log_prob_threshold: a keyframe whose best state log-density (data units) is below it
@@ -147,6 +158,10 @@ def state_traversal_transfer(
     new_means_z = (result.means - shift) / scale
     new_covs_z = result.covariances / scale[None, :, None] / scale[None, None, :]
     new_covs_z = 0.5 * (new_covs_z + np.swapaxes(new_covs_z, -1, -2))
+    covariance_type = covariance_type_of(source_model)  # exactly of its type again after the change of units
+    new_covs_z = np.stack([structured_covariance(c, covariance_type, np.ones(len(scale))) for c in new_covs_z])
+    if covariance_type == "tied":
+        new_covs_z = np.broadcast_to(new_covs_z[0], new_covs_z.shape)
     trils = _cholesky(new_covs_z)
 
     if transitions == "drop":

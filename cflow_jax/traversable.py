@@ -17,7 +17,7 @@ from cflow_jax.emissions.flow import CFlowHMMConfig, CFlowParams, affine_from_ga
 from cflow_jax.emissions.gaussian import GaussianHMMConfig, GaussianParams
 from cflow_jax.hmm import HMM
 
-__all__ = ["check_traversable", "state_gaussians", "with_state_gaussians"]
+__all__ = ["check_traversable", "covariance_type_of", "state_gaussians", "with_state_gaussians"]
 
 
 def check_traversable(model) -> None:
@@ -34,6 +34,11 @@ def check_traversable(model) -> None:
         f"base_components=1 (its states are Gaussians to move); got a {type(model.config).__name__} model: "
         "use cj.fine_tune for other kinds"
     )
+
+
+def covariance_type_of(model: HMM) -> str:
+    """The covariance type of the per-state Gaussians: the Gaussian HMM's, "full" for a C-FlowHMM's affine layer."""
+    return model.config.covariance_type if isinstance(model.config, GaussianHMMConfig) else "full"
 
 
 def state_gaussians(model: HMM) -> tuple[np.ndarray, np.ndarray]:
