@@ -21,7 +21,8 @@ from cflow_jax.hmm import HMM
 def from_gaussian_hmm(config: CFlowHMMConfig, gaussian_model, key=None):
     """A C-FlowHMM equal to a fitted Gaussian HMM: same initial, transition and end
     probabilities, standardisation and state mask; the affine layer holds its means and
-    covariances; couplings at the identity (hidden weights drawn from key).
+    covariances (of any covariance type: the layer is full, so EM may leave the type);
+    couplings at the identity (hidden weights drawn from key).
 
     Continue with ``cj.fit(config, demos, key, init_model=model)``. config.base must be
     "gaussian_init" and config.num_states the Gaussian model's.
@@ -61,7 +62,8 @@ def fit_from_gaussian(config: CFlowHMMConfig, demos, key=None, gaussian_config=N
     """Fits a Gaussian HMM, then continues EM with the C-FlowHMM started from it.
 
     gaussian_config: default GaussianHMMConfig with config's num_states, init,
-        pseudo_count, min_covar and covariance_prior. fit_kwargs go to the flow fit.
+        pseudo_count, min_covar and covariance_prior (covariance_type "full"; pass one
+        with another type to start from it). fit_kwargs go to the flow fit.
     Returns the fitted C-FlowHMM; its info.trace[0] is the Gaussian HMM's log-likelihood.
     """
     key = as_key(key)

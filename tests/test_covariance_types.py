@@ -4,12 +4,14 @@ types' structure through fitting, checkpoints, sweeps, transfer and the C-FlowHM
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.special import logsumexp
 
 import cflow_jax as cj
 from cflow_jax import flow_start, transfer
+from cflow_jax.emissions import gaussian
 from cflow_jax.emissions.gaussian import COVARIANCE_TYPES
 from cflow_jax.state_traversal import traverse_states
 
@@ -155,11 +157,25 @@ def test_fitted_covariances_have_the_types_structure_in_both_units(covariance_ty
     assert np.all(np.isfinite(np.asarray(cj.log_likelihood(model, seqs))))
 
 
-def test_diag_and_spherical_fit_their_data_no_better_than_full(fitted):
-    """Nested families, one M-step from the same start: the more constrained type fits the training data less well."""
-    seqs, models = fitted
-    first = {t: float(m.info.trace[1]) for t, m in models.items()}
-    assert first["full"] > first["diag"] > first["spherical"] and first["full"] > first["tied"]
+def test_each_m_step_maximises_the_expected_log_likelihood_within_its_type(x64, rng):
+    """Without prior and floor, the M-step of a type maximises Q = sum_nk w_nk log N(x_n; mu_k, C_k)
+    over its covariances: nested types order their maxima, and moving a variance lowers Q."""
+    x = jnp.asarray(rng.normal(size=(40, D)) * [1.0, 2.0, 0.5])
+    w = jnp.asarray(rng.dirichlet(np.ones(K), size=40))
+
+    def q(covariance_type, params):
+        return float(jnp.sum(w * gaussian.gaussian_log_prob(params.means, params.scale_trils, x, covariance_type)))
+
+    best, params = {}, {}
+    for t in COVARIANCE_TYPES:
+        cfg = cj.GaussianHMMConfig(num_states=K, covariance_type=t, covariance_prior=0.0, min_covar=0.0)
+        params[t] = gaussian.init_params(cfg, None, x, w)
+        best[t] = q(t, params[t])
+    assert best["full"] > best["diag"] > best["spherical"] and best["full"] > best["tied"]
+    for t in COVARIANCE_TYPES:
+        for factor in (0.9, 1.1):
+            moved = params[t].replace(scale_trils=params[t].scale_trils * factor)
+            assert q(t, moved) < best[t]
 
 
 @pytest.mark.parametrize("covariance_type", COVARIANCE_TYPES)
