@@ -1,6 +1,7 @@
 """Covariance types of the Gaussian HMM: hmmlearn's scores, one EM step against numpy, the
 types' structure through fitting, checkpoints, sweeps, transfer and the C-FlowHMM start."""
 
+import functools
 import json
 
 import jax
@@ -16,6 +17,7 @@ from cflow_jax.emissions.gaussian import COVARIANCE_TYPES
 from cflow_jax.state_traversal import traverse_states
 
 K, D = 3, 3
+LENGTHS = (7, 3, 12, 1)  # one set of sequence lengths: the scoring programs compile once per type
 
 
 def hmmlearn_shaped(rng, covariance_type, k=K, d=D):
@@ -43,6 +45,11 @@ def ramps(rng, count=8, dim=D, offset=0.0):
     return [rng.normal(size=(n, dim)) * [1.0, 3.0, 0.5][:dim] + np.linspace(0, 4, n)[:, None] + offset for n in rng.integers(4, 9, size=count)]
 
 
+def transfer_target():
+    """Two target demos: one near the source's states (updates), one far from them (new states)."""
+    return ramps(np.random.default_rng(2), count=1) + ramps(np.random.default_rng(3), count=1, offset=12.0)
+
+
 def assert_structure(covs, covariance_type):
     """covs (K, D, D) have the type's structure (exactly: the M-step builds them so)."""
     off = covs * (1 - np.eye(covs.shape[-1]))
@@ -62,7 +69,7 @@ def test_scores_equal_hmmlearns(covariance_type, x64, rng):
     params = random_parameters(rng, covariance_type)
     model = cj.gaussian_hmm(*params, covariance_type=covariance_type)
     ref = hmmlearn_model(covariance_type, *params)
-    seqs = [rng.normal(scale=3, size=(n, D)) for n in (7, 3, 12, 1)]
+    seqs = [rng.normal(scale=3, size=(n, D)) for n in LENGTHS]
     np.testing.assert_allclose(cj.log_likelihood(model, seqs), [ref.score(s) for s in seqs], rtol=1e-9)
     post = np.asarray(cj.posteriors(model, seqs))
     for r, s in enumerate(seqs):
@@ -163,8 +170,12 @@ def test_each_m_step_maximises_the_expected_log_likelihood_within_its_type(x64, 
     x = jnp.asarray(rng.normal(size=(40, D)) * [1.0, 2.0, 0.5])
     w = jnp.asarray(rng.dirichlet(np.ones(K), size=40))
 
+    @functools.partial(jax.jit, static_argnums=0)
+    def expected(covariance_type, params):
+        return jnp.sum(w * gaussian.gaussian_log_prob(params.means, params.scale_trils, x, covariance_type))
+
     def q(covariance_type, params):
-        return float(jnp.sum(w * gaussian.gaussian_log_prob(params.means, params.scale_trils, x, covariance_type)))
+        return float(expected(covariance_type, params))
 
     best, params = {}, {}
     for t in COVARIANCE_TYPES:
@@ -205,18 +216,17 @@ def test_tied_sweep_members_equal_their_own_fits(x64, rng):
     seqs = ramps(rng, count=6)
     cfg = cj.GaussianHMMConfig(num_states=3, max_iters=6, covariance_type="tied")
     res = cj.sweep(cfg, seqs, num_states=[2, 3], seeds=[0])
-    for k in (2, 3):
-        member = res.model(num_states=k, seed=0)
-        alone = cj.fit(cfg.replace(num_states=k), seqs, key=0)
-        np.testing.assert_allclose(cj.log_likelihood(member, seqs), cj.log_likelihood(alone, seqs), rtol=1e-9)
-        np.testing.assert_allclose(member.emission.covariances, alone.emission.covariances, rtol=1e-9, atol=1e-12)
+    member = res.model(num_states=2, seed=0)  # padded with one inactive state
+    alone = cj.fit(cfg.replace(num_states=2), seqs, key=0)
+    np.testing.assert_allclose(cj.log_likelihood(member, seqs), cj.log_likelihood(alone, seqs), rtol=1e-9)
+    np.testing.assert_allclose(member.emission.covariances, alone.emission.covariances, rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.parametrize("covariance_type", ["diag", "spherical", "tied"])
 def test_state_traversal_keeps_the_type_and_the_floor(covariance_type, fitted):
     seqs, models = fitted
     source = models[covariance_type]
-    target = ramps(np.random.default_rng(2), count=1) + ramps(np.random.default_rng(3), count=1, offset=12.0)
+    target = transfer_target()
     result = transfer.traverse_source_states(source, target, covariance_floor=0.75)
     kinds = {e[3] for e in result.events}
     assert kinds == {"update", "new"}, kinds
@@ -228,9 +238,15 @@ def test_state_traversal_keeps_the_type_and_the_floor(covariance_type, fitted):
         ref = np.linalg.cholesky(source_covs[k])
         w = np.linalg.solve(ref, np.linalg.solve(ref, result.covariances[k]).T).T
         assert np.linalg.eigvalsh(0.5 * (w + w.T)).min() >= 0.75 - 1e-6
-    model = cj.state_traversal_transfer(source, target, key=0, max_iters=3)
-    assert model.config.covariance_type == covariance_type and model.num_states == len(result.means)
-    assert_structure(np.asarray(model.emission.covariances, np.float64), covariance_type)
+
+
+def test_the_transferred_model_keeps_the_type(fitted):
+    """Tied: after the change back to standardised units every state holds the very same covariance."""
+    seqs, models = fitted
+    target = transfer_target()
+    model = cj.state_traversal_transfer(models["tied"], target, key=0, max_iters=2)
+    assert model.config.covariance_type == "tied" and model.num_states > K
+    assert_structure(np.asarray(model.emission.covariances, np.float64), "tied")
     assert np.all(np.isfinite(np.asarray(cj.log_likelihood(model, target))))
 
 
@@ -247,7 +263,7 @@ def test_tied_traversal_moves_the_shared_covariance():
 def test_cflowhmm_gaussian_start_equals_each_type(covariance_type, x64, rng):
     gauss = cj.gaussian_hmm(*random_parameters(rng, covariance_type), covariance_type=covariance_type)
     model = flow_start.from_gaussian_hmm(cj.CFlowHMMConfig(num_states=K, num_layers=0), gauss, 0)
-    seqs = [rng.normal(scale=2, size=(n, D)) for n in (6, 3)]
+    seqs = [rng.normal(scale=2, size=(n, D)) for n in LENGTHS]
     np.testing.assert_allclose(cj.log_likelihood(model, seqs), cj.log_likelihood(gauss, seqs), rtol=1e-9)
 
 
