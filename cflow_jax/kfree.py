@@ -3,7 +3,9 @@
 From a ``cj.sweep`` result (or a {K: model} mapping), every K gets its own monitor
 (``fit_monitor``; with ``groups``, cross-fitted on fold models of that K), and
 
-``combine="ensemble"``  the decision is the mean of the members' decisions;
+``combine="ensemble"``  the decision is the mean of the members' calibrated log-odds
+                        (each member's Platt-scaled decision; before the probability existed,
+                        the mean of their raw decisions, which the figures below measured);
 ``combine="select"``    the member with the best cross-fitted training macro-F1
                         (ties: the smallest K) decides alone;
 ``combine="auto"``      (default) "ensemble", except "select" for flows fitted at a fixed
@@ -89,18 +91,31 @@ class KFreeMonitor:
         return self.members[self.num_states.index(num_states)]
 
     def member_decisions(self, demos) -> Array:
-        """Each member's decision values. -> (len(num_states), R)."""
-        return jnp.stack([m.decision_function(demos) for m in self.members])
+        """Each member's calibrated log-odds of success, proba_slope * decision + proba_intercept
+        (``Monitor.probability``'s argument: one scale for every K). -> (len(num_states), R)."""
+        logits = []
+        for m in self.members:
+            slope = 1.0 if m.proba_slope is None else m.proba_slope
+            intercept = 0.0 if m.proba_intercept is None else m.proba_intercept
+            logits.append(slope * m.decision_function(demos) + intercept)
+        return jnp.stack(logits)
 
     def decision_function(self, demos) -> Array:
-        """-> (R,); >= 0 means success."""
+        """-> (R,); >= 0 means success. "ensemble": the mean of the members' log-odds; "select":
+        the chosen member's decision."""
         if self.combine == "select":
             return self.member(self.chosen).decision_function(demos)
         return jnp.mean(self.member_decisions(demos), axis=0)
 
+    def predict_proba(self, demos) -> Array:
+        """p(success) -> (R,): sigmoid of the ensemble's mean log-odds, or the chosen member's probability."""
+        if self.combine == "select":
+            return self.member(self.chosen).predict_proba(demos)
+        return jax.nn.sigmoid(self.decision_function(demos))
+
     def predict(self, demos) -> Array:
-        """-> (R,) bool, True = success."""
-        return self.decision_function(demos) >= 0
+        """-> (R,) bool, True = success: ``predict_proba >= 0.5``."""
+        return self.predict_proba(demos) >= 0.5
 
 
 def is_model_collection(obj) -> bool:

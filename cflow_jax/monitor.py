@@ -97,13 +97,14 @@ def fit_monitor(
     refit_config: config of the refits (default ``model.config``).
     l2: L2 penalty of the "2d" classifier.
     feature_set: "thesis" (2 features), "predictive" (5), "goal" (3), "goal_dims" (2 + D),
-        "all" (6 + D; D the data dimension; see
+        "all" (6 + D; D the data dimension), "path" (5 + D), "contrast" (5 + D; with a negative
+        model fitted on ``negatives``; see
         ``monitor_features``) or "auto": the set whose classifier scores best on cross-fitted
         folds it was not fitted on (``cflow_jax.monitor_feature_choice``; needs cross-fitting
         and features="2d"; ``monitor.feature_set`` is the chosen one, ``monitor.info.feature_scores``
-        the scores). Default None: "goal_dims" for a cross-fitted "2d" monitor (it beat "auto"
-        on shapes neither was tuned on: README, Monitoring), else "thesis" (an in-sample goal
-        Gaussian has seen every training end point).
+        the scores). Default None: ``monitor_fit.DEFAULT_CROSS_FIT_SET`` ("contrast") for a
+        cross-fitted "2d" monitor, else "thesis" (an in-sample goal Gaussian has seen every
+        training end point).
     predict_with: with cross-fitting, "folds" (default), "full" or "calibrated" (module
         docstring); ignored without cross-fitting (the model itself scores).
     alarm_margin: the alarm's levels lie this many spreads below the worst out-of-fold training

@@ -43,7 +43,9 @@ __all__ = ["DEFAULT_CROSS_FIT_SET", "DEFAULT_L2", "FEATURE_NAMES", "PREDICT_WITH
 FEATURE_NAMES = FEATURE_SETS["thesis"]
 PREDICT_WITH = ("folds", "full", "calibrated")
 # The default set of a cross-fitted "2d" monitor (in-sample monitors keep the thesis' two).
-DEFAULT_CROSS_FIT_SET = "goal_dims"
+# "contrast" tied "goal_dims" in macro-F1 on 10 report shapes x 4 families (docs: monitoring
+# paths) and adds the sequential alarm of its log-likelihood ratio's CUSUM.
+DEFAULT_CROSS_FIT_SET = "contrast"
 
 
 def reversed_negatives(positives) -> Demos:
@@ -162,7 +164,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         cross_fit = _auto_cross_fit(groups)
     elif not isinstance(cross_fit, bool):
         raise ValueError(f"cross_fit must be True, False or 'auto'; got {cross_fit!r}")
-    if feature_set is None:  # README, Monitoring: goal_dims beat "auto" on shapes neither was tuned on
+    if feature_set is None:
         feature_set = DEFAULT_CROSS_FIT_SET if cross_fit and features == "2d" else "thesis"
     auto = feature_set == AUTO
     if auto and features != "2d":

@@ -67,20 +67,32 @@ def _scorers(monitor) -> tuple[list, list]:
     return [scoring_model(monitor.model)], [monitor.reference]
 
 
-@partial(jax.jit, static_argnames=("feature_set", "mean_of_folds", "positions"))
-def _step(params, carries, x, *, feature_set: str, mean_of_folds: bool, positions: tuple):
+def _stack(trees):
+    """The trees stacked along a new leading axis (one vmapped program for every fold model), or
+    None when they differ in structure (e.g. fold models of different configs)."""
+    structures = {jax.tree_util.tree_structure(t) for t in trees}
+    if len(structures) != 1:
+        return None
+    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def _one_scorer(feature_set: str, model, reference, carry, x):
+    step = step_function(model, reference, feature_set)
+    return step(carry, x, emission_log_likes(model, x), negative_log_likes(reference, x))
+
+
+@partial(jax.jit, static_argnames=("feature_set", "mean_of_folds", "positions", "stacked"))
+def _step(params, carries, x, *, feature_set: str, mean_of_folds: bool, positions: tuple, stacked: bool):
     """One keyframe for every scoring model: -> (carries, (2 + K + F,) [p, alarm, belief, features])
     (one array: one transfer to the host per keyframe)."""
     models, references, main, rule = params
-    new_carries, rows, beliefs = [], [], []
-    for model, reference, carry in zip(models, references, carries["scorers"]):
-        step = step_function(model, reference, feature_set)
-        log_like = emission_log_likes(model, x)
-        carry, f, log_belief = step(carry, x, log_like, negative_log_likes(reference, x))
-        new_carries.append(carry)
-        rows.append(f)
-        beliefs.append(log_belief)
-    features = jnp.mean(jnp.stack(rows), axis=0) if mean_of_folds else rows[0]
+    one = partial(_one_scorer, feature_set)
+    if stacked:  # the fold models stacked: one vmapped step
+        scorers, rows, beliefs = jax.vmap(one, in_axes=(0, 0, 0, None))(models, references, carries["scorers"], x)
+    else:
+        outs = [one(m, r, c, x) for m, r, c in zip(models, references, carries["scorers"])]
+        scorers, rows, beliefs = [o[0] for o in outs], jnp.stack([o[1] for o in outs]), jnp.stack([o[2] for o in outs])
+    features = jnp.mean(rows, axis=0) if mean_of_folds else rows[0]
     if rule["calibration"] is not None:
         features = features - rule["calibration"]
     if mean_of_folds:  # the belief of the monitor's own model, filtered alongside the fold models
@@ -93,7 +105,7 @@ def _step(params, carries, x, *, feature_set: str, mean_of_folds: bool, position
     p = jax.nn.sigmoid(rule["slope"] * decision + rule["intercept"])
     alarm = alarm_flags(features, positions, rule["alarm_level"])
     out = jnp.concatenate([jnp.stack([p, alarm.astype(p.dtype)]), jnp.exp(log_filtered).astype(p.dtype), features.astype(p.dtype)])
-    return {"scorers": new_carries, "main": main_next}, out
+    return {"scorers": scorers, "main": main_next}, out
 
 
 class MonitorStream:
@@ -113,11 +125,17 @@ class MonitorStream:
                 "low": monitor.feature_low, "high": monitor.feature_high, "calibration": monitor.calibration,
                 "slope": jnp.asarray(slope, dtype), "intercept": jnp.asarray(intercept, dtype),
                 "alarm_level": jnp.zeros(0, dtype) if monitor.alarm_level is None else jnp.asarray(monitor.alarm_level, dtype)}
+        starts = [init_carry(m, r) for m, r in zip(models, references)]
+        stacked = [_stack(models), _stack(references), _stack(starts)]
+        if len(models) > 1 and all(t is not None for t in stacked):
+            models, references, starts = stacked
+        else:
+            stacked = None
         self._params = (models, references, scoring_model(monitor.model), rule)
         self._static = dict(feature_set=monitor.feature_set, mean_of_folds=monitor.predict_with == "folds",
-                            positions=monitor.alarm_positions(self.num_features))
+                            positions=monitor.alarm_positions(self.num_features), stacked=stacked is not None)
         self._fingerprint = monitor_fingerprint(monitor)
-        self._start = {"scorers": [init_carry(m, r) for m, r in zip(models, references)], "main": monitor.model.log_initial}
+        self._start = {"scorers": starts, "main": monitor.model.log_initial}
         self.reset()
         if state is not None:
             self._restore(state)

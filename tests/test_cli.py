@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
+from cflow_jax.monitor_fit import DEFAULT_CROSS_FIT_SET
 from cflow_jax.experiments import transfer
 from cflow_jax.cli import main
 
@@ -208,11 +209,11 @@ def test_monitor_group_column_and_in_sample_option(demo_files, capsys):
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "over 4 demonstration groups" in out
-    # cross-fitted, the CLI takes the API's default set ("goal_dims") and decides as the API does
+    # cross-fitted, the CLI takes the API's default set and decides as the API does
     model = cj.load(d / "m")
     pos, neg = np.flatnonzero(labels == 1), np.flatnonzero(labels == 0)
     api = cj.fit_monitor(model, demos[pos], demos[neg], groups=(groups[pos], groups[neg]), key=0)
-    assert api.feature_set == "goal_dims" and api.info.feature_scores is None and "'goal_dims' features fitted" in out
+    assert api.feature_set == DEFAULT_CROSS_FIT_SET and api.info.feature_scores is None and f"'{DEFAULT_CROSS_FIT_SET}' features fitted" in out
     rows, _, _ = _monitor_rows(out)
     expected = np.asarray(api.decision_function(cj.load_csv(d / "test.csv")[0]))
     np.testing.assert_allclose([float(r[4]) for r in rows], expected, atol=1e-3)

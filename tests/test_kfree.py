@@ -41,12 +41,16 @@ def test_a_single_k_equals_the_ordinary_monitor(data):
     kf = cj.fit_kfree_monitor(res, train, data["nm"], groups=groups, feature_set="predictive")
     model = cj.fit(CONFIG, train, jax.random.PRNGKey(0))
     ordinary = cj.fit_monitor(model, train, data["nm"], groups=groups, feature_set="predictive")
-    np.testing.assert_allclose(np.asarray(kf.decision_function(test)), np.asarray(ordinary.decision_function(test)), rtol=1e-3, atol=1e-3)
+    # one member: the ensemble's log-odds are the monitor's own, its probability and verdict the monitor's
+    logits = float(ordinary.proba_slope) * np.asarray(ordinary.decision_function(test))
+    np.testing.assert_allclose(np.asarray(kf.decision_function(test)), logits, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(kf.predict_proba(test)), np.asarray(ordinary.predict_proba(test)), rtol=1e-3, atol=1e-3)
     np.testing.assert_array_equal(np.asarray(kf.predict(test)), np.asarray(ordinary.predict(test)))
     # a {K: model} dict, in-sample
     in_sample = cj.fit_kfree_monitor({4: model}, train, data["nm"])
+    plain = cj.fit_monitor(model, train, data["nm"])
     np.testing.assert_allclose(np.asarray(in_sample.decision_function(test)),
-                               np.asarray(cj.fit_monitor(model, train, data["nm"]).decision_function(test)), rtol=1e-6)
+                               float(plain.proba_slope) * np.asarray(plain.decision_function(test)), rtol=1e-6)
 
 
 def test_bad_input(data):

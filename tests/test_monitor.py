@@ -247,8 +247,9 @@ def test_cross_fit_num_folds_and_reversed(data, monkeypatch):
 def test_cross_fit_negatives_of_unseen_demos(data):
     model, train, ids = data["model"], data["train"], data["ids"]
     extra_nm, extra_ids = skill(np.random.default_rng(5), [7], per_demo=2, near_miss=True)
-    mon = cj.fit_monitor(model, train, extra_nm, cross_fit=True, groups=(ids, extra_ids), num_folds=2, predict_with="full")
-    # no fold holds a negative: the default fixed set needs no choice ...
+    mon = cj.fit_monitor(model, train, extra_nm, cross_fit=True, groups=(ids, extra_ids), num_folds=2, predict_with="full",
+                         feature_set="goal_dims")
+    # no fold holds a negative: a fixed set needs no choice ...
     assert mon.feature_set == "goal_dims" and mon.info.feature_scores is None and mon.reference is not None
     with pytest.raises(ValueError, match="at least two demonstration folds"):  # ... "auto" cannot choose, and says so
         cj.fit_monitor(model, train, extra_nm, groups=(ids, extra_ids), num_folds=2, feature_set="auto")
@@ -256,7 +257,7 @@ def test_cross_fit_negatives_of_unseen_demos(data):
     by_full_model = cj.monitor_features(model, extra_nm, "goal_dims", mon.reference)
     np.testing.assert_allclose(np.asarray(mon.info.features)[len(train) :], np.asarray(by_full_model), rtol=1e-5)
     # a monitor that predicts with its fold models scores them as it will score a new execution
-    folds = cj.fit_monitor(model, train, extra_nm, cross_fit=True, groups=(ids, extra_ids), num_folds=2)
+    folds = cj.fit_monitor(model, train, extra_nm, cross_fit=True, groups=(ids, extra_ids), num_folds=2, feature_set="goal_dims")
     mean_of_folds = np.mean([np.asarray(cj.monitor_features(m, extra_nm, "goal_dims", r))
                              for m, r in zip(folds.fold_models, folds.fold_reference)], axis=0)
     np.testing.assert_allclose(np.asarray(folds.info.features)[len(train) :], mean_of_folds, rtol=1e-5, atol=1e-6)
