@@ -7,7 +7,7 @@ export JAX_PLATFORMS ?= cpu
 # hmmlearn / numpy on small matrices: threads only add overhead (tens of times slower here).
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: demo test bench clean venv
+.PHONY: demo test docs bench clean venv
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -23,8 +23,17 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q
 
+# The documentation site, built strictly (a warning fails it): docs/_build/html/index.html.
+DOCS_STAMP := $(VENV)/.installed-docs
+$(DOCS_STAMP): $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[dev,docs]'
+	touch $(DOCS_STAMP)
+
+docs: $(DOCS_STAMP)
+	$(BIN)/python -m sphinx -W --keep-going -n -q -b html -c docs -d docs/_build/doctrees . docs/_build/html
+
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_inference.py
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info docs/_build

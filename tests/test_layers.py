@@ -1,6 +1,6 @@
 """The layer rule, read from the package's imports (every import, inside functions too).
 
-Layers, from the bottom up (README, "Architecture"):
+Layers, from the bottom up (docs/architecture.md):
   0 data and utilities; 1 inference and emissions; 2 the model (hmm, parameters);
   3 EM (em_steps, em_start, em); 4 services above EM (capacity, sweeps, training,
   checkpoints, monitors, transfer, the flow's Gaussian start); 5 experiments, plots, CLI.
@@ -67,7 +67,7 @@ def _layer(module: str) -> int:
             under = module == prefix or (prefix != "cflow_jax" and module.startswith(prefix + "."))
             if under and len(prefix) > best_len:
                 best, best_len = i, len(prefix)
-    assert best is not None, f"{module} is in no layer: add it to LAYERS (and to the README's architecture section)"
+    assert best is not None, f"{module} is in no layer: add it to LAYERS (and to docs/architecture.md)"
     return best
 
 

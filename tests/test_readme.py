@@ -1,4 +1,5 @@
-"""The README's ten-line example runs as written, twice in the same directory, and prints its F1."""
+"""The README is a short guide whose own-data example runs as written, and the API tour of the
+docs runs as written; both twice in a fresh directory, with the same output each time."""
 
 import os
 import re
@@ -6,31 +7,73 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+TOUR = ROOT / "docs" / "tour.md"
+OWN_DATA = "## Your own data in ten lines"
 
 
-def _example() -> str:
-    text = README.read_text()
-    section = text[text.index("## Ten lines of the public API") :]
-    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+def _section(text: str, heading: str) -> str:
+    start = text.index(heading)
+    end = text.find("\n## ", start + len(heading))
+    return text[start:] if end < 0 else text[start:end]
+
+
+def _python_blocks(section: str) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", section, re.S)
+
+
+def _run_twice(script: str, tmp_path: Path) -> list[str]:
+    """Runs the script twice in tmp_path (the second run finds the first one's files); returns both stdouts."""
+    path = tmp_path / "example.py"
+    path.write_text(script)
+    # The compilation cache on, as a user has it by default (own directory): the second run loads its programs.
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "CFLOW_JAX_CACHE_DIR": str(tmp_path / "xla")}
+    printed = []
+    for _ in range(2):
+        proc = subprocess.run([sys.executable, str(path)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        printed.append(proc.stdout)
+    assert printed[0] == printed[1]  # the same figures from a fresh process (keys fix everything)
+    assert any((tmp_path / "xla").iterdir())
+    return printed
+
+
+def test_readme_is_a_short_guide_with_the_own_data_example_early():
+    lines = README.read_text().splitlines()
+    assert len(lines) <= 300, f"README.md has {len(lines)} lines; the guide keeps to 300 (details go to docs/)"
+    start = next(i for i, line in enumerate(lines) if line.startswith(OWN_DATA))
+    assert start < 120, f"the own-data workflow starts at line {start + 1}; it belongs in the first 120"
+    data_block, example = _python_blocks(_section(README.read_text(), OWN_DATA))
+    code = [line for line in example.splitlines() if line.strip() and not line.lstrip().startswith("#")]
+    assert len(code) <= 10, f"the own-data example has {len(code)} lines of code"
 
 
 @pytest.mark.slow
-def test_readme_example_runs_twice_and_prints_its_f1(tmp_path):
-    script = tmp_path / "example.py"
-    script.write_text(_example())
-    # The compilation cache on, as a user has it by default (own directory): the second run loads its programs.
-    env = {**os.environ, "PYTHONPATH": str(README.parent), "CFLOW_JAX_CACHE_DIR": str(tmp_path / "xla")}
-    printed = []
-    for _ in range(2):  # the second run finds runs/ already there
-        proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        f1 = float(re.search(r"test macro-F1 ([0-9.]+)", proc.stdout).group(1))
-        assert 0.0 <= f1 <= 1.0
-        assert re.search(r"capacity level \d of \[", proc.stdout)
-        printed.append(proc.stdout)
-    assert printed[0] == printed[1]  # the same figures from a fresh process (keys fix everything)
+def test_readme_own_data_example_runs_twice_and_judges_the_new_executions(tmp_path):
+    import cflow_jax as cj
+
+    data_block, example = _python_blocks(_section(README.read_text(), OWN_DATA))
+    printed = _run_twice(data_block + "\n" + example, tmp_path)
+    _, _, labels = cj.load_csv(tmp_path / "new.csv")
+    verdicts = re.search(r"verdicts \[([01 ]+)\]", printed[0]).group(1).split()
+    np.testing.assert_array_equal(np.array(verdicts, int), labels)  # every new execution judged right
+    decisions = re.search(r"keyframe by keyframe \[([^\]]+)\]", printed[0]).group(1).split()
+    assert float(decisions[0]) < 0  # a prefix that has not reached the goal reads as a failure
+    assert re.search(r"settled alarm at (-?\d+)", printed[0]).group(1) == "0"  # the last new execution is a failure
+    restored = cj.load(tmp_path / "runs" / "my_monitor")
+    new, _, _ = cj.load_csv(tmp_path / "new.csv")
+    np.testing.assert_array_equal(np.asarray(restored.predict(new)).astype(int), labels)
+
+
+@pytest.mark.slow
+def test_api_tour_runs_twice_and_prints_its_f1(tmp_path):
+    (example,) = _python_blocks(TOUR.read_text())
+    printed = _run_twice(example, tmp_path)
+    f1 = float(re.search(r"test macro-F1 ([0-9.]+)", printed[0]).group(1))
+    assert 0.0 <= f1 <= 1.0
+    assert re.search(r"capacity level \d of \[", printed[0])
     assert (tmp_path / "runs" / "angle_k5").is_dir()
-    assert any((tmp_path / "xla").iterdir())

@@ -1,0 +1,91 @@
+"""The documentation's own checks (docs/_ext): every public name has a docstring and a place on
+the API page, and the docstring style renders as reStructuredText. ``make docs`` builds the site
+strictly (CI runs it); these tests keep the checks themselves honest and fast."""
+
+import dataclasses
+import re
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "docs" / "_ext"))
+
+import docstring_style  # noqa: E402
+import public_api  # noqa: E402
+
+
+def test_every_public_name_has_a_docstring_and_is_on_the_api_page():
+    assert public_api.missing_docstrings() == []
+    assert public_api.api_page_mismatch(public_api.API_PAGE.read_text()) == ([], [])
+
+
+def test_a_generated_signature_is_no_docstring():
+    @dataclasses.dataclass
+    class Plain:
+        x: int
+
+    class Pair(NamedTuple):
+        a: int
+
+    @dataclasses.dataclass
+    class Documented:
+        """A documented dataclass."""
+
+        x: int
+
+    def bare():
+        pass
+
+    assert public_api.own_docstring(Plain) == ""
+    assert public_api.own_docstring(Pair) == ""
+    assert public_api.own_docstring(bare) == ""
+    assert public_api.own_docstring(Documented) == "A documented dataclass."
+
+
+def test_the_api_page_check_names_what_is_missing_and_what_is_not_public():
+    text = public_api.API_PAGE.read_text().replace(".. autofunction:: cflow_jax.fit\n", "")
+    text += "\n.. autofunction:: cflow_jax.not_a_public_name\n"
+    assert public_api.api_page_mismatch(text) == (["fit"], ["not_a_public_name"])
+
+
+def test_name_entries_become_a_list_and_wrapped_lines_join_them():
+    doc = [
+        "Fits a model.",
+        "",
+        "demos: a list of (T_i, D) arrays. key: an int seed or a",
+        "    PRNGKey (default 0).",
+        "num_states, seeds: the grid.",
+        "Returns the fitted HMM; ``model.info`` says how",
+        "the fit went. A checkpoint is a directory::",
+        "",
+        "    model/",
+        "      arrays",
+        "",
+        "Done.",
+    ]
+    assert docstring_style.to_rst(doc) == [
+        "Fits a model.",
+        "",
+        "- ``demos``: a list of (T_i, D) arrays. key: an int seed or a PRNGKey (default 0).",
+        "- ``num_states, seeds``: the grid.",
+        "",
+        "Returns the fitted HMM; ``model.info`` says how",
+        "the fit went. A checkpoint is a directory::",
+        "",
+        "",
+        "    model/",
+        "      arrays",
+        "",
+        "Done.",
+    ]
+
+
+def test_every_page_of_docs_is_in_a_table_of_contents():
+    index = (ROOT / "docs" / "index.md").read_text()
+    tocs = re.findall(r"```\{toctree\}\n(.*?)```", index, re.S)
+    entries = {line.strip() for toc in tocs for line in toc.splitlines() if line.strip() and not line.startswith(":")}
+    assert "*" in entries and "evidence/*" in entries  # pages added later are picked up without an edit
+    assert any(e.endswith("</README>") for e in entries)
+    notebooks = (ROOT / "docs" / "notebooks.md").read_text()
+    assert "/notebooks/*" in notebooks
