@@ -238,7 +238,7 @@ plt.show()
 # Whether that flexibility helps on *held-out* executions is what the monitoring notebook measures.
 #
 # The figure below (samples of the C-FlowHMM over the demonstrations, and the EM traces) is the one in
-# the README.
+# `notebooks/images/`, shown on the notebooks page of the documentation.
 
 # %%
 fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))

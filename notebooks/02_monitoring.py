@@ -231,7 +231,7 @@ plt.show()
 # which coordinates define the goal: here the end position, not the end velocity);
 # `"predictive"` adds three that localise a deviation along the way, `"all"` every column.
 # `"goal_dims"` is the default of a cross-fitted monitor: on LASA shapes no setting was tuned on it
-# beat letting the monitor choose (README, Monitoring). `feature_set="auto"` still chooses: it
+# beat letting the monitor choose ([the evidence](../docs/evidence/monitoring.md)). `feature_set="auto"` still chooses: it
 # cross-fits once on every column and scores each candidate set's classifier on the out-of-fold
 # features of a demonstration it was not fitted on (no extra refits); with two demonstrations that
 # choice is noisy, which is why it is not the default.
@@ -257,26 +257,30 @@ print(f"test macro-F1: default {mon_goal.feature_set!r} {f1_goal:.3f}; auto chos
 # *every* execution raises alarms early on; what matters is whether the alarm clears by the end.
 
 # %%
-mon = mon_cf  # the cross-fitted 2-D monitor of the C-FlowHMM
-pair = test.success[[0]].concatenate(test.near_miss[[0]])
+mon = mon_goal  # the default monitor of the C-FlowHMM: cross-fitted, the goal by coordinate
+accepted = np.flatnonzero(np.asarray(mon.predict(test.success)))
+print(f"the monitor accepts {len(accepted)} of {len(test.success)} held-out successes; we follow the first of them")
+pair = test.success[[accepted[0]]].concatenate(test.near_miss[[0]])
 online = cj.monitor_online(model, mon, pair)
 
 fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
 plots.lasa_trajectories(axes[0], cj.datasets.load_lasa_trajectories("Angle"), goal=False, label_axes=False)
 plots.online_executions(axes[0], pair, online)
-plots.online_decisions(axes[1], pair, online, title="online monitoring (cross-fitted 2d monitor, C-FlowHMM)")
+plots.online_decisions(axes[1], pair, online, title="online monitoring (default cross-fitted monitor, C-FlowHMM)")
 online_fig = fig
 plt.show()
-print("first alarm (0-based keyframe):", np.asarray(online.first_alarm), "| final verdict:", np.asarray(online.final_success))
+print("first alarm (0-based keyframe):", np.asarray(online.first_alarm), "| settled alarm:", np.asarray(online.settled_alarm),
+      "| final verdict:", np.asarray(online.final_success))
 
 # %% [markdown]
-# The successful execution is judged a failure while it is on its way (its prefixes have not reached
-# the end state), and the alarm clears when it arrives at the goal. The near-miss never reaches the end
+# The successful execution (the monitor misjudges a few held-out successes; we follow one it
+# accepts) is judged a failure while it is on its way (its prefixes have not reached the end state),
+# and the alarm clears when it arrives at the goal. The near-miss never reaches the end
 # state, so its decision stays negative and the final verdict is *failure*. Online, an alarm that
 # persists while the robot believes it has finished is the signal to act on.
 #
-# The README image: the feature scatter with the decision boundaries (black: the cross-fitted monitor)
-# and the online plot.
+# The image in the README: the feature scatter with the decision boundaries (black: the cross-fitted
+# monitor on the thesis' two features) and the online plot of the default monitor.
 
 # %%
 fig, axes = plt.subplots(1, 2, figsize=(12, 4.4))

@@ -145,12 +145,14 @@ def monitor_f1(model):
     return cj.metrics.macro_f1(y_true, np.asarray(mon.decide(f[edges[2]:])) >= 0)
 
 K = 5
-cfg = cj.CFlowHMMConfig(num_states=K)
+# One fixed capacity for every fit: with a single target demonstration nothing can be held out to
+# choose one (the default, capacity="auto", then fits this same level and says so).
+cfg = cj.CFlowHMMConfig(num_states=K, capacity="fixed")
 t0 = time.perf_counter()
-src_flow = cj.fit(cfg, src_train.success, key=key, groups=src_train.success_ids)  # capacity chosen by demo
+src_flow = cj.fit(cfg, src_train.success, key=key)
 brief = cj.fine_tune(src_flow, tgt_train.success, key=key, max_iters=3)
 tuned = cj.fine_tune(src_flow, tgt_train.success, key=key)
-alone = cj.fit(cfg, tgt_train.success, key=key, groups=tgt_train.success_ids)  # one demo: the default level
+alone = cj.fit(cfg, tgt_train.success, key=key)
 print(f"four C-FlowHMM fits in {time.perf_counter() - t0:.1f} s; "
       f"the full fine-tune ran {int(tuned.info.iterations)} EM iterations")
 
@@ -196,13 +198,13 @@ display(Markdown("\n".join(rows)))
 # **Reading the table** (one split, one seed: an example, not a ranking — the thesis-style runs in
 # `cflow_jax/experiments/transfer.py` average repeats and K). In this run the models that were *not*
 # fitted to the single target demonstration — the source models used as they are — give the best
-# monitors; the models that EM fitted to that one demonstration for long — fine-tuned to convergence,
-# or trained on it alone — are much worse, and the brief 3-iteration fine-tune lies in between. It is
-# the effect notebook 02 found: the
-# monitor is fitted on the features of the very sequences the model was trained on, and with one
-# demonstration those are extremely over-confident, so held-out successes are rejected. Cross-fitting
-# would need at least two target demonstrations. With one, keep fine-tuning short (`max_iters`): early
-# stopping keeps the model close to the source skill and adapts it only a little.
+# monitors; every model that EM fitted to that one demonstration, even for three iterations, gives a
+# monitor that calls every held-out execution the same (macro-F1 0.333). It is the effect notebook 02
+# found: the monitor is fitted on the features of the very sequences the model was trained on, and
+# with one demonstration those are extremely over-confident, so held-out successes are rejected.
+# Cross-fitting would need at least two target demonstrations. With one, the source model as it is
+# is the safer monitor here, as in the transfer experiment on truncations, where the source used
+# unchanged was the best monitor over 2 pairs x 5 repeats ([the evidence](../docs/evidence/transfer.md)).
 #
 # State Traversal kept the source's states (moving those that explain target keyframes) and opened a
 # new state where no source state fitted; its transition and end probabilities were then learned on
@@ -229,7 +231,7 @@ plt.tight_layout()
 plt.show()
 
 # %% [markdown]
-# The README image: the sweep (robustness to K) and the transfer comparison.
+# The image in `notebooks/images/`: the sweep (robustness to K) and the transfer comparison.
 
 # %%
 fig, axes = plt.subplots(1, 2, figsize=(12, 4))
