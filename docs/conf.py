@@ -4,7 +4,7 @@ The source directory is the repository root, so README.md, docs/ and the noteboo
 notebooks/ are built as they are and their relative links and image paths are the same
 on a code host and in the built site. Only the files ``include_patterns`` names are read.
 Strict build: ``sphinx-build -W --keep-going -n -c docs . docs/_build/html`` (warnings are
-errors, every cross-reference must resolve); ``_ext/public_api.py`` fails the build when a
+errors, every cross-reference must resolve); ``_ext/public_api.py`` warns, and so fails it, when a
 public name of ``cflow_jax`` has no docstring or is missing from docs/api.md.
 """
 

@@ -1,8 +1,8 @@
 """Sphinx extension: the public names of ``cflow_jax`` are all documented, each with a docstring.
 
 The public names are the lazy loader's ``_NAMES`` map and the ``_MODULES`` of
-``cflow_jax/__init__.py``. When the builder starts, the build fails (``ExtensionError``,
-whatever ``-W`` says) if
+``cflow_jax/__init__.py``. When the builder starts, it warns (and so, under ``-W``, as
+``make docs`` builds, the build fails) if
 
 * a public name has no docstring of its own (a dataclass's generated ``Name(field, ...)``
   signature does not count), or a public module or one of its public functions and
@@ -18,7 +18,9 @@ import inspect
 import re
 from pathlib import Path
 
-from sphinx.errors import ExtensionError
+from sphinx.util import logging
+
+logger = logging.getLogger(__name__)
 
 API_PAGE = Path(__file__).resolve().parents[1] / "api.md"
 _DOCUMENTED = re.compile(r"^\s*(?:\.\. )?auto(?:function|class|module|exception|data)::\s*cflow_jax\.(\w+)\s*$", re.M)
@@ -79,8 +81,8 @@ def _check(app) -> None:
         problems.append("public names not documented in docs/api.md (add an autofunction / autoclass): " + ", ".join(absent))
     if unknown:
         problems.append("docs/api.md documents names that are not public in cflow_jax/__init__.py: " + ", ".join(unknown))
-    if problems:
-        raise ExtensionError("; ".join(problems))
+    for problem in problems:
+        logger.warning(problem, type="cflow_jax", subtype="public_api")
 
 
 def setup(app):
