@@ -43,6 +43,9 @@ def execute(nb, path: Path) -> float:
     # sys.executable), not one a user-level Jupyter directory may hold for another interpreter.
     os.environ["JUPYTER_PREFER_ENV_PATH"] = "1"
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    # The kernel imports the package of this checkout, not whichever one an editable install names.
+    root = str(NOTEBOOK_DIR.parent)
+    os.environ["PYTHONPATH"] = os.pathsep.join([root, *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))])
     client = nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3", record_timing=False,
                                      resources={"metadata": {"path": str(path.parent)}})
     start = time.perf_counter()
@@ -97,6 +100,8 @@ def test_notebook_reproduces_its_committed_outputs(path: Path, record_property, 
     # not rewrite their images (only the writer below does, when asked).
     monkeypatch.setenv("JAX_PLATFORMS", os.environ.get("JAX_PLATFORMS", "cpu"))
     monkeypatch.delenv("CFLOW_JAX_WRITE_IMAGES", raising=False)
+    for name in ("JUPYTER_PREFER_ENV_PATH", "PYTHONPATH"):  # execute() sets them for the kernel
+        monkeypatch.setenv(name, os.environ.get(name, ""))
     committed = nbformat.read(path, as_version=4)
     fresh = nbformat.read(path, as_version=4)
     try:
