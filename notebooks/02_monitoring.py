@@ -273,8 +273,8 @@ print("first alarm (0-based keyframe):", np.asarray(online.first_alarm), "| sett
       "| final verdict:", np.asarray(online.final_success))
 
 # %% [markdown]
-# The successful execution (the monitor misjudges a few held-out successes; we follow one it
-# accepts) is judged a failure while it is on its way (its prefixes have not reached the end state),
+# The successful execution (the monitor rejects a held-out success or two, as the count above
+# says; we follow one it accepts) is judged a failure while it is on its way (its prefixes have not reached the end state),
 # and the alarm clears when it arrives at the goal. The near-miss never reaches the end
 # state, so its decision stays negative and the final verdict is *failure*. Online, an alarm that
 # persists while the robot believes it has finished is the signal to act on.
