@@ -52,10 +52,22 @@ def _cached_fit(key, make):
     return _FITS[key]
 
 
-def capture_unit(shape, family, repeat, kind) -> dict:
+def unit_split(shape, family, repeat):
+    """(train, test) of a unit: the same draws and split for every model kind."""
     key = jax.random.PRNGKey(1000 * repeat + 7)
     data = cj.datasets.lasa_keyframes(shape, key, near_miss=family)
-    train, test = cj.datasets.train_test_split(data, jax.random.fold_in(key, 1))
+    return cj.datasets.train_test_split(data, jax.random.fold_in(key, 1))
+
+
+def knn_decisions(train, test) -> np.ndarray:
+    """The knn-dtw baseline's decisions on the unit's test executions (successes, then near-misses)."""
+    from cflow_jax.experiments.knn_dtw import fit_knn_dtw
+
+    return fit_knn_dtw(train.success, train.near_miss).decision_function(test.success.concatenate(test.near_miss))
+
+
+def capture_unit(shape, family, repeat, kind) -> dict:
+    train, test = unit_split(shape, family, repeat)
     cfg = model_config(kind, 5)
     model = _cached_fit((shape, repeat, kind), lambda: cj.fit(cfg, train.success, key=repeat,
                                                                groups=train.success_ids if cfg.chooses_capacity else None))
@@ -76,7 +88,7 @@ def capture_unit(shape, family, repeat, kind) -> dict:
         "train_features": np.asarray(mon.info.features, np.float64), "train_labels": np.asarray(mon.info.labels, bool),
         "train_folds": np.asarray(mon.info.folds), "test_prefix": np.asarray(online.features, np.float64),
         "test_lengths": np.asarray(demos.lengths), "test_labels": np.r_[np.ones(len(test.success), bool), np.zeros(len(test.near_miss), bool)],
-        "onsets": np.asarray(onsets),
+        "onsets": np.asarray(onsets), "knn_decisions": knn_decisions(train, test),
     }
 
 
@@ -92,6 +104,10 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     path = out / "units.pkl"
     units = pickle.loads(path.read_bytes()) if path.exists() else []
+    for u in units:  # units captured before the baseline was stored get it now (same split)
+        if "knn_decisions" not in u:
+            u["knn_decisions"] = knn_decisions(*unit_split(u["shape"], u["family"], u["repeat"]))
+            path.write_bytes(pickle.dumps(units))
     done = {(u["shape"], u["family"], u["repeat"], u["model"]) for u in units}
     for shape in args.shapes:
         for repeat in range(args.repeats):

@@ -82,9 +82,15 @@ def report(units, sets, margin: float = ALARM_MARGIN) -> str:
             pooled_y = np.concatenate([r["y"] for r in scores[s]])
             lines.append(f"| {s} | " + " | ".join(by_family) + f" | {_cell([r['f1'] for r in scores[s]])} | "
                          f"{_cell([r['auc'] for r in scores[s]])} | {ece(pooled_p, pooled_y):.3f} |")
+        if all("knn_decisions" in u for u in mine):  # the baseline on the same splits (no probability)
+            knn = [{"f1": metrics.macro_f1(u["test_labels"], u["knn_decisions"] >= 0),
+                    "auc": metrics.roc_auc(u["test_labels"], u["knn_decisions"])} for u in mine]
+            by_family = [_cell([r["f1"] for r, u in zip(knn, mine) if u["family"] == fam]) for fam in FAMILIES]
+            lines.append("| knn-dtw | " + " | ".join(by_family) + f" | {_cell([r['f1'] for r in knn])} | {_cell([r['auc'] for r in knn])} | - |")
+            scores["knn-dtw"] = knn
         base = sets[0]
         lines.append(f"\nPaired macro-F1, set - {base} (per unit, 95 % t interval):\n")
-        for s in sets[1:]:
+        for s in list(sets[1:]) + (["knn-dtw"] if "knn-dtw" in scores else []):
             cells = []
             for fam in FAMILIES + ("pooled",):
                 d = [a["f1"] - b["f1"] for a, b, u in zip(scores[s], scores[base], mine) if fam == "pooled" or u["family"] == fam]
