@@ -61,9 +61,11 @@ def test_readme_own_data_example_runs_twice_and_judges_the_new_executions(tmp_pa
     _, _, labels = cj.load_csv(tmp_path / "new.csv")
     verdicts = re.search(r"verdicts \[([01 ]+)\]", printed[0]).group(1).split()
     np.testing.assert_array_equal(np.array(verdicts, int), labels)  # every new execution judged right
-    decisions = re.search(r"keyframe by keyframe \[([^\]]+)\]", printed[0]).group(1).split()
-    assert float(decisions[0]) < 0  # a prefix that has not reached the goal reads as a failure
-    assert re.search(r"settled alarm at (-?\d+)", printed[0]).group(1) == "0"  # the last new execution is a failure
+    proba = np.array(re.search(r"p\(success\) \[([^\]]+)\]", printed[0]).group(1).split(), float)
+    np.testing.assert_array_equal(proba >= 0.5, labels == 1)
+    streamed = re.findall(r"\(([0-9.]+), (True|False)\)", re.search(r"streamed \[(.*)\]", printed[0]).group(1))
+    assert float(streamed[-1][0]) == pytest.approx(proba[-1], abs=0.011)  # the stream ends where predict_proba does
+    assert float(streamed[-1][0]) < 0.5  # the last new execution is a failure
     restored = cj.load(tmp_path / "runs" / "my_monitor")
     new, _, _ = cj.load_csv(tmp_path / "new.csv")
     np.testing.assert_array_equal(np.asarray(restored.predict(new)).astype(int), labels)
