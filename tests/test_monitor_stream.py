@@ -192,3 +192,13 @@ def test_cli_stream_lines(data):
     ends = [good[len(seqs[0]) - 1]["p_success"], good[-1]["p_success"]]
     np.testing.assert_allclose(ends, np.asarray(mon.predict_proba(cj.Demos.from_sequences(seqs))), atol=1e-5)
     assert all(len(r["belief"]) == mon.model.num_states for r in good)
+
+
+@pytest.mark.parametrize("kwargs", [dict(cross_fit=False), dict(predict_with="full"), dict(predict_with="calibrated", feature_set="path")])
+def test_every_kind_of_monitor_streams_to_its_offline_probability(data, kwargs):
+    groups = None if kwargs.get("cross_fit") is False else (data["ids"], data["ids"])
+    mon = cj.fit_monitor(data["model"], data["train"], data["nm"], groups=groups, **kwargs)
+    demos = data["test"].concatenate(data["test_detour"])
+    _, probs, _, beliefs = _stream_all(mon, demos)
+    np.testing.assert_allclose([p[-1] for p in probs], np.asarray(mon.predict_proba(demos)), atol=1e-5)
+    assert all(b.shape[1] == mon.model.num_states for b in beliefs)
