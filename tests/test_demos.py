@@ -34,3 +34,44 @@ def test_indexing(rng):
         d[np.zeros(4, bool)]
     both = d[:2].concatenate(d[2:])
     np.testing.assert_array_equal(np.asarray(both.x), np.asarray(d.x))
+
+
+def test_ids_travel_with_indexing_reversal_and_concatenation(rng):
+    seqs = [rng.normal(size=(n, 2)) for n in (2, 3, 4, 5)]
+    d = cj.Demos.from_sequences(seqs, ids=["a", "a", "b", "c"])
+    assert d.num_demonstrations == 3 and "demonstrations=3" in repr(d)
+    assert d[np.array([3, 0])].ids.tolist() == ["c", "a"]
+    assert d[np.array([False, True, True, False])].ids.tolist() == ["a", "b"]
+    assert d.reversed().ids.tolist() == d.ids.tolist()
+    assert d[:2].concatenate(d[2:]).ids.tolist() == ["a", "a", "b", "c"]
+    assert cj.Demos.from_concatenated(np.concatenate(seqs), [2, 3, 4, 5], ids=[7, 7, 8, 9]).ids.tolist() == [7, 7, 8, 9]
+    assert d.with_ids(None).ids is None and d.with_ids([1, 2, 3, 4]).ids.tolist() == [1, 2, 3, 4]
+    plain = cj.Demos.from_sequences(seqs)
+    assert plain.ids is None and plain.num_demonstrations == 4 and plain[1:].ids is None
+    with pytest.raises(ValueError, match="one batch carries demonstration ids"):
+        d.concatenate(plain)
+    with pytest.raises(ValueError, match=r"every sequence, shape \(4,\)"):
+        cj.Demos.from_sequences(seqs, ids=[0, 1])
+    with pytest.raises(ValueError, match="numbers or strings"):
+        d.with_ids(np.array([1j, 2j, 3j, 4j]))
+
+
+def test_ids_are_no_pytree_leaf_and_share_compiled_programs(rng):
+    import jax
+
+    seqs = [rng.normal(size=(n, 2)) for n in (2, 3)]
+    a = cj.Demos.from_sequences(seqs, ids=[0, 1])
+    b = cj.Demos.from_sequences(seqs, ids=["x", "x"])
+    assert jax.tree_util.tree_leaves(a) == [a.x, a.lengths]
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b) == jax.tree_util.tree_structure(a.with_ids(None))
+    traces = []
+
+    @jax.jit
+    def total(demos):
+        traces.append(demos.ids)
+        return (demos.x.sum(-1) * demos.mask).sum()
+
+    np.testing.assert_allclose(float(total(a)), float(total(b)), rtol=1e-6)
+    assert traces == [None]  # one trace for both, and the traced Demos has no ids
+    assert jax.tree_util.tree_map(lambda v: v, a).ids is None
+    np.testing.assert_allclose(np.asarray(jax.vmap(lambda d: d.x.sum())(a)), np.asarray(a.x).sum((1, 2)), rtol=1e-6)

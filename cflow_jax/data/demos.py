@@ -1,13 +1,21 @@
-"""The ``Demos`` container: a padded batch of variable-length keyframe sequences."""
+"""The ``Demos`` container: a padded batch of variable-length keyframe sequences.
+
+Besides the keyframes, a Demos may carry the demonstration id of every sequence (``ids``):
+several keyframe sequences drawn from one recorded demonstration share an id, and whatever
+holds out demonstrations (a flow's capacity search, a monitor's cross-fitting, a split by
+demonstration) keeps them together. The ids live on the host: they are not a pytree leaf, so
+jit, vmap and compiled-program caching see only ``x`` and ``lengths`` (a Demos rebuilt from
+its leaves, e.g. inside jit or by ``jax.tree_util.tree_map``, has ``ids=None``).
+"""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from cflow_jax.data.checks import check_sequences, is_integer
 
@@ -28,22 +36,55 @@ def default_float_dtype():
     return jnp.zeros(()).dtype
 
 
-@struct.dataclass
+def check_ids(ids, num_sequences: int, name: str = "ids") -> np.ndarray | None:
+    """ids as an (R,) numpy array of numbers or strings, or None; a ValueError says what to pass."""
+    if ids is None:
+        return None
+    arr = np.asarray(ids)
+    if arr.dtype == object:
+        arr = arr.astype(str)
+    if arr.shape != (num_sequences,):
+        raise ValueError(
+            f"{name} must give the demonstration id of every sequence, shape ({num_sequences},); got shape {arr.shape}"
+        )
+    if arr.dtype.kind not in "biufU":
+        raise ValueError(f"{name} must be numbers or strings; got dtype {arr.dtype}")
+    return arr
+
+
+@dataclasses.dataclass(frozen=True)
 class Demos:
     """A batch of R demonstrations padded to T_max keyframes.
 
     x: (R, T_max, D) float; rows past a sequence's length are zero.
     lengths: (R,) int32, each in 1..T_max.
+    ids: (R,) numpy array (numbers or strings), the demonstration each sequence comes from
+        (sequences drawn from one demonstration share it), or None: every sequence its own
+        demonstration. Set by every file loader and by ``cj.datasets.lasa_keyframes``; kept
+        by indexing, ``reversed`` and ``concatenate``; not a pytree leaf (module docstring).
     """
 
     x: Array
     lengths: Array
+    ids: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.ids is not None:
+            object.__setattr__(self, "ids", check_ids(self.ids, int(np.shape(self.x)[0])))
+
+    def replace(self, **changes) -> "Demos":
+        """A copy with the given fields replaced (``ids`` are kept unless replaced)."""
+        return dataclasses.replace(self, **changes)
+
+    def with_ids(self, ids) -> "Demos":
+        """The same sequences with demonstration ids (R,) (or None to drop them)."""
+        return self.replace(ids=ids)
 
     @classmethod
-    def from_sequences(cls, sequences: Sequence, dtype=None) -> "Demos":
+    def from_sequences(cls, sequences: Sequence, dtype=None, ids=None) -> "Demos":
         """Pads a list of (T_i, D) array-likes (or takes one (T, D) array as one sequence).
 
-        Raises ValueError on bad input."""
+        ids: optional (R,) demonstration id of every sequence. Raises ValueError on bad input."""
         arrays = check_sequences(sequences)
         dtype = dtype or default_float_dtype()
         lengths = np.array([a.shape[0] for a in arrays], dtype=np.int32)
@@ -51,10 +92,10 @@ class Demos:
         x = np.zeros((len(arrays), int(lengths.max()), num_features), dtype=np.float64)
         for r, a in enumerate(arrays):
             x[r, : a.shape[0]] = a
-        return cls(x=jnp.asarray(x, dtype=dtype), lengths=jnp.asarray(lengths))
+        return cls(x=jnp.asarray(x, dtype=dtype), lengths=jnp.asarray(lengths), ids=ids)
 
     @classmethod
-    def from_padded(cls, x, lengths) -> "Demos":
+    def from_padded(cls, x, lengths, ids=None) -> "Demos":
         """From an already padded (R, T_max, D) array and (R,) lengths; values past a length are ignored."""
         x = np.asarray(x)
         lengths = np.asarray(lengths)
@@ -62,11 +103,12 @@ class Demos:
             raise ValueError(f"padded demos must have shape (R, T_max, D); got shape {x.shape}")
         if lengths.shape != (x.shape[0],):
             raise ValueError(f"lengths must have shape ({x.shape[0]},); got {lengths.shape}")
-        return cls.from_sequences([x[r, : int(n)] for r, n in enumerate(lengths)])
+        return cls.from_sequences([x[r, : int(n)] for r, n in enumerate(lengths)], ids=ids)
 
     @classmethod
-    def from_concatenated(cls, x, lengths, dtype=None) -> "Demos":
-        """hmmlearn's layout: all keyframes stacked in x (N, D), split by lengths (R,) summing to N."""
+    def from_concatenated(cls, x, lengths, dtype=None, ids=None) -> "Demos":
+        """hmmlearn's layout: all keyframes stacked in x (N, D), split by lengths (R,) summing to N;
+        ids: optional (R,) demonstration id of every sequence."""
         x = np.asarray(x)
         if x.ndim != 2:
             hint = " (for a single feature use x[:, None])" if x.ndim == 1 else ""
@@ -90,7 +132,12 @@ class Demos:
                 "(x stacks every sequence's keyframes, lengths gives each sequence's count)"
             )
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        return cls.from_sequences([x[s : s + n] for s, n in zip(starts, lengths)], dtype=dtype)
+        return cls.from_sequences([x[s : s + n] for s, n in zip(starts, lengths)], dtype=dtype, ids=ids)
+
+    @property
+    def num_demonstrations(self) -> int:
+        """The number of distinct demonstration ids (R when the Demos carry none)."""
+        return len(self) if self.ids is None else int(np.unique(self.ids).size)
 
     @property
     def num_features(self) -> int:
@@ -109,20 +156,20 @@ class Demos:
         return int(self.x.shape[0])
 
     def __getitem__(self, index) -> "Demos":
-        """Subset by an int, slice, index array or boolean mask (padding is kept)."""
+        """Subset by an int, slice, index array or boolean mask (padding and ids are kept)."""
         if isinstance(index, (int, np.integer)):
             index = [int(index)]
         index = np.asarray(np.arange(len(self))[index]).reshape(-1)
         if index.size == 0:
             raise ValueError("the index selects no demonstration")
-        return Demos(x=self.x[index], lengths=self.lengths[index])
+        return Demos(x=self.x[index], lengths=self.lengths[index], ids=None if self.ids is None else self.ids[index])
 
     def reversed(self) -> "Demos":
-        """Each sequence time-reversed within its own length (the 'reversed negatives')."""
+        """Each sequence time-reversed within its own length (the 'reversed negatives'); ids kept."""
         t = jnp.arange(self.x.shape[1])[None, :]
         source = jnp.where(t < self.lengths[:, None], self.lengths[:, None] - 1 - t, t)
         x = jnp.take_along_axis(self.x, source[:, :, None], axis=1)
-        return Demos(x=jnp.where(self.mask[:, :, None], x, 0.0), lengths=self.lengths)
+        return self.replace(x=jnp.where(self.mask[:, :, None], x, 0.0))
 
     def to_sequences(self) -> list[np.ndarray]:
         """The unpadded sequences as a list of (T_i, D) numpy arrays."""
@@ -130,11 +177,32 @@ class Demos:
         return [x[r, :n] for r, n in enumerate(np.asarray(self.lengths))]
 
     def concatenate(self, other: "Demos") -> "Demos":
-        """Both batches in one, padded to the longer T_max."""
-        return Demos.from_sequences(self.to_sequences() + other.to_sequences(), dtype=self.x.dtype)
+        """Both batches in one, padded to the longer T_max.
+
+        ids are concatenated as they are: a sequence of ``other`` whose id equals one of
+        ``self``'s counts as the same demonstration (as a near-miss drawn from it does); give
+        distinct ids (``with_ids``) to batches of different demonstrations. Either both
+        batches carry ids or neither does."""
+        if (self.ids is None) != (other.ids is None):
+            raise ValueError(
+                "one batch carries demonstration ids and the other does not: give both ids "
+                "(demos.with_ids(ids)) or drop them (demos.with_ids(None))"
+            )
+        ids = None if self.ids is None else np.concatenate([self.ids, other.ids])
+        return Demos.from_sequences(self.to_sequences() + other.to_sequences(), dtype=self.x.dtype, ids=ids)
 
     def __repr__(self) -> str:
-        return f"Demos(R={len(self)}, T_max={self.max_length}, D={self.num_features})"
+        demonstrations = "" if self.ids is None else f", demonstrations={self.num_demonstrations}"
+        return f"Demos(R={len(self)}, T_max={self.max_length}, D={self.num_features}{demonstrations})"
+
+
+# x and lengths are the leaves; ids stay on the host (a Demos rebuilt from leaves has none).
+jax.tree_util.register_pytree_with_keys(
+    Demos,
+    lambda d: (((jax.tree_util.GetAttrKey("x"), d.x), (jax.tree_util.GetAttrKey("lengths"), d.lengths)), None),
+    lambda _, leaves: Demos(*leaves),
+    lambda d: ((d.x, d.lengths), None),
+)
 
 
 def as_demos(demos):
