@@ -24,6 +24,7 @@ _NAMES = {
     "Demos": "cflow_jax.data.demos",
     "PCA": "cflow_jax.data.pca",
     "load_csv": "cflow_jax.data.io",
+    "load_labelled": "cflow_jax.data.io",
     "load_npz": "cflow_jax.data.io",
     "save_csv": "cflow_jax.data.io",
     "save_npz": "cflow_jax.data.io",
@@ -112,7 +113,7 @@ if TYPE_CHECKING:  # for static analysis and editors; at run time the names load
     from cflow_jax._validation import FewDemonstrationsWarning, FitError
     from cflow_jax.checkpoint import load, save
     from cflow_jax.data.demos import Demos
-    from cflow_jax.data.io import load_csv, load_npz, save_csv, save_npz
+    from cflow_jax.data.io import load_csv, load_labelled, load_npz, save_csv, save_npz
     from cflow_jax.data.pca import PCA
     from cflow_jax.training import fit
     from cflow_jax.emissions.base import HMMConfig

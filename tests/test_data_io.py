@@ -152,3 +152,52 @@ def test_a_column_spelled_twice_and_reserved_feature_names_are_errors(tmp_path, 
     path.write_text("demo_id,keyframe,a,group\n0,0,1,x\n0,1,2,y\n")
     with pytest.raises(ValueError, match="different groups"):
         load_csv(path)
+
+
+def test_every_loader_sets_the_demonstration_ids_and_saving_keeps_them(tmp_path, demos):
+    save_csv(demos, tmp_path / "g.csv", demo_ids=[10, 11, 12, 13], groups=["a", "a", "b", "b"])
+    assert load_csv(tmp_path / "g.csv")[0].ids.tolist() == ["a", "a", "b", "b"]
+    save_csv(demos, tmp_path / "plain.csv", demo_ids=[10, 11, 12, 13])
+    assert load_csv(tmp_path / "plain.csv")[0].ids.tolist() == [10, 11, 12, 13]  # no group column: each its own
+    save_npz(demos, tmp_path / "g.npz", groups=[5, 5, 6, 6])
+    back = load_npz(tmp_path / "g.npz")[0]
+    assert back.ids.tolist() == [5, 5, 6, 6]
+    save_npz(back, tmp_path / "again.npz")  # Demos.ids are written as the groups
+    assert load_npz(tmp_path / "again.npz")[0].ids.tolist() == [5, 5, 6, 6]
+    save_csv(back[1:], tmp_path / "again.csv")
+    assert load_csv(tmp_path / "again.csv")[0].ids.tolist() == [5, 6, 6]
+    assert load_npz(tmp_path / "g.npz")[0][2:].ids.tolist() == [6, 6]
+
+
+def test_load_labelled_gives_the_lasa_container(tmp_path, demos):
+    import jax
+
+    import cflow_jax as cj
+
+    many = demos.concatenate(demos).concatenate(demos)  # 12 sequences
+    groups = np.repeat(["d0", "d1", "d2", "d3", "d4", "d5"], 2)
+    labels = np.tile(["success", "near-miss"], 6)
+    save_csv(many, tmp_path / "runs.csv", labels=labels, groups=groups)
+    data = cj.load_labelled(tmp_path / "runs.csv")
+    assert isinstance(data, cj.datasets.LasaKeyframes) and data.shape == "runs"
+    assert data.success_ids.tolist() == [f"d{i}" for i in range(6)] == data.near_miss_ids.tolist()
+    np.testing.assert_array_equal(data.success.ids, data.success_ids)
+    np.testing.assert_array_equal(np.asarray(data.near_miss.x), np.asarray(many.x)[1::2])
+    train, test = cj.datasets.train_test_split(data, jax.random.PRNGKey(0), train_fraction=0.5)
+    assert set(train.success_ids) == set(train.near_miss_ids) and len(set(train.success_ids)) == 3
+    assert not set(train.near_miss_ids) & set(test.near_miss_ids)
+    # without a group column every sequence is its own demonstration; failures split among themselves
+    save_npz(many, tmp_path / "runs.npz", labels=np.tile([1, 0], 6), demo_ids=np.arange(12))
+    data = cj.load_labelled(tmp_path / "runs.npz")
+    assert data.success_ids.tolist() == [0, 2, 4, 6, 8, 10] and data.near_miss_ids.tolist() == [1, 3, 5, 7, 9, 11]
+    train, test = cj.datasets.train_test_split(data, jax.random.PRNGKey(0), train_fraction=0.5)
+    assert len(train.success) == len(train.near_miss) == 3 and len(test.near_miss) == 3
+    save_csv(demos, tmp_path / "unlabelled.csv")
+    with pytest.raises(ValueError, match="no label column"):
+        cj.load_labelled(tmp_path / "unlabelled.csv")
+    save_csv(demos, tmp_path / "all_good.csv", labels=[1, 1, 1, 1])
+    with pytest.raises(ValueError, match=r"no failure \(label 0\)"):
+        cj.load_labelled(tmp_path / "all_good.csv")
+    save_csv(demos, tmp_path / "odd.csv", labels=[1, 0, "maybe", 1])
+    with pytest.raises(ValueError, match="neither success nor failure"):
+        cj.load_labelled(tmp_path / "odd.csv")

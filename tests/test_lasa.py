@@ -141,6 +141,11 @@ def test_train_test_split(data):
     assert not set(train.success_ids) & set(test.success_ids) and not set(train.near_miss_ids) & set(test.near_miss_ids)
     keep = np.isin(data.success_ids, train.success_ids)
     np.testing.assert_array_equal(np.asarray(train.success.x), np.asarray(data.success.x)[keep])
+    # the Demos carry the ids through the split
+    for part in (data, train, test):
+        np.testing.assert_array_equal(part.success.ids, part.success_ids)
+        np.testing.assert_array_equal(part.near_miss.ids, part.near_miss_ids)
+    assert train.success.num_demonstrations == 2 and test.near_miss.num_demonstrations == 5
 
 
 def test_train_test_split_pooled():
@@ -150,6 +155,16 @@ def test_train_test_split_pooled():
         assert np.sum(train.success_ids // 7 == shape_index) == 2
         assert np.sum(test.success_ids // 7 == shape_index) == 5
     assert not set(train.success_ids) & set(test.success_ids)
+    np.testing.assert_array_equal(train.success.ids, train.success_ids)
+
+
+def test_a_single_shape_splits_as_it_did_before_files_could_be_split(data):
+    from cflow_jax.data.split import train_demo_ids
+
+    for k in range(3):  # the ids // 7 grouping of one shape is one group: the same draw as no grouping
+        train, _ = train_test_split(data, jax.random.PRNGKey(k))
+        expected = train_demo_ids(data.success_ids, jax.random.PRNGKey(k), 0.3, groups=data.success_ids // 7)
+        np.testing.assert_array_equal(np.unique(train.success_ids), expected)
 
 
 # --------------------------------------------------------------------------- velocities

@@ -1,76 +1,39 @@
 """Saving and loading keyframe demonstrations: ``.npz`` (exact, compact) and CSV (long format).
 
-NPZ layout: ``x`` (R, T_max, D) padded keyframes (padding zero), ``lengths`` (R,) int32 and,
-when given, ``labels``, ``demo_ids`` and ``groups`` (R,) per-sequence values (numbers or
-strings; no pickled objects).
+The layouts are ``cflow_jax.data.demo_files``'s. Every loader returns Demos that carry
+their demonstration ids (``Demos.ids``): the file's ``group`` column, or without one its
+``demo_id`` (every sequence its own demonstration); the savers write ``Demos.ids`` as the
+group column unless ``groups`` are given, so a round trip keeps them.
 
-CSV layout: one row per keyframe with the columns ``demo_id, keyframe, <D feature columns>``
-and optional ``label`` and ``group`` columns (one value per sequence, repeated on its rows).
-Header names of these columns are recognised whatever their case and with a plural s
-(``Label``, ``labels``, ``LABEL``, ``Demo_ID``, ``groups``...); every other column is a
-feature. The rows of one ``demo_id`` form one sequence, ordered by ``keyframe`` (gaps are
-allowed, repeats are not); sequences come back in the order in which their ``demo_id``
-first appears in the file. Floats are written with ``repr`` so a round trip preserves every
-bit of float32 and float64 values.
-
-``read_demos(path)`` reads either format into a ``DemoTable`` (demos, demo_ids, labels,
-groups).
+* ``load_npz`` / ``load_csv``: Demos and the per-sequence labels (and, for CSV, demo_ids).
+* ``read_demos(path)``: either format into a ``DemoTable`` (demos, demo_ids, labels, groups).
+* ``load_labelled(path)``: a file of labelled executions as the ``LasaKeyframes`` that
+  ``cj.datasets.lasa_keyframes`` returns (successes, failures, their ids), ready for
+  ``cj.datasets.train_test_split``, ``cj.fit`` and ``cj.fit_monitor``.
 """
 
 from __future__ import annotations
 
-import csv
 import os
 from typing import NamedTuple, Sequence
 
 import jax.numpy as jnp
 import numpy as np
 
-from cflow_jax.data.demos import as_demos
-from cflow_jax.data.demos import Demos, default_float_dtype
+from cflow_jax.data.demo_files import DemoArrays, read_arrays, success_labels, write_csv, write_npz
+from cflow_jax.data.demos import Demos, as_demos, default_float_dtype
+from cflow_jax.data.lasa import LasaKeyframes
 
-__all__ = ["save_npz", "load_npz", "save_csv", "load_csv", "read_demos", "DemoTable"]
-
-_ID_COLUMN = "demo_id"
-_KEYFRAME_COLUMN = "keyframe"
-_LABEL_COLUMN = "label"
-_GROUP_COLUMN = "group"
-_RESERVED = (_ID_COLUMN, _KEYFRAME_COLUMN, _LABEL_COLUMN, _GROUP_COLUMN)
+__all__ = ["save_npz", "load_npz", "save_csv", "load_csv", "read_demos", "load_labelled", "to_table", "DemoTable"]
 
 
 class DemoTable(NamedTuple):
-    """A demonstration file's contents. demos: R sequences; demo_ids: (R,); labels, groups: (R,) or None."""
+    """A demonstration file's contents. demos: R sequences (with ids); demo_ids: (R,); labels, groups: (R,) or None."""
 
     demos: Demos
     demo_ids: np.ndarray
     labels: np.ndarray | None
     groups: np.ndarray | None
-
-
-def _role(name: str) -> str | None:
-    """The reserved column a header name spells (case, plural s, '-' or ' ' for '_'), or None."""
-    key = name.strip().lower().replace("-", "_").replace(" ", "_")
-    for role in _RESERVED:
-        if key in (role, role + "s"):
-            return role
-    return None
-
-
-# ----------------------------------------------------------------------------- helpers
-
-
-def _per_sequence(values, num_sequences: int, what: str) -> np.ndarray | None:
-    """(R,) numpy array of per-sequence values (numbers or str), or None."""
-    if values is None:
-        return None
-    arr = np.asarray(values)
-    if arr.dtype == object:
-        arr = arr.astype(str)
-    if arr.shape != (num_sequences,):
-        raise ValueError(f"{what} must have one entry per sequence, shape ({num_sequences},); got shape {arr.shape}")
-    if arr.dtype.kind not in "biufU":
-        raise ValueError(f"{what} must be numbers or strings; got dtype {arr.dtype}")
-    return arr
 
 
 def _padded_numpy(demos: Demos) -> tuple[np.ndarray, np.ndarray]:
@@ -82,72 +45,34 @@ def _padded_numpy(demos: Demos) -> tuple[np.ndarray, np.ndarray]:
     return x, lengths
 
 
-def _make_demos(x: np.ndarray, lengths: np.ndarray) -> Demos:
-    """Demos from padded numpy arrays in the default float dtype (padding zeroed)."""
-    x = np.array(x, dtype=np.result_type(x.dtype, np.float32))
-    x[np.arange(x.shape[1])[None, :] >= lengths[:, None]] = 0
-    x = x.astype(default_float_dtype(), copy=False)
-    return as_demos(Demos(x=jnp.asarray(x), lengths=jnp.asarray(lengths.astype(np.int32))))
+def to_table(arrays: DemoArrays) -> DemoTable:
+    """The DemoTable of a file read by ``demo_files.read_arrays``: Demos in the default float dtype, with ids."""
+    x = np.asarray(arrays.x).astype(default_float_dtype(), copy=False)
+    demos = Demos(x=jnp.asarray(x), lengths=jnp.asarray(arrays.lengths.astype(np.int32)), ids=arrays.ids)
+    return DemoTable(as_demos(demos), arrays.demo_ids, arrays.labels, arrays.groups)
 
 
-def _parse_column(values: list[str], name: str, kinds=(int, float, str)):
-    """Parses string cells to an int, float or str numpy array (the first kind that fits all)."""
-    for kind in kinds:
-        try:
-            if kind is int:
-                return np.array([int(v) for v in values], dtype=np.int64)
-            if kind is float:
-                return np.array([float(v) for v in values], dtype=np.float64)
-            return np.array(values, dtype=str)
-        except ValueError:
-            continue
-    raise ValueError(f"column {name!r} has values that are not {' or '.join(k.__name__ for k in kinds)}")
+def read_demos(path, kind: str | None = None) -> DemoTable:
+    """Reads a ``.npz`` or ``.csv`` demonstration file (layouts: ``cflow_jax.data.demo_files``;
+    kind "npz" or "csv", default by the suffix)."""
+    return to_table(read_arrays(path, kind))
 
 
-# ----------------------------------------------------------------------------- NPZ
+def _groups(demos: Demos, groups):
+    return demos.ids if groups is None else groups
 
 
 def save_npz(demos: Demos, path, labels=None, demo_ids=None, groups=None) -> None:
     """Writes padded ``x`` (R, T_max, D), ``lengths`` (R,) and optional per-sequence ``labels``,
-    ``demo_ids`` and ``groups`` (R,) to ``path``."""
+    ``demo_ids`` and ``groups`` (R,) to ``path`` (groups default: ``demos.ids``)."""
     x, lengths = _padded_numpy(demos)
-    arrays = {"x": x, "lengths": lengths}
-    for name, values in (("labels", labels), ("demo_ids", demo_ids), ("groups", groups)):
-        values = _per_sequence(values, x.shape[0], name)
-        if values is not None:
-            arrays[name] = values
-    with open(path, "wb") as f:  # an open file keeps numpy from appending '.npz'
-        np.savez(f, **arrays)
+    write_npz(path, x, lengths, labels=labels, demo_ids=demo_ids, groups=_groups(demos, groups))
 
 
 def load_npz(path) -> tuple[Demos, np.ndarray | None]:
-    """Reads a file written by :func:`save_npz`: returns (Demos, labels (R,) or None)."""
-    table = _read_npz(path)
+    """Reads a file written by :func:`save_npz`: returns (Demos with ids, labels (R,) or None)."""
+    table = read_demos(path, "npz")
     return table.demos, table.labels
-
-
-def _read_npz(path) -> DemoTable:
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no such demonstration file: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            contents = {k: data[k] for k in data.files}
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{path} is not a readable .npz file: {e}") from None
-    missing = [k for k in ("x", "lengths") if k not in contents]
-    if missing:
-        raise ValueError(f"{path} lacks the arrays {missing}; found {sorted(contents)}")
-    x, lengths = contents["x"], contents["lengths"]
-    if x.ndim != 3 or lengths.shape != (x.shape[0],):
-        raise ValueError(f"{path}: x must be (R, T_max, D) and lengths (R,); got {x.shape} and {lengths.shape}")
-    if x.dtype.kind not in "iuf" or lengths.dtype.kind not in "iu":
-        raise ValueError(f"{path}: x must be numeric and lengths integer; got {x.dtype} and {lengths.dtype}")
-    extra = {name: _per_sequence(contents.get(name), x.shape[0], f"{path}: {name}") for name in ("labels", "demo_ids", "groups")}
-    ids = extra["demo_ids"] if extra["demo_ids"] is not None else np.arange(x.shape[0])
-    return DemoTable(_make_demos(x, lengths), ids, extra["labels"], extra["groups"])
-
-
-# ----------------------------------------------------------------------------- CSV
 
 
 def save_csv(demos: Demos, path, labels=None, demo_ids=None, feature_names: Sequence[str] | None = None, groups=None) -> None:
@@ -156,149 +81,41 @@ def save_csv(demos: Demos, path, labels=None, demo_ids=None, feature_names: Sequ
     demos: R sequences of D features; labels: optional (R,) per-sequence labels;
     demo_ids: optional (R,) distinct ids (default 0..R-1); feature_names: optional D column
     names (default ``f0..f{D-1}``); groups: optional (R,) demonstration of each sequence
-    (sequences of one group are held out together when a monitor is cross-fitted).
+    (default ``demos.ids``; sequences of one group are held out together).
     """
     x, lengths = _padded_numpy(demos)
-    num_sequences, _, num_features = x.shape
-    if feature_names is None:
-        feature_names = [f"f{d}" for d in range(num_features)]
-    feature_names = [str(n) for n in feature_names]
-    if len(feature_names) != num_features:
-        raise ValueError(f"feature_names must give {num_features} names; got {len(feature_names)}")
-    clash = [n for n in feature_names if _role(n) is not None]
-    if clash or len(set(feature_names)) != len(feature_names):
-        raise ValueError(f"feature_names must be distinct and not in {_RESERVED}; got {feature_names}")
-    if demo_ids is None:
-        demo_ids = np.arange(num_sequences)
-    demo_ids = _per_sequence(demo_ids, num_sequences, "demo_ids")
-    if len(set(demo_ids.tolist())) != num_sequences:
-        raise ValueError("demo_ids must be distinct: each sequence needs its own id")
-    labels = _per_sequence(labels, num_sequences, "labels")
-    groups = _per_sequence(groups, num_sequences, "groups")
-    extra = [(n, v) for n, v in ((_LABEL_COLUMN, labels), (_GROUP_COLUMN, groups)) if v is not None]
-
-    header = [_ID_COLUMN, _KEYFRAME_COLUMN, *feature_names, *(n for n, _ in extra)]
-    with open(path, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(header)
-        for r in range(num_sequences):
-            for t in range(int(lengths[r])):
-                row = [str(demo_ids[r].item()), str(t)] + [repr(float(v)) for v in x[r, t]]
-                writer.writerow(row + [str(v[r].item()) for _, v in extra])
+    write_csv(path, x, lengths, labels=labels, demo_ids=demo_ids, feature_names=feature_names, groups=_groups(demos, groups))
 
 
 def load_csv(path) -> tuple[Demos, np.ndarray, np.ndarray | None]:
-    """Reads a long-format CSV: returns (Demos, demo_ids (R,), labels (R,) or None).
+    """Reads a long-format CSV: returns (Demos with ids, demo_ids (R,), labels (R,) or None).
 
     Every column other than ``demo_id``, ``keyframe``, ``label`` and ``group`` (in any of
-    their spellings, see the module docstring) is a feature, in header order. demo_ids and
-    labels are int arrays when all values are integers, else float (labels only) or str.
+    their spellings, see ``cflow_jax.data.demo_files``) is a feature, in header order.
+    demo_ids and labels are int arrays when all values are integers, else float (labels
+    only) or str. ``demos.ids`` is the group column, else the demo_ids.
     """
-    table = _read_csv(path)
+    table = read_demos(path, "csv")
     return table.demos, table.demo_ids, table.labels
 
 
-def read_demos(path) -> DemoTable:
-    """Reads a ``.npz`` or ``.csv`` demonstration file (see the module docstring)."""
-    suffix = os.path.splitext(os.fspath(path))[1].lower()
-    if suffix == ".npz":
-        return _read_npz(path)
-    if suffix == ".csv":
-        return _read_csv(path)
-    raise ValueError(f"{path}: demonstrations must be in a .npz or .csv file")
+def load_labelled(path) -> LasaKeyframes:
+    """A ``.csv`` or ``.npz`` file of labelled executions as ``cj.datasets.lasa_keyframes`` gives LASA.
 
-
-def _header_roles(path, header: list[str]) -> dict:
-    """{role: column index} of the reserved columns; raises on a role given twice."""
-    roles: dict = {}
-    for i, name in enumerate(header):
-        role = _role(name)
-        if role is None:
-            continue
-        if role in roles:
-            raise ValueError(f"{path}: columns {header[roles[role]]!r} and {name!r} both name the {role} column")
-        roles[role] = i
-    missing = [c for c in (_ID_COLUMN, _KEYFRAME_COLUMN) if c not in roles]
-    if missing:
-        raise ValueError(f"{path}: missing column(s) {missing}; the header is {header}")
-    return roles
-
-
-def _per_demo_column(path, cells: list[str], row_group: np.ndarray, unique_ids: list, what: str) -> np.ndarray:
-    """One value per demo from a column repeated on its rows (all rows of a demo must agree)."""
-    per_demo = []
-    for g, demo_id in enumerate(unique_ids):
-        seen = {cells[i] for i in np.flatnonzero(row_group == g)}
-        if len(seen) != 1:
-            raise ValueError(f"{path}: demo_id {demo_id!r} has different {what}s {sorted(seen)} on its rows")
-        per_demo.append(seen.pop())
-    return _parse_column(per_demo, what)
-
-
-def _read_csv(path) -> DemoTable:
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no such demonstration file: {path}")
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    rows = [row for row in rows if any(cell.strip() for cell in row)]
-    if not rows:
-        raise ValueError(f"{path} is empty: expected a header row {_ID_COLUMN},{_KEYFRAME_COLUMN},f0,...")
-    header = [h.strip() for h in rows[0]]
-    if len(set(header)) != len(header):
-        raise ValueError(f"{path}: the header repeats a column name: {header}")
-    roles = _header_roles(path, header)
-    feature_columns = [i for i in range(len(header)) if i not in roles.values()]
-    if not feature_columns:
-        raise ValueError(f"{path}: no feature columns besides {_RESERVED}; the header is {header}")
-    body = rows[1:]
-    if not body:
-        raise ValueError(f"{path} has a header but no keyframe rows")
-    for line, row in enumerate(body, start=2):
-        if len(row) != len(header):
-            raise ValueError(f"{path}, line {line}: {len(row)} fields, but the header has {len(header)}")
-
-    ids = [row[roles[_ID_COLUMN]].strip() for row in body]
-    ids_parsed = _parse_column(ids, _ID_COLUMN, kinds=(int, str))
-    keyframe_col = roles[_KEYFRAME_COLUMN]
-    keyframes = np.empty(len(body), dtype=np.int64)
-    values = np.empty((len(body), len(feature_columns)), dtype=np.float64)
-    for k, (line, row) in enumerate(zip(range(2, len(body) + 2), body)):
-        try:
-            keyframes[k] = int(row[keyframe_col])
-        except ValueError:
-            raise ValueError(f"{path}, line {line}: keyframe {row[keyframe_col]!r} is not an integer") from None
-        for j, c in enumerate(feature_columns):
-            try:
-                values[k, j] = float(row[c])
-            except ValueError:
-                raise ValueError(f"{path}, line {line}: column {header[c]!r} value {row[c]!r} is not numeric") from None
-            if not np.isfinite(values[k, j]):
-                raise ValueError(
-                    f"{path}, line {line}: column {header[c]!r} is {row[c]!r} (NaN or inf): remove or impute it"
-                )
-
-    # group rows by demo id, in order of first appearance
-    unique_ids, first = np.unique(ids_parsed, return_index=True)
-    unique_ids = unique_ids[np.argsort(first)]
-    group = {v: g for g, v in enumerate(unique_ids.tolist())}
-    row_group = np.array([group[v] for v in ids_parsed.tolist()])
-    sequences = []
-    for g, demo_id in enumerate(unique_ids.tolist()):
-        rows_g = np.flatnonzero(row_group == g)
-        kf = keyframes[rows_g]
-        uniq, counts = np.unique(kf, return_counts=True)
-        if np.any(counts > 1):
-            raise ValueError(f"{path}: demo_id {demo_id!r} repeats keyframe index {int(uniq[counts > 1][0])}")
-        sequences.append(values[rows_g[np.argsort(kf)]])
-
-    per_demo = {}
-    for role in (_LABEL_COLUMN, _GROUP_COLUMN):
-        if role in roles:
-            cells = [row[roles[role]].strip() for row in body]
-            per_demo[role] = _per_demo_column(path, cells, row_group, unique_ids.tolist(), role)
-
-    lengths = np.array([len(s) for s in sequences], dtype=np.int32)
-    x = np.zeros((len(sequences), int(lengths.max()), len(feature_columns)), dtype=np.float64)
-    for r, s in enumerate(sequences):
-        x[r, : len(s)] = s
-    return DemoTable(_make_demos(x, lengths), unique_ids, per_demo.get(_LABEL_COLUMN), per_demo.get(_GROUP_COLUMN))
+    The file needs a label column (1 / 0, true / false, success / failure, ...) with at least
+    one success and one failure. Returns LasaKeyframes(success, near_miss, success_ids,
+    near_miss_ids, shape): the label-1 and the label-0 sequences as Demos that carry their
+    demonstration ids (the group column, else each sequence's demo_id), those ids, and the
+    file's name without its suffix as ``shape``.
+    """
+    table = read_demos(path)
+    if table.labels is None:
+        raise ValueError(f"{path} has no label column: label every sequence 1 (success) or 0 (failure), "
+                         "or read unlabelled demos with cj.load_csv / cj.load_npz")
+    success = success_labels(table.labels, path)
+    for wanted, name in ((True, "success (label 1)"), (False, "failure (label 0)")):
+        if not np.any(success == wanted):
+            raise ValueError(f"{path} has no {name} sequence: a labelled file needs both kinds")
+    pos, neg = table.demos[np.flatnonzero(success)], table.demos[np.flatnonzero(~success)]
+    name = os.path.splitext(os.path.basename(os.fspath(path)))[0]
+    return LasaKeyframes(success=pos, near_miss=neg, success_ids=pos.ids, near_miss_ids=neg.ids, shape=name)

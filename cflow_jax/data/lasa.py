@@ -137,9 +137,12 @@ def lasa_time_steps(shape: str) -> np.ndarray:
 class LasaKeyframes(NamedTuple):
     """Success and near-miss keyframe sequences of one or several LASA shapes.
 
-    success: Demos (R, max_keyframes, 4); near_miss: Demos (R_nm, max_keyframes, 4).
+    success: Demos (R, max_keyframes, 4); near_miss: Demos (R_nm, max_keyframes, 4); both
+        carry their demonstration ids (``Demos.ids``).
     success_ids: (R,) int demo id of every success sequence; near_miss_ids: (R_nm,) likewise.
-    shape: the shape name, or the tuple of pooled names (id // 7 indexes it).
+    shape: the shape name, or the tuple of pooled names (id // 7 indexes it). Own labelled
+        executions come in the same container (``cj.load_labelled``: ids from the file,
+        ``shape`` the file's name).
     """
 
     success: Demos
@@ -260,12 +263,13 @@ def lasa_keyframes(
         near_miss_seqs.append((near_miss_x, counts_n.reshape(-1)))
         ids.append(np.repeat(position * LASA_NUM_DEMOS + np.arange(LASA_NUM_DEMOS), sequences_per_demo))
 
+    all_ids = np.concatenate(ids).astype(np.int64)
+
     def to_demos(parts) -> Demos:
         x = np.concatenate([p[0] for p in parts]).astype(default_float_dtype())
         lengths = np.concatenate([p[1] for p in parts]).astype(np.int32)
-        return Demos(x=jnp.asarray(x), lengths=jnp.asarray(lengths))
+        return Demos(x=jnp.asarray(x), lengths=jnp.asarray(lengths), ids=all_ids)
 
-    all_ids = np.concatenate(ids).astype(np.int64)
     return LasaKeyframes(
         success=to_demos(success),
         near_miss=to_demos(near_miss_seqs),
@@ -277,8 +281,19 @@ def lasa_keyframes(
 
 def train_test_split(data: LasaKeyframes, key, train_fraction: float = 0.3) -> tuple[LasaKeyframes, LasaKeyframes]:
     """Splits success and NM sequences by demonstration: round(0.3 * 7) = 2 of the 7 demos of
-    every shape train, the other 5 test; a demo's success and NM sequences go to one side."""
-    train_ids = train_demo_ids(data.success_ids, key, train_fraction, groups=data.success_ids // LASA_NUM_DEMOS)
+    every shape train, the other 5 test; a demo's success and NM sequences go to one side.
+
+    Own labelled executions (``cj.load_labelled``): round(train_fraction * n) of the n
+    demonstrations with a success train; failures of demonstrations without one are split
+    the same way among themselves."""
+    pooled = not isinstance(data.shape, str) and len(data.shape) > 1
+    train_ids = train_demo_ids(data.success_ids, key, train_fraction, groups=data.success_ids // LASA_NUM_DEMOS if pooled else None)
+    failures_only = np.setdiff1d(data.near_miss_ids, data.success_ids)
+    if failures_only.size:
+        try:
+            train_ids = np.union1d(train_ids, train_demo_ids(failures_only, jax.random.fold_in(key, 1), train_fraction))
+        except ValueError as e:
+            raise ValueError(f"splitting the {failures_only.size} demonstrations that only have failures: {e}") from None
 
     def subset(in_train: bool) -> LasaKeyframes:
         s = np.isin(data.success_ids, train_ids) == in_train
