@@ -60,6 +60,7 @@ _NAMES = {
     "emission_parameters": "cflow_jax.parameters",
     "FitError": "cflow_jax._validation",
     "FewDemonstrationsWarning": "cflow_jax._validation",
+    "MoreStatesThanKeyframesWarning": "cflow_jax._validation",
 }
 # public submodules
 _MODULES = ("datasets", "metrics")
@@ -110,7 +111,7 @@ sys.modules[__name__].__class__ = _Package
 
 if TYPE_CHECKING:  # for static analysis and editors; at run time the names load lazily
     from cflow_jax import datasets, metrics
-    from cflow_jax._validation import FewDemonstrationsWarning, FitError
+    from cflow_jax._validation import FewDemonstrationsWarning, FitError, MoreStatesThanKeyframesWarning
     from cflow_jax.checkpoint import load, save
     from cflow_jax.data.demos import Demos
     from cflow_jax.data.io import load_csv, load_labelled, load_npz, save_csv, save_npz

@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 
 from cflow_jax.data.checks import _is_array, check_sequences, is_integer  # noqa: F401 (re-exported)
-from cflow_jax.data.demos import Demos, as_demos  # noqa: F401 (re-exported)
+from cflow_jax.data.demos import Demos, as_demos, check_ids  # noqa: F401 (re-exported)
 
 
 def check_int(value, name: str, minimum: int | None = None) -> int:
@@ -58,6 +58,41 @@ def check_num_states(num_states: int, demos=None) -> None:
                 f"num_states={num_states} is larger than the {total} keyframes in the training data: "
                 "use fewer states or more demonstrations"
             )
+
+
+class MoreStatesThanKeyframesWarning(UserWarning):
+    """A model with more hidden states than the longest training sequence has keyframes."""
+
+
+def warn_states_beyond_keyframes(num_states: int, demos) -> None:
+    """Warns when num_states exceeds every training sequence's number of keyframes.
+
+    Not an error: the thesis' own grid (K up to 9 on LASA draws of 5 to 8 keyframes) does
+    it, and demonstrations that pass different states can use more states together than
+    any one of them visits. But no sequence can then pass through every state, and with
+    demonstrations that all go one way the extra states are fitted on scraps."""
+    longest = int(np.max(np.asarray(demos.lengths)))
+    if num_states > longest:
+        warnings.warn(
+            f"num_states={num_states} is more than the {longest} keyframes of the longest training sequence: no "
+            "sequence passes through every state (a Viterbi path of a new one visits at most its own length), so "
+            "unless the demonstrations pass different states, the extra states are fitted on few keyframes; use "
+            f"num_states <= {longest} for demonstrations that all go one way",
+            MoreStatesThanKeyframesWarning,
+            stacklevel=3,
+        )
+
+
+def demo_groups(groups, demos) -> np.ndarray | None:
+    """The demonstration id of every sequence: ``groups`` (R,) when given, else ``demos.ids`` (or None)."""
+    if groups is None:
+        return demos.ids
+    return check_ids(groups, len(demos), "groups")
+
+
+def fit_key(model):
+    """The key ``cj.fit`` recorded in ``model.info`` (PRNGKey data), or None."""
+    return getattr(getattr(model, "info", None), "key", None)
 
 
 def check_feature_dim(model_dim: int, demos) -> None:

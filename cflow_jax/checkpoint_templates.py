@@ -32,7 +32,7 @@ def _capacity_template(capacity_info, dtype):
     )
 
 
-def _template_model(config: HMMConfig, num_features: int, dtype, with_info: bool, capacity_info=None) -> HMM:
+def _template_model(config: HMMConfig, num_features: int, dtype, with_info: bool, capacity_info=None, fit_key=None) -> HMM:
     k = config.num_states
     steps = 2
 
@@ -50,6 +50,7 @@ def _template_model(config: HMMConfig, num_features: int, dtype, with_info: bool
                 jax.ShapeDtypeStruct((config.max_iters,), dtype),
                 jax.ShapeDtypeStruct((), jnp.bool_),
                 _capacity_template(capacity_info, dtype),
+                None if fit_key is None else jax.ShapeDtypeStruct(tuple(fit_key), jnp.uint32),
             )
         )
     return model
@@ -72,7 +73,8 @@ def template(meta: dict):
     d, dtype = int(meta["num_features"]), jax.dtypes.canonicalize_dtype(np.dtype(meta["dtype"]))
     kind = meta["kind"]
     if kind == "model":
-        return _template_model(config, d, dtype, bool(meta["with_info"]), meta.get("capacity_info"))
+        # "fit_key": the shape of the fit's key in FitInfo (checkpoints saved before it have none)
+        return _template_model(config, d, dtype, bool(meta["with_info"]), meta.get("capacity_info"), meta.get("fit_key"))
     if kind == "sweep":
         return _template_sweep(config, d, dtype, meta["num_states"], meta["seeds"], bool(meta["held_out"]), meta.get("capacity_info"))
     if kind == "fit_state":
@@ -100,6 +102,9 @@ def describe(obj) -> dict:
     selection = getattr(model.info, "capacity", None)
     if selection is not None:
         meta["capacity_info"] = [int(np.shape(selection.held_out)[-1]), int(selection.num_folds)]
+    key = getattr(model.info, "key", None)
+    if key is not None and meta["kind"] == "model":
+        meta["fit_key"] = list(np.shape(key))
     meta.update(
         config=config_to_json(model.config),
         num_features=int(model.shift.shape[-1]),

@@ -34,12 +34,15 @@ class FitInfo:
         iteration (in the data's units), NaN after the last iteration.
     converged: () bool, True if the fit stopped on the convergence criterion, False if on the cap.
     capacity: how ``capacity="auto"`` chose the flow's capacity (``capacity.CapacitySelection``), or None.
+    key: the key ``cj.fit`` was given, as PRNGKey data ((2,) uint32 for an int seed), or None;
+        a monitor's cross-fitting refits with it (``cj.fit_monitor``'s default key).
     """
 
     iterations: Array
     trace: Array
     converged: Array
     capacity: Any = None
+    key: Any = None
 
 
 @struct.dataclass

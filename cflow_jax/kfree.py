@@ -171,6 +171,8 @@ def fit_kfree_monitor(
     if combine == AUTO:
         combine = default_combine(next(iter(by_k.values())))
     positives = as_demos(positives)
+    if groups is None:
+        groups = monitor_crossfit.groups_from_ids(positives, negatives)
     if cross_fit == "auto":
         cross_fit = _auto_cross_fit(groups)
     fold_models = {}

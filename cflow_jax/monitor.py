@@ -85,14 +85,19 @@ def fit_monitor(
     features: "1d" (threshold on the thesis score f_1 + f_2) or "2d" (logistic regression
         on every feature of ``feature_set``).
     cross_fit: score the training sequences out of fold (``cflow_jax.monitor_crossfit``).
-        "auto" (default): cross-fit when ``groups`` are given and name at least two
-        demonstrations, else in-sample.
+        "auto" (default): cross-fit when the demonstration ids (``groups``, or the Demos'
+        own) name at least two positive demonstrations, else in-sample.
     groups: (pos_ids, neg_ids), the demonstration id of every positive / negative sequence
-        (required with cross_fit; neg_ids may be None when negatives="reversed").
+        (neg_ids may be None when negatives="reversed"). Default: the Demos' own ids
+        (``Demos.ids``, set by every loader and by ``cj.datasets.lasa_keyframes``); a
+        negative whose id a positive has is held out with it (LASA's near-misses are drawn
+        from the same demonstrations as its successes), negatives without ids are held out
+        with none. Without any ids, cross-fitting needs ``groups``.
     num_folds: folds over the distinct positive demo ids (default: one per id, i.e.
         leave-one-demo-out); ids are dealt to folds round robin in sorted order.
-    key: PRNGKey of every refit (default PRNGKey(0), ``cj.fit``'s default): use the key
-        the model itself was fitted with so that refits differ from it only in their data.
+    key: PRNGKey (or int seed) of every refit; default: the key the model was fitted with
+        (``model.info.key``, recorded by ``cj.fit``; PRNGKey(0) for a model without one), so
+        that refits differ from it only in their data.
     refit_config: config of the refits (default ``model.config``).
     l2: L2 penalty of the "2d" classifier.
     feature_set: "thesis" (2 features), "predictive" (5), "goal" (3), "goal_dims" (2 + D),

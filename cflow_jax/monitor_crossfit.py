@@ -14,9 +14,10 @@ from typing import NamedTuple
 import numpy as np
 
 from cflow_jax import training
+from cflow_jax._validation import as_demos
 from cflow_jax.monitoring_features import fit_reference, numpy_features
 
-__all__ = ["CrossFit", "assign_folds", "check_ids", "cross_fit", "fold_assignment", "resolve_groups"]
+__all__ = ["CrossFit", "assign_folds", "check_ids", "cross_fit", "fold_assignment", "groups_from_ids", "resolve_groups"]
 
 
 class CrossFit(NamedTuple):
@@ -48,6 +49,30 @@ def check_ids(ids, num: int, name: str) -> np.ndarray:
             "pass an array with the id of the demonstration every sequence was drawn from"
         )
     return ids
+
+
+def groups_from_ids(positives, negatives) -> tuple | None:
+    """(pos_ids, neg_ids) from the Demos' own ids (``Demos.ids``), or None when the positives carry none.
+
+    negatives "reversed": (pos_ids, None). Negatives without ids count as demonstrations no
+    positive has (never held out with one; every fold model scores them)."""
+    pos_ids = getattr(positives, "ids", None)
+    if pos_ids is None:
+        return None
+    if isinstance(negatives, str):
+        return pos_ids, None
+    negatives = as_demos(negatives)
+    return pos_ids, _unmatched_ids(pos_ids, len(negatives)) if negatives.ids is None else negatives.ids
+
+
+def _unmatched_ids(pos_ids: np.ndarray, num: int) -> np.ndarray:
+    """num distinct ids that none of pos_ids equals."""
+    if pos_ids.dtype.kind in "biuf":
+        return np.max(pos_ids.astype(np.float64)) + 1 + np.arange(num)
+    taken, prefix = {str(i) for i in pos_ids.tolist()}, "negative "
+    while any(t.startswith(prefix) for t in taken):
+        prefix = "_" + prefix
+    return np.array([f"{prefix}{i}" for i in range(num)])
 
 
 def resolve_groups(groups, num_pos: int, num_neg: int, reversed_mode: bool) -> tuple[np.ndarray, np.ndarray]:

@@ -17,7 +17,7 @@ import numpy as np
 
 from cflow_jax import metrics as _metrics
 from cflow_jax import monitor_crossfit
-from cflow_jax._validation import as_demos, as_key, check_feature_dim
+from cflow_jax._validation import as_demos, as_key, check_feature_dim, fit_key
 from cflow_jax.data.demos import Demos
 from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
 from cflow_jax.monitor_classifier import DEFAULT_L2, KINDS, fit_rule
@@ -113,8 +113,8 @@ def _auto_cross_fit(groups) -> bool:
     if len(np.unique(np.asarray(groups[0]))) >= 2:
         return True
     warnings.warn(
-        "groups name a single positive demonstration: cross-fitting needs two, so the monitor is "
-        "fitted on in-sample features (over-confident for flexible models)", stacklevel=3
+        "the demonstration ids (groups, or the Demos' ids) name a single positive demonstration: cross-fitting "
+        "needs two, so the monitor is fitted on in-sample features (over-confident for flexible models)", stacklevel=3
     )
     return False
 
@@ -129,6 +129,8 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         raise ValueError(f"predict_with must be one of {PREDICT_WITH}; got {predict_with!r}")
     positives = as_demos(positives)
     check_feature_dim(model.num_features, positives)
+    if groups is None:
+        groups = monitor_crossfit.groups_from_ids(positives, negatives)
     reversed_mode = isinstance(negatives, str)
     if reversed_mode:
         if negatives != "reversed":
@@ -163,7 +165,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         num_refits = 0
     else:
         pos_ids, neg_ids = monitor_crossfit.resolve_groups(groups, len(positives), len(negatives), reversed_mode)
-        key = as_key(key)
+        key = as_key(fit_key(model) if key is None else key)
         config = model.config if refit_config is None else refit_config
         cf = monitor_crossfit.cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, computed, fold_fitter)
         pos_f, neg_f = cf.pos_features, cf.neg_features

@@ -36,7 +36,7 @@ from cflow_jax import capacity
 from cflow_jax._memory_maps import release_if_crowded
 from cflow_jax._progress import progress_bar
 from cflow_jax._side_by_side import map_side_by_side
-from cflow_jax._validation import as_demos, check_feature_dim, check_num_states
+from cflow_jax._validation import as_demos, check_feature_dim, check_num_states, demo_groups, warn_states_beyond_keyframes
 from cflow_jax.data.demos import Demos
 from cflow_jax.em import _standardized, em_done, fit_standardizer, stopping_program
 from cflow_jax.emissions.base import HMMConfig
@@ -92,9 +92,11 @@ def sweep(
     devices: e.g. ``jax.devices()``: the members are split over these devices (a 1-D mesh,
         member count padded to a multiple of the device count). None: the default device.
     progress: a progress bar (EM runs in chunks between which the bar advances).
-    groups: (R,) demonstration ids for flow configs with capacity="auto": every member then
+    groups: (R,) demonstration id of every sequence (default ``demos.ids``), accepted for
+        every kind as by ``cj.fit``: with capacity="auto" (flow configs) every member
         chooses its capacity as ``cj.fit`` does (``cflow_jax.capacity``; one compiled member
-        program looped over members on CPU, members batched on accelerators; devices unused).
+        program looped over members on CPU, members batched on accelerators; devices unused);
+        the other kinds do not use it.
     strategy: "vmap" (all members as one batched program) or "loop" (the same program, one
         member per call, calls side by side on the CPU's cores); default ``default_strategy(cfg, devices)``: "loop" for flow
         kinds on CPU without devices, else "vmap". Both give the same members.
@@ -108,6 +110,8 @@ def sweep(
     warn_identical_seeds(cfg, seeds)
     for k in num_states:
         check_num_states(k, demos)
+    groups = demo_groups(groups, demos)
+    warn_states_beyond_keyframes(max(num_states), demos)
     strategy = default_strategy(cfg, devices) if strategy is None else strategy
     if strategy not in ("vmap", "loop"):
         raise ValueError(f"strategy must be 'vmap' or 'loop'; got {strategy!r}")
@@ -118,8 +122,6 @@ def sweep(
     config = cfg.replace(num_states=k_max)
     if cfg.chooses_capacity:
         return _auto_capacity_sweep(config, demos, num_states, seeds, held_out, groups, progress)
-    if groups is not None:
-        raise ValueError("groups is used only by capacity='auto' flow configs")
 
     shift, scale = fit_standardizer(demos)
     x = jnp.asarray(demos.x)

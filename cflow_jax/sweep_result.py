@@ -72,10 +72,11 @@ class SweepResult:
         """One member as an ordinary model with exactly ``num_states`` states (config.num_states = K).
 
         It scores, samples and saves like the model ``cj.fit`` returns for that K and
-        ``key=jax.random.PRNGKey(seed)``; a flow member's config names its own capacity
-        (capacity="fixed" at the level its emission carries, as ``cj.fit`` returns it).
+        ``key=jax.random.PRNGKey(seed)`` (its ``info.key``); a flow member's config names its
+        own capacity (capacity="fixed" at the level its emission carries, as ``cj.fit`` returns it).
         """
-        return _with_own_capacity(select_states(self.padded_model(num_states, seed), num_states))
+        model = _with_own_capacity(select_states(self.padded_model(num_states, seed), num_states))
+        return model.replace(info=model.info.replace(key=jax.random.PRNGKey(int(seed))))
 
     def best(self, by: str = "held_out") -> tuple[int, int]:
         """(num_states, seed) of the member with the highest mean log-likelihood.

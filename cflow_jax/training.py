@@ -19,7 +19,16 @@ import numpy as np
 from cflow_jax import checkpoint_io, em
 from cflow_jax._memory_maps import release_if_crowded
 from cflow_jax._progress import progress_bar
-from cflow_jax._validation import as_demos, as_key, check_fit_trace, check_num_states, is_integer, warn_few_demos
+from cflow_jax._validation import (
+    as_demos,
+    as_key,
+    check_fit_trace,
+    check_num_states,
+    demo_groups,
+    is_integer,
+    warn_few_demos,
+    warn_states_beyond_keyframes,
+)
 from cflow_jax.capacity import fit_auto_capacity
 from cflow_jax.data.demos import Demos
 from cflow_jax.emissions.base import HMMConfig
@@ -66,12 +75,18 @@ def fit(
     resume: continue from the EM state saved at ``checkpoint_path`` if there is one (it must
         come from the same config and data; ``key``/``init_model`` are then not used) and
         otherwise start afresh. A finished checkpoint returns its model at once.
-    groups: (R,) demonstration id of every sequence, used by ``capacity="auto"`` (flow
-        configs) to hold out whole demonstrations; default: every sequence its own demo.
-    Returns the fitted HMM; ``model.info`` holds iterations, the log-likelihood trace and
-    whether the criterion (not the cap) stopped it. Raises ``FitError`` (a ValueError) naming
+    groups: (R,) demonstration id of every sequence (default ``demos.ids``, which every
+        loader and ``cj.datasets.lasa_keyframes`` set; without ids every sequence is its own
+        demonstration). Accepted for every model kind: a flow with ``capacity="auto"`` holds
+        out whole demonstrations when it chooses its capacity; the kinds without a held-out
+        step (Gaussian HMM, GenHMM, capacity="fixed") do not use it.
+    Returns the fitted HMM; ``model.info`` holds iterations, the log-likelihood trace,
+    whether the criterion (not the cap) stopped it and the key (``FitInfo.key``, which a
+    monitor's refits reuse). Raises ``FitError`` (a ValueError) naming
     the iteration when the training log-likelihood became NaN or infinite. A fit from scratch
-    on fewer than two demonstrations warns (``FewDemonstrationsWarning``). With
+    on fewer than two demonstrations warns (``FewDemonstrationsWarning``), and so does one
+    with more states than the longest sequence has keyframes
+    (``MoreStatesThanKeyframesWarning``). With
     ``capacity="auto"`` the model's config is the chosen level (capacity="fixed") and
     ``model.info.capacity`` tells how it was chosen (``cflow_jax.capacity``); with
     ``init_model`` the capacity it carries is kept.
@@ -84,11 +99,13 @@ def fit(
         raise ValueError(f"checkpoint_every must be an integer >= 1; got {checkpoint_every!r}")
     demos = as_demos(demos)
     check_num_states(config.num_states, demos)
+    groups = demo_groups(groups, demos)
     freeze = em.validate_freeze(freeze)
     release_if_crowded()
     key = as_key(key)
     if init_model is None:
         warn_few_demos(len(demos))
+        warn_states_beyond_keyframes(config.num_states, demos)
     selection = None
     if config.chooses_capacity:
         if init_model is not None:
@@ -96,15 +113,20 @@ def fit(
         else:
             chosen = fit_auto_capacity(config, demos, key, groups=groups)
             if checkpoint_path is None and not freeze and not progress:
-                return check_fit_trace(chosen)
+                return _with_key(check_fit_trace(chosen), key)
             config, selection = chosen.config, chosen.info.capacity
-    elif groups is not None:
-        raise ValueError("groups is used only by capacity='auto' flow configs")
     if checkpoint_path is None:
         fitted = em.fit_checked(config, demos, key, init_model, freeze, progress)
     else:
         fitted = _checkpointed_fit(config, demos, key, init_model, freeze, progress, checkpoint_path, checkpoint_every, resume)
-    return fitted if selection is None else fitted.replace(info=fitted.info.replace(capacity=selection))
+    return _with_key(fitted if selection is None else fitted.replace(info=fitted.info.replace(capacity=selection)), key)
+
+
+def _with_key(model: HMM, key) -> HMM:
+    """The model with the fit's key in its FitInfo, as raw PRNGKey data."""
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return model.replace(info=model.info.replace(key=jnp.asarray(key)))
 
 
 def _checkpointed_fit(config: HMMConfig, demos: Demos, key, init_model, freeze: tuple, progress: bool, path, every, resume: bool) -> HMM:

@@ -127,8 +127,8 @@ def test_bad_capacity_input_says_what_to_pass(rng):
         cj.CFlowHMMConfig(num_states=3, capacity_levels=((2.0, 0.1, 1.0, 0.0),))
     with pytest.raises(ValueError, match="flow_gate"):
         cj.CFlowHMMConfig(num_states=3, base="standard", flow_gate=0.0)
-    with pytest.raises(ValueError, match="groups is used only"):
-        cj.fit(cj.GaussianHMMConfig(num_states=2), seqs, groups=[0, 1, 2])
+    with pytest.raises(ValueError, match="one demonstration id per sequence"):  # checked for every kind
+        cj.fit(cj.GaussianHMMConfig(num_states=2), seqs, groups=[0, 1])
     assert cj.CFlowHMMConfig(num_states=3).capacity_levels == DEFAULT_LEVELS
 
 

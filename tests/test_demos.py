@@ -50,7 +50,7 @@ def test_ids_travel_with_indexing_reversal_and_concatenation(rng):
     assert plain.ids is None and plain.num_demonstrations == 4 and plain[1:].ids is None
     with pytest.raises(ValueError, match="one batch carries demonstration ids"):
         d.concatenate(plain)
-    with pytest.raises(ValueError, match=r"every sequence, shape \(4,\)"):
+    with pytest.raises(ValueError, match=r"one demonstration id per sequence, shape \(4,\)"):
         cj.Demos.from_sequences(seqs, ids=[0, 1])
     with pytest.raises(ValueError, match="numbers or strings"):
         d.with_ids(np.array([1j, 2j, 3j, 4j]))

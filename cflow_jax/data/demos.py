@@ -45,7 +45,7 @@ def check_ids(ids, num_sequences: int, name: str = "ids") -> np.ndarray | None:
         arr = arr.astype(str)
     if arr.shape != (num_sequences,):
         raise ValueError(
-            f"{name} must give the demonstration id of every sequence, shape ({num_sequences},); got shape {arr.shape}"
+            f"{name} must give one demonstration id per sequence, shape ({num_sequences},); got shape {arr.shape}"
         )
     if arr.dtype.kind not in "biufU":
         raise ValueError(f"{name} must be numbers or strings; got dtype {arr.dtype}")
