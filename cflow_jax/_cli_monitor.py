@@ -4,8 +4,10 @@ Training sequences come from one labelled file (``--train``: label 1 = success, 
 failure) or from ``--positives`` and ``--negatives`` (a file or "reversed"). By default the
 monitor is cross-fitted: sequences are grouped by the file's ``group`` column or, without
 one, by their ``demo_id``, and each group's features come from a model refitted without
-it (``cj.fit_monitor(..., cross_fit=True)``). The test demos are printed with their
-demo_id, true label, verdict and margin (the monitor's decision value, >= 0 = success).
+it (``cj.fit_monitor(..., cross_fit=True)``), with the key the model was fitted with. The
+test demos are printed with their demo_id, true label, verdict, margin (the monitor's
+decision value, >= 0 = success) and every feature the decision is made on (``test_columns``).
+Every input file is read and checked before jax is imported.
 """
 
 from __future__ import annotations
@@ -13,6 +15,25 @@ from __future__ import annotations
 import numpy as np
 
 from cflow_jax._cli_files import read_table, success_labels
+
+
+def test_columns(ids, label, verdict, margin, names, features) -> list[tuple[str, list[str]]]:
+    """The printed table of the test demos: [(header, cells)], one row per demo."""
+    return [
+        ("demo_id", ids),
+        ("label", label),
+        ("verdict", ["success" if v else "failure" for v in verdict]),
+        ("margin", [f"{m:.3f}" for m in margin]),
+        *((name, [f"{v:.3f}" for v in features[:, j]]) for j, name in enumerate(names)),
+    ]
+
+
+def print_table(columns) -> None:
+    """Right-aligned columns, each as wide as its widest cell (at least 7)."""
+    widths = [max(7, len(head), *(len(c) for c in cells)) for head, cells in columns]
+    print(" ".join(f"{head:>{w}}" for (head, _), w in zip(columns, widths)))
+    for r in range(len(columns[0][1])):
+        print(" ".join(f"{cells[r]:>{w}}" for (_, cells), w in zip(columns, widths)))
 
 
 def _groups(table) -> np.ndarray:
@@ -52,19 +73,30 @@ def _training_sets(args):
     return positives.demos, negatives.demos, _groups(positives), neg_groups, f"{args.positives} vs {args.negatives}"
 
 
-def run_monitor(args, model) -> int:
+def _input_files(args) -> list[str]:
+    return [p for p in (args.train, args.positives, args.negatives, args.test) if p is not None and p != "reversed"]
+
+
+def run_monitor(args, load_model) -> int:
+    """The command; load_model() -> the goal model, called once every file has been checked."""
     import cflow_jax as cj
 
     if args.save:
         from cflow_jax._cli_files import check_out
 
         check_out(args.save, args.overwrite)  # before any work
+    for path in _input_files(args):
+        read_table(path)  # every file checked (and kept) before jax is imported
     positives, negatives, pos_groups, neg_groups, source = _training_sets(args)
     num_groups = len(np.unique(pos_groups))
     cross_fit = not args.no_cross_fit and num_groups >= 2
     if not args.no_cross_fit and not cross_fit:
         print("note: the positives form one demonstration group: the monitor is fitted in-sample (no cross-fitting)")
     test = read_table(args.test)
+    truth = None if test.labels is None else success_labels(test.labels, args.test)
+    model = load_model()
+    from cflow_jax.monitoring_features import feature_names
+
     try:
         mon = cj.fit_monitor(
             model,
@@ -75,11 +107,11 @@ def run_monitor(args, model) -> int:
             cross_fit=cross_fit,
             groups=(pos_groups, neg_groups) if cross_fit else None,
             num_folds=args.num_folds if cross_fit else None,
-            key=args.seed,
+            key=args.seed,  # None: the key the model was fitted with
         )
-        features = np.asarray(cj.monitor_features(model, test.demos), np.float64)
-        # What the monitor decides (a cross-fitted one decides on its fold models' mean features).
-        margin = np.asarray(mon.decision_function(test.demos), np.float64)
+        # What the monitor decides on (a cross-fitted one: its fold models' mean features).
+        features = np.asarray(mon.scoring_features(test.demos), np.float64)
+        margin = np.asarray(mon.decide(features), np.float64)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     verdict = margin >= 0
@@ -91,14 +123,10 @@ def run_monitor(args, model) -> int:
         cj.save(mon, args.save, overwrite=args.overwrite)
         print(f"monitor saved to {args.save} (cflow-jax score --monitor {args.save} --data FILE)")
 
-    truth = None if test.labels is None else success_labels(test.labels, args.test)
     ids = [str(i) for i in test.demo_ids.tolist()]
-    width = max(7, *(len(i) for i in ids))
-    print(f"{'demo_id':>{width}} {'label':>8} {'verdict':>8} {'margin':>8} {'loglik/kf':>10} {'log terminal':>13}")
-    for r, demo_id in enumerate(ids):
-        label = "-" if truth is None else ("success" if truth[r] else "failure")
-        print(f"{demo_id:>{width}} {label:>8} {'success' if verdict[r] else 'failure':>8} {margin[r]:>8.3f} "
-              f"{features[r, 0]:>10.3f} {features[r, 1]:>13.3f}")
+    label = ["-"] * len(ids) if truth is None else ["success" if t else "failure" for t in truth]
+    columns = test_columns(ids, label, verdict, margin, feature_names(mon.feature_set, model.num_features), features)
+    print_table(columns)
     if truth is not None:
         wrong = int(np.sum(truth != verdict))
         print(f"{wrong} of {len(ids)} misclassified; macro-F1 against the file's labels: {cj.metrics.macro_f1(truth, verdict):.3f}")

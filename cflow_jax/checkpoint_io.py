@@ -19,8 +19,11 @@ A checkpoint keeps the float dtype it was saved in; loading a float64 checkpoint
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
 import os
+import threading
 import warnings
 from pathlib import Path
 
@@ -47,7 +50,47 @@ def _read_arrays(directory: Path, names) -> dict:
     import orbax.checkpoint as ocp
 
     restore_args = {name: ocp.RestoreArgs(restore_type=np.ndarray) for name in names}
-    return ocp.PyTreeCheckpointer().restore(os.fspath(directory), args=ocp.args.PyTreeRestore(restore_args=restore_args))
+    with _reads_finish_before_their_loop_closes():
+        return ocp.PyTreeCheckpointer().restore(os.fspath(directory), args=ocp.args.PyTreeRestore(restore_args=restore_args))
+
+
+_RESTORE_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _reads_finish_before_their_loop_closes():
+    """Lets the reads of a failed restore finish before orbax closes their event loop.
+
+    orbax runs a restore in a fresh asyncio loop (``asyncio_utils._run_sync_via_new_loop``)
+    and closes it as soon as the first read fails (a truncated file), while tensorstore still
+    completes the other reads and calls back into the closed loop from its own threads:
+    "RuntimeError: Event loop is closed" tracebacks printed after our clear error. Here the
+    loop first waits for its pending tasks (on success there are none)."""
+    from orbax.checkpoint._src import asyncio_utils
+
+    original = getattr(asyncio_utils, "_run_sync_via_new_loop", None)
+    if original is None:  # another orbax layout: nothing to mend
+        yield
+        return
+
+    def run_and_drain(coro):
+        loop = asyncio.new_event_loop()
+        try:
+            asyncio.set_event_loop(loop)
+            return loop.run_until_complete(coro)
+        finally:
+            pending = asyncio.all_tasks(loop)
+            if pending:
+                loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
+            asyncio.set_event_loop(None)
+            loop.close()
+
+    with _RESTORE_LOCK:
+        asyncio_utils._run_sync_via_new_loop = run_and_drain
+        try:
+            yield
+        finally:
+            asyncio_utils._run_sync_via_new_loop = original
 
 
 def _checkpoint_meta(path: Path) -> dict:

@@ -3,14 +3,17 @@
   cflow-jax experiment monitoring [--full] [--out DIR] [--resume]
   cflow-jax experiment multi-object [--full] [--out DIR] [--resume]
   cflow-jax experiment transfer [--full] [--out DIR] [--resume]
-  cflow-jax fit --data demos.npz|.csv --model cflow --num-states 5 --out MODEL_DIR
+  cflow-jax fit --data demos.npz|.csv [--model hmm] [--num-states 5] --out MODEL_DIR
   cflow-jax score --model MODEL_DIR --data demos.npz|.csv [--csv scores.csv]
   cflow-jax monitor --model MODEL_DIR --train labelled.csv --test test.csv
   cflow-jax monitor --model MODEL_DIR --positives pos.npz --negatives neg.npz|reversed --test test.npz
   cflow-jax demo      (a Gaussian HMM on an embedded example, in seconds)
 
 Files: .npz (cj.save_npz) or long-format .csv (demo_id, keyframe, features..., and optional
-label and group columns; cj.save_csv). A label is 1 (success) or 0 (failure).
+label and group columns; cj.save_csv). A label is 1 (success) or 0 (failure); the group names
+the demonstration a sequence was drawn from (default: its demo_id): whatever holds out
+demonstrations (a flow's capacity search, the monitor's cross-fitting) keeps a group together.
+`cflow-jax COMMAND --help` gives each command's options and defaults.
 """
 
 from __future__ import annotations
@@ -21,9 +24,27 @@ import functools
 import sys
 from pathlib import Path
 
+from cflow_jax.monitor_defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
+
 # The model kinds of cflow_jax.experiments.models, written out so that parsing the command
 # line imports nothing heavy (tests check that the two lists agree).
-MODEL_KINDS = ("hmm", "genhmm-2", "genhmm-5", "cflow", "cflow-fixed", "cflow-thesis", "cflow-mix")
+MODEL_KINDS = {
+    "hmm": "Gaussian HMM, full covariances: closed-form EM, the fastest; the one to monitor with",
+    "cflow": "C-FlowHMM: one RealNVP flow conditioned on the state, its capacity chosen on held-out "
+             "demonstrations (several times the Gaussian HMM's fit time); for densities",
+    "cflow-fixed": "C-FlowHMM at its config's own capacity (no search)",
+    "cflow-thesis": "the thesis' C-FlowHMM: standard-normal base, fixed capacity",
+    "cflow-mix": "C-FlowHMM with a 2-component Gaussian-mixture base per state (two clusters in one state)",
+    "genhmm-2": "GenHMM baseline: a mixture of 2 unconditional RealNVP flows per state",
+    "genhmm-5": "GenHMM baseline: a mixture of 5 flows per state",
+}
+DEFAULT_KIND = "hmm"
+WHICH_KIND = (
+    "Which kind: hmm (the default) to monitor executions: on LASA the C-FlowHMM ties it on every "
+    "near-miss family measured, at a higher cost; cflow when the density of new demonstrations "
+    "itself matters (it scored +0.20 nats per keyframe above the Gaussian HMM on held-out demos "
+    "of 10 shapes with 2 demos each) or demonstrations are many."
+)
 REFERENCE_KINDS = ("hmmlearn",)
 # The near-miss families of cflow_jax.data.near_miss, likewise (a test checks they agree).
 NEAR_MISS_FAMILIES = ("truncation", "end_offset", "detour", "time_warp")
@@ -94,28 +115,28 @@ def _fit(args) -> int:
     from cflow_jax._cli_files import check_out, read_table, success_labels
 
     check_out(args.out, args.overwrite)
-    table = read_table(args.data)
-    demos = table.demos
-    # Flow kinds choose their capacity on held-out demonstrations: the group column, else each demo_id.
-    groups = table.demo_ids if table.groups is None else table.groups
+    table = read_table(args.data)  # checked without jax
+    keep = None
     if table.labels is not None:
         success = success_labels(table.labels, args.data)
         if not success.any():
             raise SystemExit(f"error: {args.data} has a label column but no sequence with label 1 (success) to fit on")
-        demos = demos[np.flatnonzero(success)]
-        groups = np.asarray(groups)[np.flatnonzero(success)]
+        keep = np.flatnonzero(success)
         print(f"{args.data} is labelled: fitting on its {int(success.sum())} successes (label 1); "
               f"{int((~success).sum())} failures (label 0) left out")
 
     import cflow_jax as cj
     from cflow_jax.experiments.models import model_config
 
+    # The demos carry their demonstration ids (the group column, else each demo_id): a flow
+    # that chooses its capacity holds out whole demonstrations.
+    demos = table.demos if keep is None else table.demos[keep]
     cfg = model_config(args.model, args.num_states)
     if args.max_iters:
         cfg = cfg.replace(max_iters=args.max_iters)
     try:
         # A progress bar's host callback keeps jax from caching the EM program across runs.
-        model = cj.fit(cfg, demos, key=args.seed, progress=args.progress, groups=np.asarray(groups) if cfg.chooses_capacity else None)
+        model = cj.fit(cfg, demos, key=args.seed, progress=args.progress)
         cj.save(model, args.out, overwrite=args.overwrite)
     except (FileExistsError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
@@ -139,10 +160,11 @@ def _load_model(path):
 
 
 def _score(args) -> int:
-    from cflow_jax._cli_files import read_table
+    from cflow_jax._cli_files import check_checkpoint, read_table
 
     if (args.model is None) == (args.monitor is None):
         raise SystemExit("error: score takes --model (a goal model) or --monitor (a saved monitor), one of them")
+    check_checkpoint(args.model or args.monitor, "--model" if args.model else "--monitor")
     table = read_table(args.data)
     monitor = None
     if args.monitor:
@@ -162,9 +184,11 @@ def _score(args) -> int:
 
 
 def _monitor(args) -> int:
+    from cflow_jax._cli_files import check_checkpoint
     from cflow_jax._cli_monitor import run_monitor
 
-    return run_monitor(args, _load_model(args.model))
+    check_checkpoint(args.model)
+    return run_monitor(args, functools.partial(_load_model, args.model))
 
 
 def _experiment(args) -> int:
@@ -232,78 +256,121 @@ def _experiment(args) -> int:
     return 0
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the descriptions' line breaks and ends every option's help with its default
+    (options whose default is None or False say in words what happens)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "%(default)" in text or not action.option_strings or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is not an integer >= 1")
+    return value
+
+
+def _wrapped(text: str, indent: str = "", first: str = "") -> str:
+    import textwrap
+
+    return textwrap.fill(text, width=100, initial_indent=first or indent, subsequent_indent=indent, break_on_hyphens=False)
+
+
+def _kinds_help() -> str:
+    width = max(map(len, MODEL_KINDS))
+    lines = [_wrapped(text, " " * (width + 4), f"  {kind:<{width}}  ") for kind, text in MODEL_KINDS.items()]
+    return "model kinds (--model):\n" + "\n".join(lines) + "\n\n" + _wrapped(WHICH_KIND)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cflow-jax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="cflow-jax", description=__doc__, formatter_class=_HelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("demo", help="fit a Gaussian HMM on an embedded example and print its scores")
+    def command(name, **kwargs):
+        return sub.add_parser(name, formatter_class=_HelpFormatter, **kwargs)
+
+    p = command("demo", help="fit a Gaussian HMM on an embedded example and print its scores")
     p.set_defaults(func=_demo)
 
-    p = sub.add_parser("experiment", help="thesis experiments on the LASA handwriting demonstrations")
+    p = command("experiment", help="thesis experiments on the LASA handwriting demonstrations", epilog=_kinds_help())
     p.add_argument("name", choices=("monitoring", "multi-object", "transfer"))
     p.add_argument("--full", action="store_true", help="the thesis-sized protocol (K = 3..9, 5 repeats, more shapes)")
     p.add_argument("--out", help="output folder (default results/NAME)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run, skipping finished work")
     p.add_argument("--shapes", nargs="+", help="LASA shapes; pool several as A+B")
     p.add_argument("--models", nargs="+", metavar="KIND",
-                   help=f"monitoring: model kinds among {', '.join(MODEL_KINDS + REFERENCE_KINDS)}; transfer: rows of "
-                   "the table, e.g. 'state traversal' 'hmm target only' (default all)")
-    p.add_argument("--num-states", nargs="+", type=int, help="values of K")
-    p.add_argument("--repeats", type=int)
+                   help=f"monitoring: model kinds among {', '.join((*MODEL_KINDS, *REFERENCE_KINDS))}; transfer: rows of "
+                   "the table, e.g. 'state traversal' 'hmm target only' (default: the protocol's)")
+    p.add_argument("--num-states", nargs="+", type=_positive_int, help="values of K")
+    p.add_argument("--repeats", type=_positive_int)
     p.add_argument("--no-cross-fit", action="store_true", help="skip the cross-fitted monitors")
     p.add_argument("--feature-set", choices=FEATURE_SETS + ("auto",),
-                   help="monitoring and transfer: the thesis' two features (default), with the predictive ones, the goal one, the "
-                   "goal one by dimension, all, "
-                   "or (monitoring only) 'auto' (each cross-fitted monitor chooses its set on out-of-fold training features)")
+                   help=f"monitoring and transfer: the monitors' features, for every variant (default: '{DEFAULT_CROSS_FIT_SET}', "
+                   f"the default of a cross-fitted monitor; '{IN_SAMPLE_SET}' gives the thesis' two), or (monitoring only) "
+                   "'auto' (each cross-fitted monitor chooses its set on out-of-fold training features)")
     p.add_argument("--families", nargs="+", choices=NEAR_MISS_FAMILIES, metavar="FAMILY",
                    help=f"monitoring: near-miss families to report (default all: {' '.join(NEAR_MISS_FAMILIES)}); "
                    "transfer: the one family of the monitors' negatives (default truncation)")
     p.add_argument("--pairs", nargs="+", help="transfer: SOURCE:TARGET shape pairs")
-    p.add_argument("--target-demos", nargs="+", type=int, help="transfer: numbers of target training demos (default 1 2 3)")
-    p.add_argument("--train-demos", type=int, metavar="N",
+    p.add_argument("--target-demos", nargs="+", type=_positive_int, help="transfer: numbers of target training demos (default 1 2 3)")
+    p.add_argument("--train-demos", type=_positive_int, metavar="N",
                    help="monitoring, multi-object: training demos per shape, 1 to 6 of its 7, 2 or more when cross-fitting "
                    "(default 2, the thesis' 30 %%)")
     p.set_defaults(func=_experiment)
 
-    p = sub.add_parser("fit", help="fit a model on demos in a .npz or .csv file and save it")
+    p = command("fit", help="fit a model on demos in a .npz or .csv file and save it", epilog=_kinds_help(),
+                description=_wrapped("Fits a goal model on the demos of a file (in a labelled file, its successes) and "
+                                     "saves it. A flow that chooses its capacity holds out whole demonstrations (the "
+                                     "group column, else each demo_id)."))
     p.add_argument("--data", required=True, help="demos; in a labelled file only the label 1 (success) rows are used")
-    p.add_argument("--model", default="cflow", choices=MODEL_KINDS)
-    p.add_argument("--num-states", type=int, default=5)
-    p.add_argument("--max-iters", type=int)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--model", default=DEFAULT_KIND, choices=tuple(MODEL_KINDS), help="the model kind, see below")
+    p.add_argument("--num-states", type=_positive_int, default=5, help="hidden states K")
+    p.add_argument("--max-iters", type=_positive_int, help="cap on EM iterations (default: the kind's own)")
+    p.add_argument("--seed", type=int, default=0, help="the fit's key (kept in the checkpoint: monitor refits with it)")
     p.add_argument("--out", required=True, help="checkpoint directory (checked before fitting)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at --out")
     p.add_argument("--progress", action="store_true",
                    help="a progress bar of EM iterations (its program is not kept in the compilation cache)")
     p.set_defaults(func=_fit)
 
-    p = sub.add_parser("score", help="log-likelihood, terminal probability and Viterbi path of each demo")
+    p = command("score", help="log-likelihood, terminal probability and Viterbi path of each demo")
     p.add_argument("--model", help="checkpoint of the goal model (cflow-jax fit)")
     p.add_argument("--monitor", help="a saved monitor (cflow-jax monitor --save): scores with its model and adds its verdict")
     p.add_argument("--data", required=True)
     p.add_argument("--csv", help="also write the scores to this CSV file")
     p.set_defaults(func=_score)
 
-    p = sub.add_parser(
+    p = command(
         "monitor",
         help="fit a success monitor (cross-fitted by default) and classify test demos",
-        description="Fits a success / failure monitor on the model's features of training successes and failures, "
-        "cross-fitted by default: each training demonstration (its demo_id, or its group column) is scored by a model "
-        "refitted without it. Then classifies the test demos and, if they are labelled, prints the macro-F1.",
+        description=_wrapped(
+            "Fits a success / failure monitor on the model's features of training successes and failures, "
+            "cross-fitted by default: each training demonstration (its group column, else its demo_id) is scored by a "
+            "model refitted without it, with the key the model was fitted with. Then classifies the test demos, "
+            "printing every feature the verdict is made on, and, if they are labelled, the macro-F1."),
     )
     p.add_argument("--model", required=True, help="checkpoint of the goal model (cflow-jax fit)")
     p.add_argument("--train", help="one labelled file: label 1 = successes (positives), 0 = failures (negatives)")
     p.add_argument("--positives", help="successful training demos (instead of --train)")
     p.add_argument("--negatives", help="failed training demos, or 'reversed' for the reversed positives")
-    p.add_argument("--features", choices=("2d", "1d"), default="2d")
+    p.add_argument("--features", choices=("2d", "1d"), default="2d",
+                   help="2d: logistic regression on every feature of the set; 1d: a threshold on the thesis score")
     p.add_argument("--feature-set", choices=FEATURE_SETS + ("auto",),
                    help="monitoring features: the thesis' two, 'predictive' (+3 that localise a deviation), "
                    "'goal' (+ the goal log-likelihood of the last keyframe), 'goal_dims' (+ the same by "
-                   "dimension), 'all', or 'auto' (the set that "
-                   "scores best on cross-fitted folds); default 'goal_dims' when cross-fitted, else 'thesis'")
+                   "dimension), 'all', or 'auto' (the set that scores best on cross-fitted folds); "
+                   f"default: '{DEFAULT_CROSS_FIT_SET}' when cross-fitted with --features 2d, else '{IN_SAMPLE_SET}'")
     p.add_argument("--no-cross-fit", action="store_true", help="fit the classifier on in-sample features")
-    p.add_argument("--num-folds", type=int, help="cross-fit folds (default: leave one demonstration out)")
-    p.add_argument("--seed", type=int, default=0, help="key of the cross-fit refits: the model's own fit --seed")
+    p.add_argument("--num-folds", type=_positive_int, help="cross-fit folds (default: leave one demonstration out)")
+    p.add_argument("--seed", type=int,
+                   help="key of the cross-fit refits (default: the seed the model was fitted with, kept in its checkpoint)")
     p.add_argument("--test", required=True, help="demos to classify (labels in the file, if any, give the F1)")
     p.add_argument("--save", help="save the fitted monitor (with its model and fold models) here, for score --monitor")
     p.add_argument("--overwrite", action="store_true", help="replace an existing monitor checkpoint at --save")

@@ -21,6 +21,7 @@ from cflow_jax._validation import as_demos, as_key, check_feature_dim, fit_key
 from cflow_jax.data.demos import Demos
 from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
 from cflow_jax.monitor_classifier import DEFAULT_L2, KINDS, fit_rule
+from cflow_jax.monitor_defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
 from cflow_jax.monitor_feature_choice import AUTO, choose_feature_set, columns, restrict_reference
 from cflow_jax.monitoring_features import (
     FEATURE_SETS,
@@ -39,10 +40,8 @@ Array = jax.Array
 
 __all__ = ["DEFAULT_CROSS_FIT_SET", "DEFAULT_L2", "FEATURE_NAMES", "PREDICT_WITH", "fit_model_monitor", "fit_monitor_from_features", "reversed_negatives"]
 
-FEATURE_NAMES = FEATURE_SETS["thesis"]
+FEATURE_NAMES = FEATURE_SETS[IN_SAMPLE_SET]
 PREDICT_WITH = ("folds", "full", "calibrated")
-# The default set of a cross-fitted "2d" monitor (in-sample monitors keep the thesis' two).
-DEFAULT_CROSS_FIT_SET = "goal_dims"
 
 
 def reversed_negatives(positives) -> Demos:
@@ -144,7 +143,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
     elif not isinstance(cross_fit, bool):
         raise ValueError(f"cross_fit must be True, False or 'auto'; got {cross_fit!r}")
     if feature_set is None:  # README, Monitoring: goal_dims beat "auto" on shapes neither was tuned on
-        feature_set = DEFAULT_CROSS_FIT_SET if cross_fit and features == "2d" else "thesis"
+        feature_set = DEFAULT_CROSS_FIT_SET if cross_fit and features == "2d" else IN_SAMPLE_SET
     auto = feature_set == AUTO
     if auto and features != "2d":
         raise ValueError("feature_set='auto' chooses among the features of the '2d' classifier: use features='2d'")

@@ -275,6 +275,35 @@ def test_clear_errors_for_missing_foreign_and_corrupt_directories(gaussian_model
         cj.save({"a": np.zeros(3)}, tmp_path / "dict")
 
 
+def test_a_truncated_checkpoint_fails_with_one_clear_error_and_no_stray_tracebacks(seqs, tmp_path, monkeypatch):
+    """orbax closed its event loop on the first failed read while tensorstore still completed the
+    others, whose callbacks then raised "Event loop is closed" (unraisable exceptions, printed
+    as tracebacks after our error: tens for ten loads)."""
+    import sys
+
+    from cflow_jax.em import _standardized, fit_standardizer, initial_model
+
+    demos = cj.Demos.from_sequences(seqs)
+    shift, scale = fit_standardizer(demos)
+    z = _standardized(demos.x, shift, scale, demos.mask)
+    model = initial_model(cj.CFlowHMMConfig(num_states=5), jax.random.PRNGKey(0), z, demos.lengths, shift, scale)
+    cj.save(model, tmp_path / "sound")
+    shutil.copytree(tmp_path / "sound", tmp_path / "cut")
+    data = [os.path.join(root, n) for root, _, names in os.walk(tmp_path / "cut" / checkpoint.ARRAYS_DIR) for n in names
+            if os.path.basename(root) == "d" and "process" in root]
+    assert data
+    for name in data:  # the arrays' data files lose their last tenth
+        with open(name, "r+b") as f:
+            f.truncate(int(os.path.getsize(name) * 0.9))
+    stray = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: stray.append(repr(u.exc_value)))
+    for _ in range(10):
+        with pytest.raises(ValueError, match="truncated or corrupt"):
+            cj.load(tmp_path / "cut")
+    assert_same_tree(cj.load(tmp_path / "sound"), model)  # and loading goes on working
+    assert stray == []
+
+
 def interrupt_after_saves(monkeypatch, count: int) -> None:
     """Makes the ``count``-th save of a checkpointed fit raise KeyboardInterrupt (after it is written)."""
     saves = []

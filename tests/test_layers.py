@@ -24,7 +24,7 @@ LAYERS = (
         "cflow_jax.capacity", "cflow_jax.sweep_program", "cflow_jax.sweep_result", "cflow_jax.sweep", "cflow_jax.checkpoint_codec",
         "cflow_jax.checkpoint_templates", "cflow_jax.checkpoint_io", "cflow_jax.checkpoint", "cflow_jax.training", "cflow_jax.flow_start",
         "cflow_jax.state_traversal", "cflow_jax.traversable", "cflow_jax.transfer", "cflow_jax.monitoring_goal", "cflow_jax.monitoring_features", "cflow_jax.monitor_classifier", "cflow_jax.monitor_feature_choice", "cflow_jax.monitor_crossfit",
-        "cflow_jax.fitted_monitor", "cflow_jax.monitor_fit", "cflow_jax.monitor", "cflow_jax.kfree", "cflow_jax.online", "cflow_jax.monitor_checkpoint",
+        "cflow_jax.monitor_defaults", "cflow_jax.fitted_monitor", "cflow_jax.monitor_fit", "cflow_jax.monitor", "cflow_jax.kfree", "cflow_jax.online", "cflow_jax.monitor_checkpoint",
     ),
     ("cflow_jax.experiments", "cflow_jax.plots", "cflow_jax.datasets", "cflow_jax._cli_files", "cflow_jax._cli_monitor", "cflow_jax.cli", "cflow_jax"),
 )
