@@ -36,7 +36,7 @@ from cflow_jax.checkpoint_codec import ARRAYS_DIR, FORMAT, META_FILE, VERSION, f
 from cflow_jax.checkpoint_templates import describe, template
 from cflow_jax.emissions.base import HMMConfig
 
-__all__ = ["save_tree", "load_tree", "exists", "save_fit_state", "load_fit_state"]
+__all__ = ["save_tree", "load_tree", "exists", "save_fit_state", "load_fit_state", "saved_fit_key"]
 
 
 def _write_arrays(directory: Path, arrays: dict) -> None:
@@ -217,9 +217,19 @@ def load_tree(path):
     return _load(path)[0]
 
 
-def save_fit_state(state, path, fingerprint: str) -> None:
-    """Saves the EM carry of a fit in progress (replacing the previous one)."""
-    save_tree(state, path, overwrite=True, _extra={"data_fingerprint": fingerprint})
+def save_fit_state(state, path, fingerprint: str, fit_key=None) -> None:
+    """Saves the EM carry of a fit in progress (replacing the previous one); fit_key: the
+    PRNGKey data the fit started from, kept for the model's FitInfo when it is resumed."""
+    extra = {"data_fingerprint": fingerprint}
+    if fit_key is not None:
+        extra["fit_key_data"] = np.asarray(fit_key).tolist()
+    save_tree(state, path, overwrite=True, _extra=extra)
+
+
+def saved_fit_key(path):
+    """The fit_key a fit-state checkpoint was saved with ((k,) uint32), or None (saved without one)."""
+    data = _checkpoint_meta(Path(os.path.abspath(os.fspath(path)))).get("fit_key_data")
+    return None if data is None else jnp.asarray(np.asarray(data, np.uint32))
 
 
 def load_fit_state(path, config: HMMConfig, fingerprint: str):

@@ -164,8 +164,8 @@ def _score(args) -> int:
 
     if (args.model is None) == (args.monitor is None):
         raise SystemExit("error: score takes --model (a goal model) or --monitor (a saved monitor), one of them")
-    check_checkpoint(args.model or args.monitor, "--model" if args.model else "--monitor")
     table = read_table(args.data)
+    check_checkpoint(args.model or args.monitor, "--model" if args.model else "--monitor")
     monitor = None
     if args.monitor:
         from cflow_jax.fitted_monitor import Monitor
@@ -262,7 +262,7 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if "%(default)" in text or not action.option_strings or action.default in (None, False, argparse.SUPPRESS):
+        if "%(default)" in text or not action.option_strings or any(action.default is v for v in (None, False, argparse.SUPPRESS)):
             return text
         return f"{text} (default: %(default)s)"
 
@@ -312,9 +312,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=_positive_int)
     p.add_argument("--no-cross-fit", action="store_true", help="skip the cross-fitted monitors")
     p.add_argument("--feature-set", choices=FEATURE_SETS + ("auto",),
-                   help=f"monitoring and transfer: the monitors' features, for every variant (default: '{DEFAULT_CROSS_FIT_SET}', "
-                   f"the default of a cross-fitted monitor; '{IN_SAMPLE_SET}' gives the thesis' two), or (monitoring only) "
-                   "'auto' (each cross-fitted monitor chooses its set on out-of-fold training features)")
+                   help=f"monitoring and transfer: the features of every monitor of the tables (default: '{IN_SAMPLE_SET}', the "
+                   f"thesis' two, so that the tables compare with the thesis; '{DEFAULT_CROSS_FIT_SET}' is the default of a "
+                   "cross-fitted cj.fit_monitor and of cflow-jax monitor), or (monitoring only) 'auto' (each cross-fitted "
+                   "monitor chooses its set on out-of-fold training features)")
     p.add_argument("--families", nargs="+", choices=NEAR_MISS_FAMILIES, metavar="FAMILY",
                    help=f"monitoring: near-miss families to report (default all: {' '.join(NEAR_MISS_FAMILIES)}); "
                    "transfer: the one family of the monitors' negatives (default truncation)")

@@ -115,28 +115,37 @@ def fit(
             if checkpoint_path is None and not freeze and not progress:
                 return _with_key(check_fit_trace(chosen), key)
             config, selection = chosen.config, chosen.info.capacity
+    fit_key = _key_data(key)
     if checkpoint_path is None:
         fitted = em.fit_checked(config, demos, key, init_model, freeze, progress)
     else:
-        fitted = _checkpointed_fit(config, demos, key, init_model, freeze, progress, checkpoint_path, checkpoint_every, resume)
-    return _with_key(fitted if selection is None else fitted.replace(info=fitted.info.replace(capacity=selection)), key)
+        fitted, fit_key = _checkpointed_fit(config, demos, key, init_model, freeze, progress, checkpoint_path, checkpoint_every, resume)
+    return _with_key(fitted if selection is None else fitted.replace(info=fitted.info.replace(capacity=selection)), fit_key)
+
+
+def _key_data(key):
+    """A PRNGKey (raw or typed) as raw key data."""
+    return jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else jnp.asarray(key)
 
 
 def _with_key(model: HMM, key) -> HMM:
     """The model with the fit's key in its FitInfo, as raw PRNGKey data."""
-    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.key_data(key)
-    return model.replace(info=model.info.replace(key=jnp.asarray(key)))
+    return model.replace(info=model.info.replace(key=_key_data(key)))
 
 
-def _checkpointed_fit(config: HMMConfig, demos: Demos, key, init_model, freeze: tuple, progress: bool, path, every, resume: bool) -> HMM:
-    """EM in chunks of ``every`` iterations, the EM state saved at ``path`` after each chunk."""
+def _checkpointed_fit(config: HMMConfig, demos: Demos, key, init_model, freeze: tuple, progress: bool, path, every, resume: bool):
+    """EM in chunks of ``every`` iterations, the EM state saved at ``path`` after each chunk.
+
+    Returns (the fitted model, the key data the fit started from: a resumed fit's saved one)."""
     fingerprint = data_fingerprint(demos, freeze)
     state = checkpoint_io.load_fit_state(path, config, fingerprint) if resume and checkpoint_io.exists(path) else None
+    fit_key = _key_data(key)
     if state is None:
         model, z = em.starting_model(config, demos, key, init_model)
         state = em._em_init_jit(model, z, jax.random.split(key)[1])
     else:
+        saved = checkpoint_io.saved_fit_key(path)
+        fit_key = fit_key if saved is None else saved
         model = state.model
         z = em._standardized(jnp.asarray(demos.x, model.shift.dtype), model.shift, model.scale, demos.mask)
     every = int(every or config.max_iters)
@@ -146,5 +155,5 @@ def _checkpointed_fit(config: HMMConfig, demos: Demos, key, init_model, freeze: 
         while not bool(em.em_done(state, config)):
             stop_at = jnp.asarray(min(int(state.iteration) + every, config.max_iters), jnp.int32)
             state = em.continue_em_program(state, z, demos.lengths, stop_at, freeze=freeze, progress=progress)
-            checkpoint_io.save_fit_state(state, path, fingerprint)
-    return check_fit_trace(em.em_result(state))
+            checkpoint_io.save_fit_state(state, path, fingerprint, fit_key)
+    return check_fit_trace(em.em_result(state)), fit_key

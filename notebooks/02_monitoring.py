@@ -145,7 +145,9 @@ monitors, f1 = {}, {}
 for name, model in models.items():
     for feat in ("1d", "2d"):
         for neg_name, negatives in negative_kinds.items():
-            mon = cj.fit_monitor(model, train.success, negatives, features=feat)
+            # in-sample, as in the thesis (LASA's Demos carry their demonstration ids, so a
+            # cross-fitted monitor, below, would otherwise be the default)
+            mon = cj.fit_monitor(model, train.success, negatives, features=feat, cross_fit=False)
             y_pred = np.asarray(mon.predict(model, test_batch))
             monitors[name, feat, neg_name] = mon
             f1[name, feat, neg_name] = cj.metrics.macro_f1(y_true, y_pred)

@@ -1,8 +1,10 @@
 """Every CLI command on a tiny configuration, end to end."""
 
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -11,6 +13,7 @@ import pytest
 import cflow_jax as cj
 from cflow_jax.experiments import transfer
 from cflow_jax.cli import main
+from cflow_jax.monitor_defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
 
 
 @pytest.fixture
@@ -149,6 +152,9 @@ def test_model_choices_are_checked_by_argparse_and_match_the_experiments(demo_fi
     assert set(cli.MODEL_KINDS) == set(models.MODEL_KINDS) and cli.REFERENCE_KINDS == models.REFERENCE_KINDS
     assert cli.NEAR_MISS_FAMILIES == cj.datasets.NEAR_MISS_FAMILIES
     assert cli.FEATURE_SETS == tuple(cj.monitor.FEATURE_SETS)
+    from cflow_jax import _cli_files, checkpoint
+
+    assert _cli_files.CHECKPOINT_META_FILE == checkpoint.META_FILE
     with pytest.raises(SystemExit) as err:
         _fit_cli(demo_files, demo_files / "pos.npz", "m", "--model", "gmm")
     assert err.value.code == 2 and "invalid choice: 'gmm'" in capsys.readouterr().err
@@ -164,6 +170,74 @@ def test_parsing_imports_no_jax_and_help_is_fast():
     assert out[0] == "[]"
     help_run = subprocess.run([sys.executable, "-m", "cflow_jax.cli", "monitor", "--help"], capture_output=True, text=True, check=True)
     assert "--train" in help_run.stdout and "cross-fitted by default" in help_run.stdout
+
+
+def test_help_gives_every_default_and_a_line_per_model_kind(capsys):
+    from cflow_jax import cli, monitor_fit
+    from cflow_jax.experiments.monitoring import MonitoringProtocol
+    from cflow_jax.experiments.transfer import TransferProtocol
+
+    assert monitor_fit.DEFAULT_CROSS_FIT_SET == DEFAULT_CROSS_FIT_SET  # one constant
+
+    with pytest.raises(SystemExit):
+        main(["fit", "--help"])
+    text = " ".join(capsys.readouterr().out.split())  # unwrapped
+    assert "the model kind, see below (default: hmm)" in text and "hidden states K (default: 5)" in text and "(default: 0)" in text
+    for kind, line in cli.MODEL_KINDS.items():
+        assert f"{kind} {line}" in text
+    assert "Which kind: hmm (the default)" in text
+    with pytest.raises(SystemExit):
+        main(["monitor", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"default: '{DEFAULT_CROSS_FIT_SET}' when cross-fitted" in text and "(default: 2d)" in text
+    assert "default: the seed the model was fitted with" in text
+    with pytest.raises(SystemExit):
+        main(["experiment", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    # the experiments' own default, as their protocols have it, and the API's, from the one constant
+    assert MonitoringProtocol().feature_set == TransferProtocol().feature_set == IN_SAMPLE_SET
+    assert f"(default: '{IN_SAMPLE_SET}', the thesis' two" in text and f"'{DEFAULT_CROSS_FIT_SET}' is the default of a cross-fitted" in text
+
+
+
+
+def test_argument_and_file_errors_come_before_jax(demo_files):
+    d = demo_files
+    (d / "bad_header.csv").write_text("x,y\n1,2\n")
+    (d / "bad_label.csv").write_text("demo_id,keyframe,a,label\n0,0,1,maybe\n0,1,2,maybe\n")
+    (d / "no_label.csv").write_text("demo_id,keyframe,a\n0,0,1\n0,1,2\n")
+    (d / "not_a_checkpoint").mkdir()
+    cases = [
+        (["fit", "--data", "missing.csv", "--out", "m"], "no such file: missing.csv"),
+        (["fit", "--data", "bad_header.csv", "--out", "m"], "missing column(s) ['demo_id', 'keyframe']"),
+        (["fit", "--data", "bad_label.csv", "--out", "m"], "neither success nor failure"),
+        (["fit", "--data", "pos.npz", "--num-states", "0", "--out", "m"], "0 is not an integer >= 1"),
+        (["score", "--model", "missing_dir", "--data", "pos.npz"], "no such checkpoint directory"),
+        (["score", "--model", "not_a_checkpoint", "--data", "pos.npz"], "not a cflow_jax checkpoint"),
+        (["monitor", "--model", "missing_dir", "--train", "train.csv", "--test", "test.csv"], "no such checkpoint directory"),
+    ]
+    script = (
+        "import contextlib, io, json, sys\n"
+        "from cflow_jax.cli import main\n"
+        "out = []\n"
+        f"for args, _ in {cases!r}:\n"
+        "    err = io.StringIO()\n"
+        "    try:\n"
+        "        with contextlib.redirect_stderr(err):\n"
+        "            main(args)\n"
+        "    except SystemExit as e:\n"
+        "        out.append(str(e.code) + err.getvalue())\n"
+        "print(json.dumps({'errors': out, 'jax': 'jax' in sys.modules}))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(cj.__file__).parents[1])}
+    run = subprocess.run([sys.executable, "-c", script], cwd=d, capture_output=True, text=True, env=env, check=True)
+    result = json.loads(run.stdout)
+    assert not result["jax"]
+    assert len(result["errors"]) == len(cases)
+    for (_, expected), got in zip(cases, result["errors"]):
+        assert expected in got
+
+
 
 
 def _monitor_rows(out: str):
@@ -193,6 +267,29 @@ def test_monitor_cross_fits_one_labelled_file_by_demo_id(demo_files, capsys):
     f1 = cj.metrics.macro_f1(test_labels == 1, margin >= 0)
     assert last.endswith(f"macro-F1 against the file's labels: {f1:.3f}")
     assert mon.info.num_refits == 8
+
+
+def test_fit_defaults_to_the_gaussian_hmm_and_monitor_prints_what_it_decides_on_with_the_fits_seed(demo_files, capsys):
+    from cflow_jax.monitoring_features import feature_names
+
+    d = demo_files
+    assert main(["fit", "--data", str(d / "train.csv"), "--num-states", "3", "--seed", "3", "--out", str(d / "m")]) == 0
+    model = cj.load(d / "m")
+    assert isinstance(model.config, cj.GaussianHMMConfig) and model.info.key.tolist() == [0, 3]
+    capsys.readouterr()
+    assert main(["monitor", "--model", str(d / "m"), "--train", str(d / "train.csv"), "--test", str(d / "test.csv"),
+                 "--save", str(d / "mon")]) == 0
+    out = capsys.readouterr().out
+    mon = cj.load(d / "mon")
+    assert all(m.info.key.tolist() == [0, 3] for m in mon.fold_models)  # refitted with the fit's seed, no --seed
+    header = next(line.split() for line in out.splitlines() if line.startswith("demo_id"))
+    names = list(feature_names(mon.feature_set, model.num_features))
+    assert header == ["demo_id", "label", "verdict", "margin", *names] and "log_terminal_probability" in names
+    rows, _, _ = _monitor_rows(out)
+    test = cj.load_csv(d / "test.csv")[0]
+    np.testing.assert_allclose(np.array([r[4:] for r in rows], float), np.asarray(mon.scoring_features(test)), atol=2e-3)
+
+
 
 
 def test_monitor_group_column_and_in_sample_option(demo_files, capsys):

@@ -167,6 +167,8 @@ def test_every_loader_sets_the_demonstration_ids_and_saving_keeps_them(tmp_path,
     save_csv(back[1:], tmp_path / "again.csv")
     assert load_csv(tmp_path / "again.csv")[0].ids.tolist() == [5, 6, 6]
     assert load_npz(tmp_path / "g.npz")[0][2:].ids.tolist() == [6, 6]
+    save_csv(demos.to_sequences(), tmp_path / "list.csv")  # a list of arrays has no ids: no group column
+    assert load_csv(tmp_path / "list.csv")[0].ids.tolist() == [0, 1, 2, 3]
 
 
 def test_load_labelled_gives_the_lasa_container(tmp_path, demos):

@@ -69,7 +69,7 @@ def _role(name: str) -> str | None:
     return None
 
 
-def per_sequence(values, num_sequences: int, what: str) -> np.ndarray | None:
+def per_sequence(values, num_sequences: int, what: str, entry: str = "entry") -> np.ndarray | None:
     """(R,) numpy array of per-sequence values (numbers or str), or None."""
     if values is None:
         return None
@@ -77,7 +77,7 @@ def per_sequence(values, num_sequences: int, what: str) -> np.ndarray | None:
     if arr.dtype == object:
         arr = arr.astype(str)
     if arr.shape != (num_sequences,):
-        raise ValueError(f"{what} must have one entry per sequence, shape ({num_sequences},); got shape {arr.shape}")
+        raise ValueError(f"{what} must have one {entry} per sequence, shape ({num_sequences},); got shape {arr.shape}")
     if arr.dtype.kind not in "biufU":
         raise ValueError(f"{what} must be numbers or strings; got dtype {arr.dtype}")
     return arr

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cflow_jax.data.checks import check_sequences, is_integer
+from cflow_jax.data.demo_files import per_sequence
 
 Array = jax.Array
 
@@ -38,18 +39,7 @@ def default_float_dtype():
 
 def check_ids(ids, num_sequences: int, name: str = "ids") -> np.ndarray | None:
     """ids as an (R,) numpy array of numbers or strings, or None; a ValueError says what to pass."""
-    if ids is None:
-        return None
-    arr = np.asarray(ids)
-    if arr.dtype == object:
-        arr = arr.astype(str)
-    if arr.shape != (num_sequences,):
-        raise ValueError(
-            f"{name} must give one demonstration id per sequence, shape ({num_sequences},); got shape {arr.shape}"
-        )
-    if arr.dtype.kind not in "biufU":
-        raise ValueError(f"{name} must be numbers or strings; got dtype {arr.dtype}")
-    return arr
+    return per_sequence(ids, num_sequences, name, entry="demonstration id")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -36,13 +36,13 @@ class DemoTable(NamedTuple):
     groups: np.ndarray | None
 
 
-def _padded_numpy(demos: Demos) -> tuple[np.ndarray, np.ndarray]:
-    """Padded x with padding set to zero, and int32 lengths, as numpy arrays."""
+def _padded_numpy(demos: Demos, groups) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Padded x with padding set to zero, int32 lengths, and groups (default: the Demos' ids), as numpy arrays."""
     demos = as_demos(demos)
     x = np.array(demos.x)
     lengths = np.asarray(demos.lengths).astype(np.int32)
     x[np.arange(x.shape[1])[None, :] >= lengths[:, None]] = 0
-    return x, lengths
+    return x, lengths, demos.ids if groups is None else groups
 
 
 def to_table(arrays: DemoArrays) -> DemoTable:
@@ -58,15 +58,11 @@ def read_demos(path, kind: str | None = None) -> DemoTable:
     return to_table(read_arrays(path, kind))
 
 
-def _groups(demos: Demos, groups):
-    return demos.ids if groups is None else groups
-
-
 def save_npz(demos: Demos, path, labels=None, demo_ids=None, groups=None) -> None:
     """Writes padded ``x`` (R, T_max, D), ``lengths`` (R,) and optional per-sequence ``labels``,
     ``demo_ids`` and ``groups`` (R,) to ``path`` (groups default: ``demos.ids``)."""
-    x, lengths = _padded_numpy(demos)
-    write_npz(path, x, lengths, labels=labels, demo_ids=demo_ids, groups=_groups(demos, groups))
+    x, lengths, groups = _padded_numpy(demos, groups)
+    write_npz(path, x, lengths, labels=labels, demo_ids=demo_ids, groups=groups)
 
 
 def load_npz(path) -> tuple[Demos, np.ndarray | None]:
@@ -83,8 +79,8 @@ def save_csv(demos: Demos, path, labels=None, demo_ids=None, feature_names: Sequ
     names (default ``f0..f{D-1}``); groups: optional (R,) demonstration of each sequence
     (default ``demos.ids``; sequences of one group are held out together).
     """
-    x, lengths = _padded_numpy(demos)
-    write_csv(path, x, lengths, labels=labels, demo_ids=demo_ids, feature_names=feature_names, groups=_groups(demos, groups))
+    x, lengths, groups = _padded_numpy(demos, groups)
+    write_csv(path, x, lengths, labels=labels, demo_ids=demo_ids, feature_names=feature_names, groups=groups)
 
 
 def load_csv(path) -> tuple[Demos, np.ndarray, np.ndarray | None]:

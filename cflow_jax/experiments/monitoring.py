@@ -27,7 +27,6 @@ from cflow_jax.data.lasa import LASA_NUM_DEMOS, lasa_keyframes, train_test_split
 from cflow_jax.data.near_miss import NEAR_MISS_FAMILIES, check_family, check_velocity
 from cflow_jax.data.split import num_train_demos
 from cflow_jax.monitor_crossfit import assign_folds
-from cflow_jax.monitor_defaults import DEFAULT_CROSS_FIT_SET
 from cflow_jax.monitor_feature_choice import AUTO
 from cflow_jax.monitoring_features import check_feature_set
 from cflow_jax.experiments.models import check_kinds, chooses_capacity, fit_over_k
@@ -58,9 +57,7 @@ class MonitoringProtocol:
     5 repeats, every model kind (GenHMM-2 and -5 too).
     velocity: "finite_difference" (default) or "stored" (LASA's stored velocity, 0 at
     every success's end). feature_set: the monitors' features (a name of
-    ``cflow_jax.monitoring_features.FEATURE_SETS``; default ``DEFAULT_CROSS_FIT_SET``, the default of
-    a cross-fitted ``cj.fit_monitor``, for every variant, so that the variants differ only in
-    how their features were scored; "thesis" for the thesis' two), or "auto": every column is computed and each
+    ``cflow_jax.monitoring_features.FEATURE_SETS``), or "auto": every column is computed and each
     2-D cross-fitted monitor chooses its set as ``cj.fit_monitor(feature_set="auto")`` does, on
     the out-of-fold training features; its in-sample monitor uses the same choice.
     train_fraction: the share of each shape's 7 demonstrations that train, round(0.3 * 7) = 2
@@ -77,7 +74,7 @@ class MonitoringProtocol:
     cross_fit: bool = True
     near_miss_families: tuple = NEAR_MISS_FAMILIES
     velocity: str = "finite_difference"
-    feature_set: str = DEFAULT_CROSS_FIT_SET
+    feature_set: str = "thesis"
 
     def __post_init__(self):
         check_kinds(self.models)

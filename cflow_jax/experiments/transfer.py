@@ -17,8 +17,7 @@ every n of a repeat). Models, each a procedure from the target training successe
                       training demos and the target's together (C-FlowHMM capacity chosen
                       by demo over both)
 
-Monitors (2-D, logistic on ``feature_set``, by default ``DEFAULT_CROSS_FIT_SET`` as for a cross-fitted
-``cj.fit_monitor``, in-sample ones too; the target's
+Monitors (2-D, logistic on ``feature_set``, by default the thesis' two features; the target's
 near-misses of the family ``near_miss`` (default "truncation") as negatives), every model the
 same way:
   cross-fit   the model's procedure is rerun without each fold of the target training
@@ -55,7 +54,6 @@ from cflow_jax.experiments.models import model_config
 from cflow_jax.experiments.monitoring import _progress
 from cflow_jax.experiments.monitoring_report import interval
 from cflow_jax.experiments.store import ResultStore, markdown_table, write_json
-from cflow_jax.monitor_defaults import DEFAULT_CROSS_FIT_SET
 from cflow_jax.monitoring_features import check_feature_set
 
 MODELS = ("state traversal", "cflow state traversal", "hmm fine-tuned", "cflow fine-tuned", "hmm target only", "cflow target only",
@@ -80,7 +78,7 @@ class TransferProtocol:
     models: tuple = MODELS
     traversal: tuple = ()  # extra keyword arguments of state_traversal_transfer, as (name, value) pairs
     near_miss: str = "truncation"  # the near-miss family of every monitor's negatives (cflow_jax.data.near_miss)
-    feature_set: str = DEFAULT_CROSS_FIT_SET  # the monitors' features (cflow_jax.monitoring_features.FEATURE_SETS)
+    feature_set: str = "thesis"  # the monitors' features (cflow_jax.monitoring_features.FEATURE_SETS)
     seed: int = 0
 
     def __post_init__(self):
