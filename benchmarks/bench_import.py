@@ -1,5 +1,7 @@
 """Start-up costs in fresh processes: ``import cflow_jax`` against ``import jax``, ``cflow-jax --help``,
-and the first Gaussian HMM fit with an empty and with a filled persistent compilation cache.
+the command line's error paths (a missing or malformed file, a missing checkpoint: answered
+before jax is imported), and the first Gaussian HMM fit with an empty and with a filled
+persistent compilation cache.
 
     .venv/bin/python benchmarks/bench_import.py [--repeats 5] [--fit-repeats 3] [--out results.json]
 
@@ -44,6 +46,15 @@ print(time.perf_counter() - t)
 """
 
 
+# Command lines that must fail fast, run in a folder holding a good and a malformed CSV.
+CLI_ERRORS = {
+    "fit --data missing.csv": ["fit", "--data", "missing.csv", "--out", "m"],
+    "fit --data bad_header.csv": ["fit", "--data", "bad_header.csv", "--out", "m"],
+    "score --model missing_dir --data good.csv": ["score", "--model", "missing_dir", "--data", "good.csv"],
+    "monitor --model missing_dir --train good.csv --test good.csv": ["monitor", "--model", "missing_dir", "--train", "good.csv", "--test", "good.csv"],
+}
+
+
 def _env(**changes) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
     env.update(changes)
@@ -60,13 +71,23 @@ def time_import(statement: str, repeats: int) -> list[float]:
     return [_last_float([sys.executable, "-c", code], _env(CFLOW_JAX_CACHE_DIR="off")) for _ in range(repeats)]
 
 
-def time_help(repeats: int) -> list[float]:
+def time_cli(argv, repeats: int, cwd=None, fails: bool = False) -> list[float]:
+    """Wall times of whole ``python -m cflow_jax.cli ARGV`` processes (failing ones when ``fails``)."""
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "cflow_jax.cli", "--help"], env=_env(CFLOW_JAX_CACHE_DIR="off"), capture_output=True, check=True)
+        run = subprocess.run([sys.executable, "-m", "cflow_jax.cli", *argv], env=_env(CFLOW_JAX_CACHE_DIR="off"), cwd=cwd, capture_output=True)
         times.append(time.perf_counter() - t)
+        if (run.returncode != 0) != fails:
+            raise RuntimeError(f"cflow-jax {' '.join(argv)} exited {run.returncode}: {run.stderr[-500:]}")
     return times
+
+
+def time_cli_errors(repeats: int) -> dict:
+    with tempfile.TemporaryDirectory() as folder:
+        Path(folder, "good.csv").write_text("demo_id,keyframe,a,label\n0,0,1,1\n0,1,2,1\n1,0,1,0\n1,1,3,0\n")
+        Path(folder, "bad_header.csv").write_text("x,y\n1,2\n")
+        return {f"cflow-jax {name} (error)": time_cli(argv, repeats, folder, fails=True) for name, argv in CLI_ERRORS.items()}
 
 
 def time_fit(repeats: int) -> dict:
@@ -96,14 +117,16 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     results = {name: time_import(stmt, args.repeats) for name, stmt in IMPORTS.items()}
-    results["cflow-jax --help (whole process)"] = time_help(args.repeats)
+    results["cflow-jax --help (whole process)"] = time_cli(["--help"], args.repeats)
+    results.update(time_cli_errors(args.repeats))
     fit = None if args.no_fit else time_fit(args.fit_repeats)
-    print(f"{'fresh process':<55} {'median s':>9} {'min s':>7} {'max s':>7}")
     rows = dict(results)
     if fit is not None:
         rows.update({f"Gaussian fit call (K=9, R=200, T=100, D=8, 20 it), {k}": v for k, v in fit.items() if isinstance(v, list)})
+    width = max(map(len, rows)) + 2
+    print(f"{'fresh process':<{width}} {'median s':>9} {'min s':>7} {'max s':>7}")
     for name, times in rows.items():
-        print(f"{name:<55} {statistics.median(times):>9.3f} {min(times):>7.3f} {max(times):>7.3f}")
+        print(f"{name:<{width}} {statistics.median(times):>9.3f} {min(times):>7.3f} {max(times):>7.3f}")
     base = statistics.median(results["import jax"])
     for name in list(IMPORTS)[1:]:
         print(f"{name}: import jax {statistics.median(results[name]) - base:+.3f} s")

@@ -24,6 +24,7 @@ def test_full_reconstruction_and_orthonormal(demos):
     back = pca.inverse_transform(pca.transform(demos))
     np.testing.assert_allclose(np.asarray(back.x), np.asarray(demos.x), atol=1e-4, rtol=1e-5)
     np.testing.assert_array_equal(np.asarray(back.lengths), np.asarray(demos.lengths))
+    assert pca.transform(demos.with_ids(["a", "a", "b", "c"])).ids.tolist() == ["a", "a", "b", "c"]  # ids kept
 
 
 def test_matches_numpy_covariance(demos):

@@ -102,13 +102,13 @@ class PCA:
         return demos
 
     def transform(self, demos: Demos) -> Demos:
-        """(R, T_max, D) keyframes -> (R, T_max, C) component scores; padding stays zero."""
+        """(R, T_max, D) keyframes -> (R, T_max, C) component scores; padding stays zero, ids are kept."""
         demos = self._check(demos, self.num_features, "input")
         z = (demos.x - self.mean) @ self.components.T
-        return Demos(x=jnp.where(demos.mask[:, :, None], z, 0.0).astype(demos.x.dtype), lengths=demos.lengths)
+        return demos.replace(x=jnp.where(demos.mask[:, :, None], z, 0.0).astype(demos.x.dtype))
 
     def inverse_transform(self, demos: Demos) -> Demos:
-        """(R, T_max, C) component scores -> (R, T_max, D) keyframes; padding stays zero."""
+        """(R, T_max, C) component scores -> (R, T_max, D) keyframes; padding stays zero, ids are kept."""
         demos = self._check(demos, self.num_components, "component")
         x = demos.x @ self.components + self.mean
-        return Demos(x=jnp.where(demos.mask[:, :, None], x, 0.0).astype(demos.x.dtype), lengths=demos.lengths)
+        return demos.replace(x=jnp.where(demos.mask[:, :, None], x, 0.0).astype(demos.x.dtype))
