@@ -31,7 +31,7 @@ from cflow_jax.monitor_defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
 MODEL_KINDS = {
     "hmm": "Gaussian HMM, full covariances: closed-form EM, the fastest; the one to monitor with",
     "cflow": "C-FlowHMM: one RealNVP flow conditioned on the state, its capacity chosen on held-out "
-             "demonstrations (several times the Gaussian HMM's fit time); for densities",
+             "demonstrations (about 10x the Gaussian HMM's fit time); for densities",
     "cflow-fixed": "C-FlowHMM at its config's own capacity (no search)",
     "cflow-thesis": "the thesis' C-FlowHMM: standard-normal base, fixed capacity",
     "cflow-mix": "C-FlowHMM with a 2-component Gaussian-mixture base per state (two clusters in one state)",
@@ -41,7 +41,7 @@ MODEL_KINDS = {
 DEFAULT_KIND = "hmm"
 WHICH_KIND = (
     "Which kind: hmm (the default) to monitor executions: on LASA the C-FlowHMM ties it on every "
-    "near-miss family measured, at a higher cost; cflow when the density of new demonstrations "
+    "near-miss family measured, at about 10x the cost; cflow when the density of new demonstrations "
     "itself matters (it scored +0.20 nats per keyframe above the Gaussian HMM on held-out demos "
     "of 10 shapes with 2 demos each) or demonstrations are many."
 )
