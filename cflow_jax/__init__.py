@@ -24,6 +24,7 @@ _NAMES = {
     "Demos": "cflow_jax.data.demos",
     "PCA": "cflow_jax.data.pca",
     "load_csv": "cflow_jax.data.io",
+    "load_labelled": "cflow_jax.data.io",
     "load_npz": "cflow_jax.data.io",
     "save_csv": "cflow_jax.data.io",
     "save_npz": "cflow_jax.data.io",
@@ -59,6 +60,7 @@ _NAMES = {
     "emission_parameters": "cflow_jax.parameters",
     "FitError": "cflow_jax._validation",
     "FewDemonstrationsWarning": "cflow_jax._validation",
+    "MoreStatesThanKeyframesWarning": "cflow_jax._validation",
 }
 # public submodules
 _MODULES = ("datasets", "metrics")
@@ -109,10 +111,10 @@ sys.modules[__name__].__class__ = _Package
 
 if TYPE_CHECKING:  # for static analysis and editors; at run time the names load lazily
     from cflow_jax import datasets, metrics
-    from cflow_jax._validation import FewDemonstrationsWarning, FitError
+    from cflow_jax._validation import FewDemonstrationsWarning, FitError, MoreStatesThanKeyframesWarning
     from cflow_jax.checkpoint import load, save
     from cflow_jax.data.demos import Demos
-    from cflow_jax.data.io import load_csv, load_npz, save_csv, save_npz
+    from cflow_jax.data.io import load_csv, load_labelled, load_npz, save_csv, save_npz
     from cflow_jax.data.pca import PCA
     from cflow_jax.training import fit
     from cflow_jax.emissions.base import HMMConfig

@@ -17,11 +17,12 @@ import numpy as np
 
 from cflow_jax import metrics as _metrics
 from cflow_jax import monitor_crossfit
-from cflow_jax._validation import as_demos, as_key, check_feature_dim
+from cflow_jax._validation import as_demos, as_key, check_feature_dim, fit_key
 from cflow_jax.data.demos import Demos
 from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
 from cflow_jax.monitor_alarm import fit_alarm_levels
 from cflow_jax.monitor_classifier import DEFAULT_L2, KINDS, PROBA_INTERCEPT, fit_platt, fit_rule, nested_decisions
+from cflow_jax.monitor_defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
 from cflow_jax.monitor_feature_choice import AUTO, choose_feature_set, columns, restrict_reference
 from cflow_jax.monitoring_features import (
     FEATURE_SETS,
@@ -40,12 +41,8 @@ Array = jax.Array
 
 __all__ = ["DEFAULT_CROSS_FIT_SET", "DEFAULT_L2", "FEATURE_NAMES", "PREDICT_WITH", "fit_model_monitor", "fit_monitor_from_features", "reversed_negatives"]
 
-FEATURE_NAMES = FEATURE_SETS["thesis"]
+FEATURE_NAMES = FEATURE_SETS[IN_SAMPLE_SET]
 PREDICT_WITH = ("folds", "full", "calibrated")
-# The default set of a cross-fitted "2d" monitor (in-sample monitors keep the thesis' two).
-# "contrast" tied "goal_dims" in macro-F1 on 10 report shapes x 4 families (docs: monitoring
-# paths) and adds the sequential alarm of its log-likelihood ratio's CUSUM.
-DEFAULT_CROSS_FIT_SET = "contrast"
 
 
 def reversed_negatives(positives) -> Demos:
@@ -136,8 +133,8 @@ def _auto_cross_fit(groups) -> bool:
     if len(np.unique(np.asarray(groups[0]))) >= 2:
         return True
     warnings.warn(
-        "groups name a single positive demonstration: cross-fitting needs two, so the monitor is "
-        "fitted on in-sample features (over-confident for flexible models)", stacklevel=3
+        "the demonstration ids (groups, or the Demos' ids) name a single positive demonstration: cross-fitting "
+        "needs two, so the monitor is fitted on in-sample features (over-confident for flexible models)", stacklevel=3
     )
     return False
 
@@ -152,6 +149,8 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         raise ValueError(f"predict_with must be one of {PREDICT_WITH}; got {predict_with!r}")
     positives = as_demos(positives)
     check_feature_dim(model.num_features, positives)
+    if groups is None:
+        groups = monitor_crossfit.groups_from_ids(positives, negatives)
     reversed_mode = isinstance(negatives, str)
     if reversed_mode:
         if negatives != "reversed":
@@ -165,7 +164,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
     elif not isinstance(cross_fit, bool):
         raise ValueError(f"cross_fit must be True, False or 'auto'; got {cross_fit!r}")
     if feature_set is None:
-        feature_set = DEFAULT_CROSS_FIT_SET if cross_fit and features == "2d" else "thesis"
+        feature_set = DEFAULT_CROSS_FIT_SET if cross_fit and features == "2d" else IN_SAMPLE_SET
     auto = feature_set == AUTO
     if auto and features != "2d":
         raise ValueError("feature_set='auto' chooses among the features of the '2d' classifier: use features='2d'")
@@ -175,7 +174,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
             "naming two or more training demonstrations (and keep cross_fit on), or name a feature set"
         )
     computed = "all" if auto else feature_set
-    key = as_key(key)
+    key = as_key(fit_key(model) if key is None else key)
     config = model.config if refit_config is None else refit_config
     negative_model = monitor_crossfit.fit_negative_model(config, negatives, key) if needs_negative(computed) else None
     reference = fit_reference(model, positives, computed, negative_model=negative_model)
