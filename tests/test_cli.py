@@ -190,7 +190,7 @@ def test_help_gives_every_default_and_a_line_per_model_kind(capsys):
     assert "Which kind: hmm (the default)" in text
     with pytest.raises(SystemExit):
         main(["monitor", "--help"])
-    text = " ".join(capsys.readouterr().out.split())
+    text = " ".join(capsys.readouterr().out.split()).replace("- ", "-")  # unwrapped, hyphenated line breaks joined
     assert f"default: '{DEFAULT_CROSS_FIT_SET}' when cross-fitted" in text and "(default: 2d)" in text
     assert "default: the seed the model was fitted with" in text
     with pytest.raises(SystemExit):
@@ -287,10 +287,10 @@ def test_fit_defaults_to_the_gaussian_hmm_and_monitor_prints_what_it_decides_on_
     assert all(m.info.key.tolist() == [0, 3] for m in mon.fold_models)  # refitted with the fit's seed, no --seed
     header = next(line.split() for line in out.splitlines() if line.startswith("demo_id"))
     names = list(feature_names(mon.feature_set, model.num_features))
-    assert header == ["demo_id", "label", "verdict", "margin", *names] and "log_terminal_probability" in names
+    assert header == ["demo_id", "label", "verdict", "p_success", "margin", *names] and "log_terminal_probability" in names
     rows, _, _ = _monitor_rows(out)
     test = cj.load_csv(d / "test.csv")[0]
-    np.testing.assert_allclose(np.array([r[4:] for r in rows], float), np.asarray(mon.scoring_features(test)), atol=2e-3)
+    np.testing.assert_allclose(np.array([r[5:] for r in rows], float), np.asarray(mon.scoring_features(test)), atol=2e-3)
 
 
 
