@@ -24,7 +24,8 @@
 # 2. reads it back with `cj.load_csv`,
 # 3. fits a Gaussian HMM, the goal model, on the successful demonstrations,
 # 4. fits a monitor on successes against failures, **cross-fitted** with the demo ids as groups,
-# 5. judges new executions, all at once and keyframe by keyframe (`cj.monitor_online`), and
+# 5. judges new executions with a calibrated probability, all at once and keyframe by keyframe as a
+#    robot would stream them (`mon.stream()`), and
 # 6. saves the monitor and loads it back.
 #
 # Everything runs on a CPU in well under a minute.
@@ -146,9 +147,11 @@ print("state means (your units):\n", np.round(cj.emission_parameters(model)["mea
 # on the model's features of the training successes against the training failures. With `groups`
 # (the demonstration of every sequence: here each sequence is its own) it **cross-fits**: each
 # demonstration is scored by a model refitted without it, so the classifier learns from the kind of scores a new execution gets,
-# not from the over-confident scores of the model's own training data. Its default features are the
-# thesis' two (log-likelihood per keyframe, log terminal probability) and the goal scored
-# coordinate by coordinate.
+# not from the over-confident scores of the model's own training data. Its default features
+# ("contrast") are the thesis' two (log-likelihood per keyframe, log terminal probability), the goal
+# scored coordinate by coordinate, and the log-likelihood ratio of the execution under the goal model
+# against a *negative model*, the same kind fitted on the failures (cross-fitted too). Its
+# probability is calibrated on training executions its rule did not see.
 
 # %%
 mon = cj.fit_monitor(model, demos[train_pos], demos[train_neg], groups=(demo_ids[train_pos], demo_ids[train_neg]), key=0)
@@ -156,29 +159,35 @@ print(f"features: {mon.feature_set!r}, {mon.info.num_refits} refits (one per tra
 
 new = demos[np.r_[new_pos, new_neg]]
 y_new = np.r_[np.ones(len(new_pos), bool), np.zeros(len(new_neg), bool)]
-verdicts = np.asarray(mon.predict(new))
-margins = np.asarray(mon.decision_function(new))
+verdicts = np.asarray(mon.predict(new))  # predict_proba >= 0.5
 print("verdicts on the new executions (1 = success):", verdicts.astype(int))
-print("margins (>= 0 = success):", np.round(margins, 2))
+print("p(success):", np.round(np.asarray(mon.predict_proba(new)), 2))
 print(f"macro-F1 on the new executions: {cj.metrics.macro_f1(y_new, verdicts):.3f}")
 
 # %% [markdown]
-# Every new failure comes out negative; two of the six new successes fall on the wrong side of the
-# boundary. Ten training demonstrations of each kind leave the boundary loose: more demonstrations,
+# Every new failure comes out below 1/2; one of the six new successes falls on the wrong side
+# (0.38). Ten training demonstrations of each kind leave the boundary loose: more demonstrations,
 # or several keyframe sequences per demonstration (a `group` column names the demonstration of
 # each), tighten it.
 
 # %% [markdown]
-# ## 5. Keyframe by keyframe
+# ## 5. Keyframe by keyframe, as the robot moves
 #
-# `cj.monitor_online(monitor, execution)` judges every prefix x₁..x_t as if the execution ended
-# there. A success reads as a failure until it reaches the goal (its last state is not an end state
-# yet); `settled_alarm` is the keyframe from which the verdict never recovers, -1 for an execution
-# that ends as a success, and `final_success` the verdict on the whole execution.
+# `stream = mon.stream()` judges one execution keyframe by keyframe: `stream.step(x_t)` returns
+# `p_success` (the probability of a success if the execution ended here: low until it reaches the
+# goal), `alarm` (the execution has left the success path: set below the worst training success, it
+# latches) and `belief` (the filtered hidden state). `stream.reset()` starts the next execution.
+# `cj.monitor_online(mon, demos)` gives the same numbers for whole executions at once (one forward
+# pass), with `settled_alarm`, the keyframe from which the verdict never recovers.
 
 # %%
 accepted = new_pos[verdicts[: len(new_pos)]]  # the new successes the monitor calls successes
 pair = demos[[accepted[0], new_neg[-1]]]  # one of them, and a new failure that ends beside the goal
+stream = mon.stream()
+for name, execution in zip(("new success", "new failure"), pair.to_sequences()):
+    stream.reset()
+    steps = [stream.step(x_t) for x_t in execution]
+    print(f"{name:12s} p_success", [round(s.p_success, 2) for s in steps], "alarm", [int(s.alarm) for s in steps])
 online = cj.monitor_online(mon, pair)
 print("settled alarm:", np.asarray(online.settled_alarm), "| final verdict:", np.asarray(online.final_success))
 
