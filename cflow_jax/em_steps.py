@@ -1,6 +1,7 @@
 """The two halves of one EM iteration, for every model kind.
 
-E-step: forward-backward on the emission log-likelihoods (``inference.smoother``), giving
+E-step: forward-backward on the emission log-likelihoods (``inference.smoother``, or
+``parallel_inference.smoother`` with ``config.inference="parallel"``), giving
 the expected sufficient statistics; its posteriors are constants to the M-step. M-step:
 initial, transition and end probabilities in closed form (with a Dirichlet pseudo-count),
 the emission handed to its family's own ``m_step``. Pure and jittable.
@@ -14,7 +15,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from cflow_jax import inference
+from cflow_jax import inference, parallel_inference
 from cflow_jax.emissions import family_of
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.hmm import HMM
@@ -45,7 +46,8 @@ def e_step(model: HMM, z: Array, lengths: Array, seq_weights: Array | None = Non
     family = family_of(model.config)
     log_likes = family.log_prob(model.config, model.emission, z)
     log_likes = jnp.where(model.state_mask, log_likes, -jnp.inf)
-    posts = jax.vmap(inference.smoother, in_axes=(None, None, 0, 0))(model.log_initial, model.log_transition, log_likes, lengths)
+    smoother = parallel_inference.smoother if model.config.inference == "parallel" else inference.smoother
+    posts = jax.vmap(smoother, in_axes=(None, None, 0, 0))(model.log_initial, model.log_transition, log_likes, lengths)
     if seq_weights is None:
         return Statistics(jnp.mean(posts.log_marginal), posts.smoothed, jnp.sum(posts.transition_counts, axis=0))
     w = seq_weights.astype(z.dtype)

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from cflow_jax import inference
+from cflow_jax import inference, parallel_inference
 from cflow_jax._validation import as_demos, as_key, check_feature_dim, check_int
 from cflow_jax.data.buckets import pad_to_buckets
 from cflow_jax.data.demos import Demos, default_float_dtype
@@ -106,19 +106,31 @@ def _batched(fn, model: HMM, demos: Demos, *args):
     )
 
 
-@jax.jit
-def _log_likelihood(model, demos):
-    return _batched(inference.log_marginal, model, demos)
+METHODS = {"sequential": inference, "parallel": parallel_inference}
 
 
-@jax.jit
-def _smoother(model, demos):
-    return _batched(inference.smoother, model, demos)
+def check_method(method, name: str, supported=tuple(METHODS)) -> str:
+    """method if ``name`` supports it, else a ValueError that says what to pass."""
+    if method not in supported:
+        choices = " or ".join(repr(m) for m in supported)
+        why = " (it has no parallel form)" if method == "parallel" else ""
+        raise ValueError(f"{name} takes method={choices}{why}; got method={method!r}")
+    return method
 
 
-@jax.jit
-def _forward(model, demos):
-    return _batched(inference.forward, model, demos)
+@functools.partial(jax.jit, static_argnames="method")
+def _log_likelihood(model, demos, method="sequential"):
+    return _batched(METHODS[method].log_marginal, model, demos)
+
+
+@functools.partial(jax.jit, static_argnames="method")
+def _smoother(model, demos, method="sequential"):
+    return _batched(METHODS[method].smoother, model, demos)
+
+
+@functools.partial(jax.jit, static_argnames="method")
+def _forward(model, demos, method="sequential"):
+    return _batched(METHODS[method].forward, model, demos)
 
 
 def terminal_from_forward(model: HMM, fwd: inference.ForwardResult, lengths: Array) -> Array:
@@ -139,9 +151,9 @@ def _log_terminal_probability(model, demos):
     return log_terminal_from_log_forward(model, _batched(inference.log_forward, model, demos), demos.lengths)
 
 
-@jax.jit
-def _viterbi(model, demos):
-    return _batched(inference.viterbi, model, demos)
+@functools.partial(jax.jit, static_argnames="method")
+def _viterbi(model, demos, method="sequential"):
+    return _batched(METHODS[method].viterbi, model, demos)
 
 
 @jax.jit
@@ -177,47 +189,67 @@ def score_batched(fn, model: HMM, demos, per_step: bool = False, pad_steps: bool
     return out[:r, :t] if per_step else out[:r]
 
 
-def log_likelihood(model: HMM, demos) -> Array:
-    """Forward log p(x_{1:T}) of each demo. Demos (R, T_max, D) -> (R,)."""
-    return score_batched(_log_likelihood, model, demos)
+def log_likelihood(model: HMM, demos, method: str = "sequential") -> Array:
+    """Forward log p(x_{1:T}) of each demo. Demos (R, T_max, D) -> (R,).
+
+    method: "sequential" (a scan over time) or "parallel" (an associative scan,
+    ``parallel_inference``: log2(T) depth for ~2K times the work; for long sequences on
+    an accelerator). Both give the same result up to rounding; so do the other functions
+    that take a method."""
+    method = check_method(method, "log_likelihood")
+    return score_batched(functools.partial(_log_likelihood, method=method), model, demos)
 
 
-def posteriors(model: HMM, demos) -> Array:
-    """Smoothed p(s_t = k | x). -> (R, T_max, K), zero rows past each length."""
-    return score_batched(lambda m, d: _smoother(m, d).smoothed, model, demos, per_step=True)
+def posteriors(model: HMM, demos, method: str = "sequential") -> Array:
+    """Smoothed p(s_t = k | x). -> (R, T_max, K), zero rows past each length. method: as log_likelihood."""
+    method = check_method(method, "posteriors")
+    # The parallel smoother's backward scan groups steps from the end, so padding T_max would
+    # change its rounding: only R is padded there.
+    return score_batched(lambda m, d: _smoother(m, d, method=method).smoothed, model, demos, per_step=True, pad_steps=method == "sequential")
 
 
-def filtered_posteriors(model: HMM, demos) -> Array:
-    """Filtered p(s_t = k | x_{1:t}). -> (R, T_max, K); rows past a length repeat the last."""
-    return score_batched(lambda m, d: _forward(m, d).filtered, model, demos, per_step=True)
+def filtered_posteriors(model: HMM, demos, method: str = "sequential") -> Array:
+    """Filtered p(s_t = k | x_{1:t}). -> (R, T_max, K); rows past a length repeat the last. method: as log_likelihood."""
+    method = check_method(method, "filtered_posteriors")
+    return score_batched(lambda m, d: _forward(m, d, method=method).filtered, model, demos, per_step=True)
 
 
-def terminal_probability(model: HMM, demos) -> Array:
+def terminal_probability(model: HMM, demos, method: str = "sequential") -> Array:
     """sum_k p(s_T = k | x) end_k of each demo. -> (R,).
 
     The exponential of ``log_terminal_probability``: it underflows to 0 below the dtype's
     smallest number (float32: about e^-103), where the log form stays exact.
     """
+    check_method(method, "terminal_probability", ("sequential",))
     return jnp.exp(log_terminal_probability(model, demos))
 
 
-def log_terminal_probability(model: HMM, demos) -> Array:
+def log_terminal_probability(model: HMM, demos, method: str = "sequential") -> Array:
     """log sum_k p(s_T = k | x) end_k of each demo, computed in log space. -> (R,).
 
     -inf only where every state with positive end probability is impossible at T.
+    method: "sequential" only (the log-space forward pass keeps masses far below the
+    dtype's smallest number, which the parallel filter's probabilities cannot).
     """
+    check_method(method, "log_terminal_probability", ("sequential",))
     return score_batched(_log_terminal_probability, model, demos)
 
 
-def viterbi(model: HMM, demos) -> Array:
-    """Most likely state paths. -> (R, T_max) int32, -1 past each length."""
-    return score_batched(_viterbi, model, demos, per_step=True)
+def viterbi(model: HMM, demos, method: str = "sequential") -> Array:
+    """Most likely state paths. -> (R, T_max) int32, -1 past each length.
+
+    method: as log_likelihood; "parallel" runs the max-plus associative scan and composes
+    the back-pointers in a second scan. The paths agree wherever the best path is unique
+    beyond rounding."""
+    method = check_method(method, "viterbi")
+    return score_batched(functools.partial(_viterbi, method=method), model, demos, per_step=True)
 
 
-def sample_states(model: HMM, demos, key) -> Array:
+def sample_states(model: HMM, demos, key, method: str = "sequential") -> Array:
     """One state path per demo drawn from p(s | x). -> (R, T_max) int32, -1 past each length.
 
-    key: an int seed or a PRNGKey."""
+    key: an int seed or a PRNGKey. method: "sequential" only."""
+    check_method(method, "sample_states", ("sequential",))
     demos = as_demos(demos)
     keys = jax.random.split(as_key(key), len(demos))
 

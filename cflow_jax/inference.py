@@ -210,12 +210,9 @@ def smoother(log_initial: Array, log_transition: Array, log_likes: Array, length
     predicted = filtered[:-1] @ transition  # (T - 1, K) p(s_{t+1} | x_{1:t})
     reached = predicted > 0  # a state the filter cannot reach has zero filtered and smoothed mass
 
-    def ratio(gamma_next, predicted_next, reached_next):
-        return jnp.where(reached_next, gamma_next / jnp.where(reached_next, predicted_next, 1.0), 0.0)
-
     def step(gamma_next, inputs):
         filtered_t, predicted_next, reached_next, valid_t, valid_next = inputs
-        gamma = filtered_t * (transition @ ratio(gamma_next, predicted_next, reached_next))
+        gamma = filtered_t * (transition @ _ratio(gamma_next, predicted_next, reached_next))
         gamma = gamma / jnp.where(valid_next, jnp.sum(gamma), 1.0)
         # At the last valid step the smoothed distribution is the filtered one; zero past it.
         gamma = jnp.where(valid_next, gamma, jnp.where(valid_t, filtered_t, 0.0))
@@ -224,11 +221,22 @@ def smoother(log_initial: Array, log_transition: Array, log_likes: Array, length
     last = jnp.where(valid[-1], filtered[-1], 0.0)
     _, rest = lax.scan(step, last, (filtered[:-1], predicted, reached, valid[:-1], valid[1:]), reverse=True)
     smoothed = jnp.concatenate([rest, last[None]], axis=0)
+    return Posteriors(fwd.log_marginal, smoothed, transition_counts(transition, filtered, smoothed), filtered)
 
-    # sum_t xi_t(j, k) = A_jk sum_t filtered_t(j) gamma_{t+1}(k) / predicted_{t+1}(k); gamma is zero past the length.
-    ratios = ratio(smoothed[1:], predicted, reached)
-    transition_counts = transition * (filtered[:-1].T @ ratios)
-    return Posteriors(fwd.log_marginal, smoothed, transition_counts, filtered)
+
+def _ratio(gamma_next: Array, predicted_next: Array, reached_next: Array) -> Array:
+    return jnp.where(reached_next, gamma_next / jnp.where(reached_next, predicted_next, 1.0), 0.0)
+
+
+def transition_counts(transition: Array, filtered: Array, smoothed: Array) -> Array:
+    """sum_t p(s_t = j, s_{t+1} = k | x) over valid t from the filtered and smoothed distributions.
+
+    Shapes: (K, K) probabilities, (T, K), (T, K) with zero smoothed rows past the length -> (K, K).
+    sum_t xi_t(j, k) = A_jk sum_t filtered_t(j) gamma_{t+1}(k) / predicted_{t+1}(k): one matrix
+    product over time, every term a probability (nothing overflows).
+    """
+    predicted = filtered[:-1] @ transition
+    return transition * (filtered[:-1].T @ _ratio(smoothed[1:], predicted, predicted > 0))
 
 
 def viterbi(log_initial: Array, log_transition: Array, log_likes: Array, length: Array) -> Array:
@@ -243,6 +251,9 @@ def viterbi(log_initial: Array, log_transition: Array, log_likes: Array, length:
         scores = delta_prev[:, None] + log_transition
         best_prev = jnp.argmax(scores, axis=0).astype(jnp.int32)
         delta_t = jnp.max(scores, axis=0) + log_like_t
+        # Shifted to maximum 0: the path scores grow with t, and in float32 their rounding at
+        # 1e8 (T = 1e5 steps of magnitude 1e3) would exceed the differences between paths.
+        delta_t = delta_t - jnp.where(jnp.isfinite(jnp.max(delta_t)), jnp.max(delta_t), 0.0)
         delta_t = jnp.where(valid_t, delta_t, delta_prev)
         return delta_t, best_prev
 

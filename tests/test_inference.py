@@ -129,8 +129,13 @@ def test_long_sequences_and_large_magnitudes_are_stable(rng):
     with jax.enable_x64(True):
         ref = jax.jit(inference.log_marginal)(log_init, log_trans, log_likes.astype(np.float64), t)
     np.testing.assert_allclose(post.log_marginal, ref, rtol=1e-5)
-    path = jax.jit(inference.viterbi)(log_init, log_trans, log_likes, t)
+    path = jax.jit(inference.viterbi)(log_init.astype(np.float32), log_trans.astype(np.float32), log_likes, t)
     assert np.all((np.asarray(path) >= 0) & (np.asarray(path) < k))
+    # Path scores near 1e8 in float32: the running maximum is shifted to zero at each step,
+    # so the path is float64's (unshifted, 18 of its 100,000 states differed).
+    with jax.enable_x64(True):
+        ref_path = jax.jit(inference.viterbi)(log_init, log_trans, log_likes.astype(np.float64), t)
+    np.testing.assert_array_equal(path, ref_path)
 
 
 def test_float32_matches_float64(rng):

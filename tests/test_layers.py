@@ -17,7 +17,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "cflow_jax"
 
 LAYERS = (
     ("cflow_jax.data", "cflow_jax._validation", "cflow_jax._memory_maps", "cflow_jax._progress", "cflow_jax._side_by_side", "cflow_jax._atomic_dir", "cflow_jax._compile_cache", "cflow_jax._fit_compile", "cflow_jax.metrics"),
-    ("cflow_jax.inference", "cflow_jax.emissions"),
+    ("cflow_jax.inference", "cflow_jax.parallel_inference", "cflow_jax.emissions"),
     ("cflow_jax.hmm", "cflow_jax.parameters"),
     ("cflow_jax.em_steps", "cflow_jax.em_start", "cflow_jax.em"),
     (
@@ -118,8 +118,9 @@ def test_lower_layers_import_nothing_above_them():
     allowed = {
         "cflow_jax.data": ("cflow_jax.data",),
         "cflow_jax.inference": ("cflow_jax.inference", "cflow_jax.data"),
+        "cflow_jax.parallel_inference": ("cflow_jax.parallel_inference", "cflow_jax.inference", "cflow_jax.data"),
         "cflow_jax.emissions": ("cflow_jax.emissions", "cflow_jax.data", "cflow_jax._validation"),
-        "cflow_jax.em": ("cflow_jax.em", "cflow_jax.hmm", "cflow_jax.emissions", "cflow_jax.inference", "cflow_jax.data", "cflow_jax._"),
+        "cflow_jax.em": ("cflow_jax.em", "cflow_jax.hmm", "cflow_jax.emissions", "cflow_jax.inference", "cflow_jax.parallel_inference", "cflow_jax.data", "cflow_jax._"),
     }
     bad = []
     for module, found in imports.items():

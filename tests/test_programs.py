@@ -61,6 +61,13 @@ def test_bucketed_scoring_equals_the_unpadded_programs_bit_for_bit(fitted):
         (cj.sample_states(model, seqs, key), hmm._sample_posterior(model, d, jax.random.split(key, len(seqs)))),
         (cj.monitor_features(model, seqs), features_of(model, None, d, "thesis")),
     ]
+    if isinstance(model.config, cj.GaussianHMMConfig):  # the parallel programs (padding does not depend on the emission)
+        pairs += [
+            (cj.log_likelihood(model, seqs, method="parallel"), hmm._log_likelihood(model, d, method="parallel")),
+            (cj.posteriors(model, seqs, method="parallel"), hmm._smoother(model, d, method="parallel").smoothed),
+            (cj.filtered_posteriors(model, seqs, method="parallel"), hmm._forward(model, d, method="parallel").filtered),
+            (cj.viterbi(model, seqs, method="parallel"), hmm._viterbi(model, d, method="parallel")),
+        ]
     for got, want in pairs:
         assert got.shape == want.shape
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
@@ -87,6 +94,8 @@ def _changed(config, name):
         new = 2.0 * value + 0.1
     elif name == "init":
         new = "kmeans" if value == "segments" else "segments"
+    elif name == "inference":
+        new = "parallel" if value == "sequential" else "sequential"
     elif name == "capacity":
         new = "fixed" if value == "auto" else "auto"
     elif name == "capacity_levels":

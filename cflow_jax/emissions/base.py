@@ -42,6 +42,8 @@ class HMMConfig:
     pseudo_count: Dirichlet pseudo-count added to the initial, transition and end counts,
         so that a state that no data reaches keeps finite probabilities.
     init: "segments" (each sequence split left to right into K segments) or "kmeans".
+    inference: the E-step's forward-backward, "sequential" (a scan over time) or "parallel"
+        (associative scans, ``parallel_inference``: for long sequences on an accelerator).
 
     Two class-level field lists say which settings shape which compiled program:
     STOPPING_FIELDS are traced values of the EM program (``em.StoppingRule``), and
@@ -51,7 +53,7 @@ class HMMConfig:
     """
 
     STOPPING_FIELDS: ClassVar[tuple] = ("tol", "window", "patience")
-    TRAINING_FIELDS: ClassVar[tuple] = ("max_iters", "tol", "window", "patience", "pseudo_count", "init")
+    TRAINING_FIELDS: ClassVar[tuple] = ("max_iters", "tol", "window", "patience", "pseudo_count", "init", "inference")
 
     num_states: int
     max_iters: int = 100
@@ -60,6 +62,7 @@ class HMMConfig:
     patience: int = 1
     pseudo_count: float = 1e-2
     init: str = "segments"
+    inference: str = "sequential"
 
     def __post_init__(self):
         # numpy integers (np.int64(5)) become Python ints: configs stay hashable and JSON-able.
@@ -79,6 +82,8 @@ class HMMConfig:
             raise ValueError(f"pseudo_count must be >= 0; got {self.pseudo_count}")
         if self.init not in ("segments", "kmeans"):
             raise ValueError(f"init must be 'segments' or 'kmeans'; got {self.init!r}")
+        if self.inference not in ("sequential", "parallel"):
+            raise ValueError(f"inference must be 'sequential' or 'parallel'; got {self.inference!r}")
 
     @property
     def chooses_capacity(self) -> bool:
