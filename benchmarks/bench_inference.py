@@ -103,8 +103,16 @@ def _run_timed(fn, repeats):
     return s, result
 
 
-def worker_fwd_ours(data, repeats):
-    _jax_setup()
+def _timed_row(fn, repeats):
+    import numpy as np
+
+    s, ll = _run_timed(fn, repeats)
+    s["loglik_sum"] = float(np.sum(np.asarray(ll, np.float64)))
+    return s
+
+
+def _fwd_ours(data):
+    """() -> (N,) log-likelihoods: ``cj.log_likelihood`` on a Demos built from the arrays."""
     import jax
     import numpy as np
 
@@ -114,16 +122,47 @@ def worker_fwd_ours(data, repeats):
     model = cj.gaussian_hmm(d["init"], d["trans"], d["means"], d["covs"])
     x = d["x"]
     demos = cj.Demos(x=jax.numpy.asarray(x), lengths=jax.numpy.full((x.shape[0],), x.shape[1], jax.numpy.int32))
-    s, ll = _run_timed(lambda: jax.block_until_ready(cj.log_likelihood(model, demos)), repeats)
-    s["loglik_sum"] = float(np.sum(np.asarray(ll, np.float64)))
-    return s
+    return lambda: jax.block_until_ready(cj.log_likelihood(model, demos))
+
+
+def worker_fwd_ours(data, repeats):
+    _jax_setup()
+    return _timed_row(_fwd_ours(data), repeats)
 
 
 def worker_fwd_plain(data, repeats):
+    _jax_setup()
+    return _timed_row(_fwd_plain(data), repeats)
+
+
+def worker_fwd_same_process(data, repeats):
+    """Ours, the plain scan and dynamax's hmm_filter in one process: each one's first call
+    (compilation included) in turn, then ``repeats`` rounds that call each once, the order
+    rotated every round (no row always runs after the same one)."""
+    _jax_setup()
+    import jax
+    import numpy as np
+
+    jax.block_until_ready(jax.jit(lambda a: a + 1)(np.zeros(2)))  # backend start-up outside every row
+    rows = {"ours": _fwd_ours(data), "plain_jax": _fwd_plain(data), "dynamax_hmm_filter": _fwd_dynamax(data)["hmm_filter"]}
+    out = {}
+    for name, fn in rows.items():
+        first, ll = _timing.time_call(fn)
+        out[name] = {"first_call_s": first, "loglik_sum": float(np.sum(np.asarray(ll, np.float64))), "times": []}
+    names = list(rows)
+    for i in range(repeats):
+        for name in names[i % len(names):] + names[: i % len(names)]:
+            out[name]["times"].append(_timing.time_call(rows[name])[0])
+    for name, row in out.items():
+        row.update(_timing.summary(row.pop("times")))
+        row["compile_s"] = max(row["first_call_s"] - row["median_s"], 0.0)
+    return out
+
+
+def _fwd_plain(data):
     """A hand-written scaled forward in JAX: Mahalanobis terms through the precision
     Cholesky factors (one matmul per state) and the textbook scaled recursion over a
     per-sequence scan, vmapped over sequences. No padding, no masks, no fallbacks."""
-    _jax_setup()
     import math
 
     import jax
@@ -159,9 +198,7 @@ def worker_fwd_plain(data, repeats):
 
         return jax.vmap(one)(ll)
 
-    s, ll = _run_timed(lambda: jax.block_until_ready(loglik(init, trans, means, covs, x)), repeats)
-    s["loglik_sum"] = float(np.sum(np.asarray(ll, np.float64)))
-    return s
+    return lambda: jax.block_until_ready(loglik(init, trans, means, covs, x))
 
 
 def _dynamax_model(k, dim, init, trans, means, covs):
@@ -180,6 +217,11 @@ def _dynamax_model(k, dim, init, trans, means, covs):
 
 def worker_fwd_dynamax(data, repeats):
     _jax_setup()
+    return {name: _timed_row(fn, repeats) for name, fn in _fwd_dynamax(data).items()}
+
+
+def _fwd_dynamax(data):
+    """{"marginal_log_prob": fn, "hmm_filter": fn}, each () -> (N,) log-likelihoods."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -201,12 +243,7 @@ def worker_fwd_dynamax(data, repeats):
         post = jax.vmap(hmm_filter, in_axes=(None, None, 0))(p.initial.probs, p.transitions.transition_matrix, logl)
         return post.marginal_loglik
 
-    out = {}
-    for name, fn in (("marginal_log_prob", marginal), ("hmm_filter", filtered)):
-        s, ll = _run_timed(lambda fn=fn: jax.block_until_ready(fn(params, x)), repeats)
-        s["loglik_sum"] = float(np.sum(np.asarray(ll, np.float64)))
-        out[name] = s
-    return out
+    return {name: (lambda fn=fn: jax.block_until_ready(fn(params, x))) for name, fn in (("marginal_log_prob", marginal), ("hmm_filter", filtered))}
 
 
 def worker_fwd_distrax(data, repeats):
@@ -401,6 +438,7 @@ def worker_em_hmmlearn(data, init_path, repeats):
 WORKERS = {
     "fwd_ours": worker_fwd_ours,
     "fwd_plain": worker_fwd_plain,
+    "fwd_same_process": worker_fwd_same_process,
     "fwd_dynamax": worker_fwd_dynamax,
     "fwd_distrax": worker_fwd_distrax,
     "fwd_hmmlearn": worker_fwd_hmmlearn,
@@ -451,6 +489,7 @@ def run_benchmark(args):
     else:
         fwd["dynamax_marginal_log_prob"], fwd["dynamax_hmm_filter"] = dyn["marginal_log_prob"], dyn["hmm_filter"]
     fwd["distrax_hmm_forward"] = _spawn(["fwd_distrax", fwd_data, reps], args.timeout)
+    results["forward_same_process"] = _spawn(["fwd_same_process", fwd_data, reps], args.timeout)
     for label, env, unset in _hmmlearn_settings():
         fwd[f"hmmlearn [{label}]"] = _spawn(["fwd_hmmlearn", fwd_data, reps], args.hmmlearn_timeout, env, unset)
     pom = _spawn(["fwd_pomegranate", fwd_data, reps], args.timeout)
@@ -528,9 +567,25 @@ def summarize(results):
     }
     if "pomegranate" in fwd and "error" not in fwd["pomegranate"]:
         fs["pomegranate_over_ours"] = fwd["pomegranate"]["median_s"] / ours["median_s"]
+    same = results.get("forward_same_process", {})
+    if "error" not in same and same:
+        o = same["ours"]
+        fs["same_process"] = {
+            "ours_ms": o["median_s"] * 1e3,
+            "ours_first_call_s": o["first_call_s"],
+            **{f"ours_over_{k}": o["median_s"] / v["median_s"] for k, v in same.items() if k != "ours"},
+            **{f"{k}_over_ours": v["median_s"] / o["median_s"] for k, v in same.items() if k != "ours"},
+            "first_call_s": {k: v["first_call_s"] for k, v in same.items()},
+        }
+        lines.append("")
+        lines.append("The same forward rows in one process (first call each, then rounds of one call each):")
+        lines.append(f"{'row':44s} {'median ms':>10s} {'first call s':>13s} {'vs ours':>8s}")
+        for name, e in same.items():
+            lines.append(f"{name:44s} {e['median_s'] * 1e3:10.1f} {e['first_call_s']:13.2f} {e['median_s'] / o['median_s']:7.2f}x")
+    sp = fs.get("same_process", {})
     fs["targets"] = {
-        "within_1.3x_of_72ms_floor (<= 97.5 ms)": fs["ours_ms"] <= 97.5,
-        ">= 3.5x faster than dynamax": (fs["dynamax_over_ours"] or 0) >= 3.5,
+        ">= 8x faster than dynamax (same process)": sp.get("dynamax_hmm_filter_over_ours", 0) >= 8,
+        "<= 1.1x the plain scaled JAX scan (same process)": sp.get("ours_over_plain_jax", 99) <= 1.1,
         ">= 6x faster than hmmlearn": (fs["hmmlearn_over_ours"] or 0) >= 6,
     }
     if "pomegranate_over_ours" in fs:

@@ -220,16 +220,15 @@ def terminal_probability(model: HMM, demos, method: str = "sequential") -> Array
     The exponential of ``log_terminal_probability``: it underflows to 0 below the dtype's
     smallest number (float32: about e^-103), where the log form stays exact.
     """
-    check_method(method, "terminal_probability", ("sequential",))
-    return jnp.exp(log_terminal_probability(model, demos))
+    return jnp.exp(log_terminal_probability(model, demos, method))
 
 
 def log_terminal_probability(model: HMM, demos, method: str = "sequential") -> Array:
     """log sum_k p(s_T = k | x) end_k of each demo, computed in log space. -> (R,).
 
     -inf only where every state with positive end probability is impossible at T.
-    method: "sequential" only (the log-space forward pass keeps masses far below the
-    dtype's smallest number, which the parallel filter's probabilities cannot).
+    method: "sequential" only (this log-space pass keeps masses far below the dtype's
+    smallest number; the parallel filter's probabilities cannot).
     """
     check_method(method, "log_terminal_probability", ("sequential",))
     return score_batched(_log_terminal_probability, model, demos)

@@ -136,12 +136,13 @@ def smoother(log_initial: Array, log_transition: Array, log_likes: Array, length
     log p(x_{t+1:L} | s_t = j) up to a constant is the log evidence of the span (t, T],
     so smoothed_t is filtered_t * beta_t, normalised in log space.
     """
+    log_initial, log_transition, log_likes = _as_arrays(log_initial, log_transition, log_likes)
     fwd, spans, valid = _filter(log_initial, log_transition, log_likes, length)
     suffixes = lax.associative_scan(_combine_reversed, Span(spans.probs[1:], spans.log_evidence[1:]), reverse=True)
     log_beta = jnp.concatenate([suffixes.log_evidence, jnp.zeros((1,) + suffixes.log_evidence.shape[1:], spans.log_evidence.dtype)])
     smoothed, _ = jax.vmap(_log_normalize)(_safe_log(fwd.filtered) + log_beta)
     smoothed = jnp.where(valid[:, None], smoothed, 0.0)
-    counts = transition_counts(jnp.exp(_as_arrays(log_transition, log_likes)[0]), fwd.filtered, smoothed)
+    counts = transition_counts(jnp.exp(log_transition), fwd.filtered, smoothed)
     return Posteriors(fwd.log_marginal, smoothed, counts, fwd.filtered)
 
 

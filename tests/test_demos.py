@@ -34,3 +34,23 @@ def test_indexing(rng):
         d[np.zeros(4, bool)]
     both = d[:2].concatenate(d[2:])
     np.testing.assert_array_equal(np.asarray(both.x), np.asarray(d.x))
+
+
+def test_values_are_checked_once_per_array_and_padding_stays_checked():
+    import jax.numpy as jnp
+
+    from cflow_jax.data import demos as demos_module
+
+    x = np.zeros((2, 4, 1))
+    x[1, 3, 0] = np.nan  # in the padding of sequence 1 (length 2)
+    padded_nan = cj.Demos(x=jnp.asarray(x), lengths=jnp.asarray([4, 2]))
+    assert demos_module.as_demos(padded_nan) is padded_nan
+    assert not demos_module._known_finite(padded_nan.x)  # not remembered: under other lengths the NaN is data
+    with pytest.raises(ValueError, match="NaN or inf"):
+        demos_module.as_demos(cj.Demos(x=padded_nan.x, lengths=jnp.asarray([4, 4])))
+    finite = cj.Demos(x=jnp.ones((2, 4, 1)), lengths=jnp.asarray([4, 2]))
+    assert not demos_module._known_finite(finite.x)
+    demos_module.as_demos(finite)
+    assert demos_module._known_finite(finite.x)  # jax arrays are immutable: not checked again
+    assert demos_module._known_finite(cj.Demos.from_sequences([np.ones((3, 1))]).x)  # checked when built
+    assert not demos_module._known_finite(np.ones((2, 4, 1)))  # numpy arrays can change

@@ -156,7 +156,7 @@ def test_public_scoring_functions_take_method_parallel(fitted):
 @pytest.mark.parametrize("fn", ["log_terminal_probability", "terminal_probability"])
 def test_method_parallel_where_there_is_none_names_what_to_pass(fitted, fn):
     model, seqs = fitted
-    with pytest.raises(ValueError, match=r"method='sequential' \(it has no parallel form\); got method='parallel'"):
+    with pytest.raises(ValueError, match=r"log_terminal_probability takes method='sequential' \(it has no parallel form\); got method='parallel'"):
         getattr(cj, fn)(model, seqs, method="parallel")
     with pytest.raises(ValueError, match=r"method='sequential' \(it has no parallel form\)"):
         cj.sample_states(model, seqs, 0, method="parallel")

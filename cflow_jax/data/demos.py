@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import weakref
 from typing import Sequence
 
 import jax
@@ -21,6 +22,21 @@ def length_mask(lengths, num_steps: int):
     traced lengths give a jax one."""
     xp = np if isinstance(lengths, np.ndarray) else jnp
     return xp.arange(num_steps)[None, :] < lengths[:, None]
+
+
+# jax arrays are immutable: one whose values were all checked finite (built by from_sequences,
+# or checked by as_demos) is not checked again. The check reads every value on the host, a few
+# milliseconds per scoring call on 3.2M values, as long as the forward pass itself takes.
+_CHECKED_FINITE = weakref.WeakValueDictionary()
+
+
+def _remember_finite(x) -> None:
+    if isinstance(x, jax.Array):
+        _CHECKED_FINITE[id(x)] = x
+
+
+def _known_finite(x) -> bool:
+    return isinstance(x, jax.Array) and _CHECKED_FINITE.get(id(x)) is x
 
 
 def default_float_dtype():
@@ -51,7 +67,9 @@ class Demos:
         x = np.zeros((len(arrays), int(lengths.max()), num_features), dtype=np.float64)
         for r, a in enumerate(arrays):
             x[r, : a.shape[0]] = a
-        return cls(x=jnp.asarray(x, dtype=dtype), lengths=jnp.asarray(lengths))
+        demos = cls(x=jnp.asarray(x, dtype=dtype), lengths=jnp.asarray(lengths))
+        _remember_finite(demos.x)  # check_sequences checked every value
+        return demos
 
     @classmethod
     def from_padded(cls, x, lengths) -> "Demos":
@@ -140,18 +158,22 @@ class Demos:
 def as_demos(demos):
     """Demos from Demos, a list of (T_i, D) arrays or one (T, D) array; checks values are finite."""
     if isinstance(demos, Demos):
-        x = np.asarray(demos.x)
+        shape = tuple(np.shape(demos.x))
         lengths = np.asarray(demos.lengths)
-        if x.ndim != 3 or lengths.shape != (x.shape[0],):
-            raise ValueError(f"Demos must hold x of shape (R, T_max, D) and lengths (R,); got {x.shape}, {lengths.shape}")
-        if x.shape[0] == 0:
+        if len(shape) != 3 or lengths.shape != shape[:1]:
+            raise ValueError(f"Demos must hold x of shape (R, T_max, D) and lengths (R,); got {shape}, {lengths.shape}")
+        if shape[0] == 0:
             raise ValueError("Demos is empty: at least one sequence is needed")
-        if np.any(lengths < 1) or np.any(lengths > x.shape[1]):
-            raise ValueError(f"Demos lengths must lie in 1..{x.shape[1]}; got {lengths.min()}..{lengths.max()}")
-        # A finite sum proves every value finite; only then is the slower masked check skipped.
-        if not np.isfinite(x.sum(dtype=np.float64)):
-            valid = length_mask(lengths, x.shape[1])
-            if not np.all(np.isfinite(x[valid])):
-                raise ValueError("Demos contain NaN or inf values: remove or impute them")
+        if np.any(lengths < 1) or np.any(lengths > shape[1]):
+            raise ValueError(f"Demos lengths must lie in 1..{shape[1]}; got {lengths.min()}..{lengths.max()}")
+        if _known_finite(demos.x):
+            return demos
+        x = np.asarray(demos.x)
+        # A finite sum proves every value finite; only then is the slower masked check skipped
+        # (and x remembered: NaN in its padding would be real values under other lengths).
+        if np.isfinite(x.sum(dtype=np.float64)):
+            _remember_finite(demos.x)
+        elif not np.all(np.isfinite(x[length_mask(lengths, x.shape[1])])):
+            raise ValueError("Demos contain NaN or inf values: remove or impute them")
         return demos
     return Demos.from_sequences(demos)
