@@ -1,6 +1,6 @@
 """Inference and EM speed of cflow_jax against dynamax, hmmlearn and (optionally) pomegranate.
 
-    .venv/bin/python benchmarks/bench_inference.py --out results.json [--quick]
+    .venv/bin/python benchmarks/bench_inference.py --out results.json [--quick] [--forward-only]
 
 Two problems, the same data for every library (written once to a temporary .npz):
 
@@ -12,7 +12,9 @@ Two problems, the same data for every library (written once to a temporary .npz)
    distrax (jit + vmap of ``distrax.HMM.forward``),
    hmmlearn (``score`` with ``lengths``) and pomegranate 1.1.2 (PyTorch CPU) when it is
    installed. Run time is the median of repeats after a first call; compilation
-   (first call minus run time) is reported apart.
+   (first call minus run time) is reported apart. Ours, the plain scan and dynamax's
+   ``hmm_filter`` are timed once more side by side in one process (rounds of one call
+   each, first calls with the compilation cache off): the ratios the targets read.
 2. 20 EM iterations (tol=0), N=200, T=100, D=8, K=9: ours (``cj.fit``), dynamax
    ``fit_em`` and hmmlearn ``fit``, the two references started from our initial model.
    Cold = the first fit in a fresh process (compilation included, imports reported
@@ -138,8 +140,10 @@ def worker_fwd_plain(data, repeats):
 def worker_fwd_same_process(data, repeats):
     """Ours, the plain scan and dynamax's hmm_filter in one process: each one's first call
     (compilation included) in turn, then ``repeats`` rounds that call each once, the order
-    rotated every round (no row always runs after the same one)."""
+    rotated every round (no row always runs after the same one). First calls compile: the
+    persistent compilation cache is off."""
     _jax_setup()
+    os.environ["CFLOW_JAX_CACHE_DIR"] = "off"
     import jax
     import numpy as np
 
@@ -159,12 +163,48 @@ def worker_fwd_same_process(data, repeats):
     return out
 
 
-def _fwd_plain(data):
-    """A hand-written scaled forward in JAX: Mahalanobis terms through the precision
-    Cholesky factors (one matmul per state) and the textbook scaled recursion over a
-    per-sequence scan, vmapped over sequences. No padding, no masks, no fallbacks."""
+def plain_emission(means, covs, x):
+    """The plain program's emission term: Mahalanobis terms through the precision Cholesky
+    factors, one matmul per state. (K, D), (K, D, D), (N, T, D) -> (N, T, K)."""
     import math
 
+    import jax
+    import jax.numpy as jnp
+
+    dim = x.shape[-1]
+    trils = jnp.linalg.cholesky(covs)
+    inv = jax.vmap(lambda l: jax.scipy.linalg.solve_triangular(l, jnp.eye(dim), lower=True))(trils)
+    pts = x.reshape(-1, dim)
+    maha = jax.lax.map(lambda a: jnp.sum(jnp.square((pts - a[0]) @ a[1].T), -1), (means, inv)).T
+    half_log_det = jnp.sum(jnp.log(jnp.diagonal(trils, axis1=1, axis2=2)), -1)
+    return (-0.5 * maha - half_log_det - 0.5 * dim * math.log(2 * math.pi)).reshape(*x.shape[:-1], -1)
+
+
+def plain_scan(init, trans, ll):
+    """The plain program's forward pass: the textbook scaled recursion over a per-sequence
+    scan, vmapped over sequences. (K,), (K, K), (N, T, K) -> (N,)."""
+    import jax
+    import jax.numpy as jnp
+
+    def one(ll):
+        m = ll.max(-1, keepdims=True)
+        e = jnp.exp(ll - m)
+
+        def step(alpha, e_t):
+            a = (alpha @ trans) * e_t
+            s = a.sum()
+            return a / s, jnp.log(s)
+
+        a0 = init * e[0]
+        _, logs = jax.lax.scan(step, a0 / a0.sum(), e[1:])
+        return jnp.log(a0.sum()) + logs.sum() + m.sum()
+
+    return jax.vmap(one)(ll)
+
+
+def _fwd_plain(data):
+    """A hand-written scaled forward in JAX (``plain_emission`` then ``plain_scan``, one
+    program). No padding, no masks, no fallbacks."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -172,32 +212,7 @@ def _fwd_plain(data):
     d = np.load(data)
     init, trans, means, covs = (jnp.asarray(d[k], jnp.float32) for k in ("init", "trans", "means", "covs"))
     x = jnp.asarray(d["x"])
-
-    @jax.jit
-    def loglik(init, trans, means, covs, x):
-        dim = x.shape[-1]
-        trils = jnp.linalg.cholesky(covs)
-        inv = jax.vmap(lambda l: jax.scipy.linalg.solve_triangular(l, jnp.eye(dim), lower=True))(trils)
-        pts = x.reshape(-1, dim)
-        maha = jax.lax.map(lambda a: jnp.sum(jnp.square((pts - a[0]) @ a[1].T), -1), (means, inv)).T
-        half_log_det = jnp.sum(jnp.log(jnp.diagonal(trils, axis1=1, axis2=2)), -1)
-        ll = (-0.5 * maha - half_log_det - 0.5 * dim * math.log(2 * math.pi)).reshape(*x.shape[:-1], -1)
-
-        def one(ll):
-            m = ll.max(-1, keepdims=True)
-            e = jnp.exp(ll - m)
-
-            def step(alpha, e_t):
-                a = (alpha @ trans) * e_t
-                s = a.sum()
-                return a / s, jnp.log(s)
-
-            a0 = init * e[0]
-            _, logs = jax.lax.scan(step, a0 / a0.sum(), e[1:])
-            return jnp.log(a0.sum()) + logs.sum() + m.sum()
-
-        return jax.vmap(one)(ll)
-
+    loglik = jax.jit(lambda init, trans, means, covs, x: plain_scan(init, trans, plain_emission(means, covs, x)))
     return lambda: jax.block_until_ready(loglik(init, trans, means, covs, x))
 
 
@@ -500,6 +515,10 @@ def run_benchmark(args):
 
     # 2. EM
     em = results["em"]
+    if args.forward_only:
+        results["machine_after"] = _timing.machine_info()
+        shutil.rmtree(tmp, ignore_errors=True)
+        return results
     init = _spawn(["em_init", em_data, em_init], args.timeout)
     if "error" in init:
         raise SystemExit(f"could not build the EM starting model: {init['error']}")
@@ -567,8 +586,8 @@ def summarize(results):
     }
     if "pomegranate" in fwd and "error" not in fwd["pomegranate"]:
         fs["pomegranate_over_ours"] = fwd["pomegranate"]["median_s"] / ours["median_s"]
-    same = results.get("forward_same_process", {})
-    if "error" not in same and same:
+    same = {k: v for k, v in results.get("forward_same_process", {}).items() if isinstance(v, dict)}  # rows, not process_s
+    if "ours" in same:
         o = same["ours"]
         fs["same_process"] = {
             "ours_ms": o["median_s"] * 1e3,
@@ -594,6 +613,11 @@ def summarize(results):
 
     # EM table
     rows = {name: _em_row(runs) for name, runs in em.items() if name != "problem"}
+    if "ours" not in rows:  # --forward-only
+        lines.append("ratios: " + json.dumps({k: v for k, v in fs.items() if k != "targets"}, default=str))
+        lines += [f"  [{'met' if v else 'MISSED'}] {k}" for k, v in fs["targets"].items()]
+        lines.append(f"load average before {results['machine_before'].get('load_average_1_5_15')}, after {results['machine_after'].get('load_average_1_5_15')}")
+        return "\n".join(lines), summary
     summary["em_rows"] = rows
     lines.append("")
     lines.append(f"EM, {EM['iters']} iterations (tol=0), N={EM['N']} T={EM['T']} D={EM['D']} K={EM['K']}; cold = first fit in a fresh process (imports apart)")
@@ -643,6 +667,7 @@ def main(argv=None):
     p.add_argument("--hmmlearn-timeout", type=float, default=180.0, help="seconds per hmmlearn subprocess (a thread setting can be very slow)")
     p.add_argument("--skip-variant", action="store_true", help="skip the row with em.initial_model under jit")
     p.add_argument("--quick", action="store_true", help="3 repeats, 1 cold process per row")
+    p.add_argument("--forward-only", action="store_true", help="the forward rows only (no EM)")
     p.add_argument("--worker", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
 

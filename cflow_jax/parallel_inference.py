@@ -13,9 +13,10 @@ so that long spans do not lose precision to large sums). Two elements combine in
 span they cover: a ``(K, K)`` matrix product plus ``K^2`` exponentials, where the
 sequential pass needs a ``(K,)`` by ``(K, K)`` product per step. The scan does about
 ``2 T`` combines, so it does ``O(T K^3)`` work against ``O(T K^2)``: ~2K times the work in
-exchange for ``log2 T`` depth. It pays where steps run side by side (an accelerator, or a
-few long sequences whose per-step loop overhead dominates on CPU), not for large
-batches of short sequences.
+exchange for ``log2 T`` depth. It pays where the steps can run side by side (an
+accelerator); on a CPU the sequential pass was faster at every size measured, 100 to
+100,000 steps, K = 3 and 9, and compiles in a fraction of the time (the scan's levels are
+unrolled into the program): docs/inference_speed.md.
 
 Each row is rescaled by the largest evidence *reachable from it* before exponentiating, so
 a state is dropped only where its mass relative to its own row's best falls below the
