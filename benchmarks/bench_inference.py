@@ -30,6 +30,7 @@ a setting that takes too long is cut off and reported as such.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import shutil
@@ -139,9 +140,9 @@ def worker_fwd_plain(data, repeats):
 
 def worker_fwd_same_process(data, repeats):
     """Ours, the plain scan and dynamax's hmm_filter in one process: each one's first call
-    (compilation included) in turn, then ``repeats`` rounds that call each once, the order
-    rotated every round (no row always runs after the same one). First calls compile: the
-    persistent compilation cache is off."""
+    (compilation included) in turn, then ``repeats`` rounds that call each once, in every
+    order in turn (no row runs more often right after the slow dynamax row than another).
+    First calls compile: the persistent compilation cache is off."""
     _jax_setup()
     os.environ["CFLOW_JAX_CACHE_DIR"] = "off"
     import jax
@@ -153,9 +154,9 @@ def worker_fwd_same_process(data, repeats):
     for name, fn in rows.items():
         first, ll = _timing.time_call(fn)
         out[name] = {"first_call_s": first, "loglik_sum": float(np.sum(np.asarray(ll, np.float64))), "times": []}
-    names = list(rows)
+    orders = list(itertools.permutations(rows))  # over 6 rounds every row follows every other as often
     for i in range(repeats):
-        for name in names[i % len(names):] + names[: i % len(names)]:
+        for name in orders[i % len(orders)]:
             out[name]["times"].append(_timing.time_call(rows[name])[0])
     for name, row in out.items():
         row.update(_timing.summary(row.pop("times")))
