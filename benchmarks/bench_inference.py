@@ -1,6 +1,6 @@
 """Inference and EM speed of cflow_jax against dynamax, hmmlearn and (optionally) pomegranate.
 
-    .venv/bin/python benchmarks/bench_inference.py --out results.json [--quick]
+    .venv/bin/python benchmarks/bench_inference.py --out results.json [--quick] [--forward-only]
 
 Two problems, the same data for every library (written once to a temporary .npz):
 
@@ -12,7 +12,9 @@ Two problems, the same data for every library (written once to a temporary .npz)
    distrax (jit + vmap of ``distrax.HMM.forward``),
    hmmlearn (``score`` with ``lengths``) and pomegranate 1.1.2 (PyTorch CPU) when it is
    installed. Run time is the median of repeats after a first call; compilation
-   (first call minus run time) is reported apart.
+   (first call minus run time) is reported apart. Ours, the plain scan and dynamax's
+   ``hmm_filter`` are timed once more side by side in one process (rounds of one call
+   each, first calls with the compilation cache off): the ratios the targets read.
 2. 20 EM iterations (tol=0), N=200, T=100, D=8, K=9: ours (``cj.fit``), dynamax
    ``fit_em`` and hmmlearn ``fit``, the two references started from our initial model.
    Cold = the first fit in a fresh process (compilation included, imports reported
@@ -28,6 +30,7 @@ a setting that takes too long is cut off and reported as such.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import shutil
@@ -103,8 +106,16 @@ def _run_timed(fn, repeats):
     return s, result
 
 
-def worker_fwd_ours(data, repeats):
-    _jax_setup()
+def _timed_row(fn, repeats):
+    import numpy as np
+
+    s, ll = _run_timed(fn, repeats)
+    s["loglik_sum"] = float(np.sum(np.asarray(ll, np.float64)))
+    return s
+
+
+def _fwd_ours(data):
+    """() -> (N,) log-likelihoods: ``cj.log_likelihood`` on a Demos built from the arrays."""
     import jax
     import numpy as np
 
@@ -114,18 +125,87 @@ def worker_fwd_ours(data, repeats):
     model = cj.gaussian_hmm(d["init"], d["trans"], d["means"], d["covs"])
     x = d["x"]
     demos = cj.Demos(x=jax.numpy.asarray(x), lengths=jax.numpy.full((x.shape[0],), x.shape[1], jax.numpy.int32))
-    s, ll = _run_timed(lambda: jax.block_until_ready(cj.log_likelihood(model, demos)), repeats)
-    s["loglik_sum"] = float(np.sum(np.asarray(ll, np.float64)))
-    return s
+    return lambda: jax.block_until_ready(cj.log_likelihood(model, demos))
+
+
+def worker_fwd_ours(data, repeats):
+    _jax_setup()
+    return _timed_row(_fwd_ours(data), repeats)
 
 
 def worker_fwd_plain(data, repeats):
-    """A hand-written scaled forward in JAX: Mahalanobis terms through the precision
-    Cholesky factors (one matmul per state) and the textbook scaled recursion over a
-    per-sequence scan, vmapped over sequences. No padding, no masks, no fallbacks."""
     _jax_setup()
+    return _timed_row(_fwd_plain(data), repeats)
+
+
+def worker_fwd_same_process(data, repeats):
+    """Ours, the plain scan and dynamax's hmm_filter in one process: each one's first call
+    (compilation included) in turn, then ``repeats`` rounds that call each once, in every
+    order in turn (no row runs more often right after the slow dynamax row than another).
+    First calls compile: the persistent compilation cache is off."""
+    _jax_setup()
+    os.environ["CFLOW_JAX_CACHE_DIR"] = "off"
+    import jax
+    import numpy as np
+
+    jax.block_until_ready(jax.jit(lambda a: a + 1)(np.zeros(2)))  # backend start-up outside every row
+    rows = {"ours": _fwd_ours(data), "plain_jax": _fwd_plain(data), "dynamax_hmm_filter": _fwd_dynamax(data)["hmm_filter"]}
+    out = {}
+    for name, fn in rows.items():
+        first, ll = _timing.time_call(fn)
+        out[name] = {"first_call_s": first, "loglik_sum": float(np.sum(np.asarray(ll, np.float64))), "times": []}
+    orders = list(itertools.permutations(rows))  # over 6 rounds every row follows every other as often
+    for i in range(repeats):
+        for name in orders[i % len(orders)]:
+            out[name]["times"].append(_timing.time_call(rows[name])[0])
+    for name, row in out.items():
+        row.update(_timing.summary(row.pop("times")))
+        row["compile_s"] = max(row["first_call_s"] - row["median_s"], 0.0)
+    return out
+
+
+def plain_emission(means, covs, x):
+    """The plain program's emission term: Mahalanobis terms through the precision Cholesky
+    factors, one matmul per state. (K, D), (K, D, D), (N, T, D) -> (N, T, K)."""
     import math
 
+    import jax
+    import jax.numpy as jnp
+
+    dim = x.shape[-1]
+    trils = jnp.linalg.cholesky(covs)
+    inv = jax.vmap(lambda l: jax.scipy.linalg.solve_triangular(l, jnp.eye(dim), lower=True))(trils)
+    pts = x.reshape(-1, dim)
+    maha = jax.lax.map(lambda a: jnp.sum(jnp.square((pts - a[0]) @ a[1].T), -1), (means, inv)).T
+    half_log_det = jnp.sum(jnp.log(jnp.diagonal(trils, axis1=1, axis2=2)), -1)
+    return (-0.5 * maha - half_log_det - 0.5 * dim * math.log(2 * math.pi)).reshape(*x.shape[:-1], -1)
+
+
+def plain_scan(init, trans, ll):
+    """The plain program's forward pass: the textbook scaled recursion over a per-sequence
+    scan, vmapped over sequences. (K,), (K, K), (N, T, K) -> (N,)."""
+    import jax
+    import jax.numpy as jnp
+
+    def one(ll):
+        m = ll.max(-1, keepdims=True)
+        e = jnp.exp(ll - m)
+
+        def step(alpha, e_t):
+            a = (alpha @ trans) * e_t
+            s = a.sum()
+            return a / s, jnp.log(s)
+
+        a0 = init * e[0]
+        _, logs = jax.lax.scan(step, a0 / a0.sum(), e[1:])
+        return jnp.log(a0.sum()) + logs.sum() + m.sum()
+
+    return jax.vmap(one)(ll)
+
+
+def _fwd_plain(data):
+    """A hand-written scaled forward in JAX (``plain_emission`` then ``plain_scan``, one
+    program). No padding, no masks, no fallbacks."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -133,35 +213,8 @@ def worker_fwd_plain(data, repeats):
     d = np.load(data)
     init, trans, means, covs = (jnp.asarray(d[k], jnp.float32) for k in ("init", "trans", "means", "covs"))
     x = jnp.asarray(d["x"])
-
-    @jax.jit
-    def loglik(init, trans, means, covs, x):
-        dim = x.shape[-1]
-        trils = jnp.linalg.cholesky(covs)
-        inv = jax.vmap(lambda l: jax.scipy.linalg.solve_triangular(l, jnp.eye(dim), lower=True))(trils)
-        pts = x.reshape(-1, dim)
-        maha = jax.lax.map(lambda a: jnp.sum(jnp.square((pts - a[0]) @ a[1].T), -1), (means, inv)).T
-        half_log_det = jnp.sum(jnp.log(jnp.diagonal(trils, axis1=1, axis2=2)), -1)
-        ll = (-0.5 * maha - half_log_det - 0.5 * dim * math.log(2 * math.pi)).reshape(*x.shape[:-1], -1)
-
-        def one(ll):
-            m = ll.max(-1, keepdims=True)
-            e = jnp.exp(ll - m)
-
-            def step(alpha, e_t):
-                a = (alpha @ trans) * e_t
-                s = a.sum()
-                return a / s, jnp.log(s)
-
-            a0 = init * e[0]
-            _, logs = jax.lax.scan(step, a0 / a0.sum(), e[1:])
-            return jnp.log(a0.sum()) + logs.sum() + m.sum()
-
-        return jax.vmap(one)(ll)
-
-    s, ll = _run_timed(lambda: jax.block_until_ready(loglik(init, trans, means, covs, x)), repeats)
-    s["loglik_sum"] = float(np.sum(np.asarray(ll, np.float64)))
-    return s
+    loglik = jax.jit(lambda init, trans, means, covs, x: plain_scan(init, trans, plain_emission(means, covs, x)))
+    return lambda: jax.block_until_ready(loglik(init, trans, means, covs, x))
 
 
 def _dynamax_model(k, dim, init, trans, means, covs):
@@ -180,6 +233,11 @@ def _dynamax_model(k, dim, init, trans, means, covs):
 
 def worker_fwd_dynamax(data, repeats):
     _jax_setup()
+    return {name: _timed_row(fn, repeats) for name, fn in _fwd_dynamax(data).items()}
+
+
+def _fwd_dynamax(data):
+    """{"marginal_log_prob": fn, "hmm_filter": fn}, each () -> (N,) log-likelihoods."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -201,12 +259,7 @@ def worker_fwd_dynamax(data, repeats):
         post = jax.vmap(hmm_filter, in_axes=(None, None, 0))(p.initial.probs, p.transitions.transition_matrix, logl)
         return post.marginal_loglik
 
-    out = {}
-    for name, fn in (("marginal_log_prob", marginal), ("hmm_filter", filtered)):
-        s, ll = _run_timed(lambda fn=fn: jax.block_until_ready(fn(params, x)), repeats)
-        s["loglik_sum"] = float(np.sum(np.asarray(ll, np.float64)))
-        out[name] = s
-    return out
+    return {name: (lambda fn=fn: jax.block_until_ready(fn(params, x))) for name, fn in (("marginal_log_prob", marginal), ("hmm_filter", filtered))}
 
 
 def worker_fwd_distrax(data, repeats):
@@ -401,6 +454,7 @@ def worker_em_hmmlearn(data, init_path, repeats):
 WORKERS = {
     "fwd_ours": worker_fwd_ours,
     "fwd_plain": worker_fwd_plain,
+    "fwd_same_process": worker_fwd_same_process,
     "fwd_dynamax": worker_fwd_dynamax,
     "fwd_distrax": worker_fwd_distrax,
     "fwd_hmmlearn": worker_fwd_hmmlearn,
@@ -451,6 +505,7 @@ def run_benchmark(args):
     else:
         fwd["dynamax_marginal_log_prob"], fwd["dynamax_hmm_filter"] = dyn["marginal_log_prob"], dyn["hmm_filter"]
     fwd["distrax_hmm_forward"] = _spawn(["fwd_distrax", fwd_data, reps], args.timeout)
+    results["forward_same_process"] = _spawn(["fwd_same_process", fwd_data, reps], args.timeout)
     for label, env, unset in _hmmlearn_settings():
         fwd[f"hmmlearn [{label}]"] = _spawn(["fwd_hmmlearn", fwd_data, reps], args.hmmlearn_timeout, env, unset)
     pom = _spawn(["fwd_pomegranate", fwd_data, reps], args.timeout)
@@ -461,6 +516,10 @@ def run_benchmark(args):
 
     # 2. EM
     em = results["em"]
+    if args.forward_only:
+        results["machine_after"] = _timing.machine_info()
+        shutil.rmtree(tmp, ignore_errors=True)
+        return results
     init = _spawn(["em_init", em_data, em_init], args.timeout)
     if "error" in init:
         raise SystemExit(f"could not build the EM starting model: {init['error']}")
@@ -528,9 +587,25 @@ def summarize(results):
     }
     if "pomegranate" in fwd and "error" not in fwd["pomegranate"]:
         fs["pomegranate_over_ours"] = fwd["pomegranate"]["median_s"] / ours["median_s"]
+    same = {k: v for k, v in results.get("forward_same_process", {}).items() if isinstance(v, dict)}  # rows, not process_s
+    if "ours" in same:
+        o = same["ours"]
+        fs["same_process"] = {
+            "ours_ms": o["median_s"] * 1e3,
+            "ours_first_call_s": o["first_call_s"],
+            **{f"ours_over_{k}": o["median_s"] / v["median_s"] for k, v in same.items() if k != "ours"},
+            **{f"{k}_over_ours": v["median_s"] / o["median_s"] for k, v in same.items() if k != "ours"},
+            "first_call_s": {k: v["first_call_s"] for k, v in same.items()},
+        }
+        lines.append("")
+        lines.append("The same forward rows in one process (first call each, then rounds of one call each):")
+        lines.append(f"{'row':44s} {'median ms':>10s} {'first call s':>13s} {'vs ours':>8s}")
+        for name, e in same.items():
+            lines.append(f"{name:44s} {e['median_s'] * 1e3:10.1f} {e['first_call_s']:13.2f} {e['median_s'] / o['median_s']:7.2f}x")
+    sp = fs.get("same_process", {})
     fs["targets"] = {
-        "within_1.3x_of_72ms_floor (<= 97.5 ms)": fs["ours_ms"] <= 97.5,
-        ">= 3.5x faster than dynamax": (fs["dynamax_over_ours"] or 0) >= 3.5,
+        ">= 8x faster than dynamax (same process)": sp.get("dynamax_hmm_filter_over_ours", 0) >= 8,
+        "<= 1.1x the plain scaled JAX scan (same process)": sp.get("ours_over_plain_jax", 99) <= 1.1,
         ">= 6x faster than hmmlearn": (fs["hmmlearn_over_ours"] or 0) >= 6,
     }
     if "pomegranate_over_ours" in fs:
@@ -539,6 +614,11 @@ def summarize(results):
 
     # EM table
     rows = {name: _em_row(runs) for name, runs in em.items() if name != "problem"}
+    if "ours" not in rows:  # --forward-only
+        lines.append("ratios: " + json.dumps({k: v for k, v in fs.items() if k != "targets"}, default=str))
+        lines += [f"  [{'met' if v else 'MISSED'}] {k}" for k, v in fs["targets"].items()]
+        lines.append(f"load average before {results['machine_before'].get('load_average_1_5_15')}, after {results['machine_after'].get('load_average_1_5_15')}")
+        return "\n".join(lines), summary
     summary["em_rows"] = rows
     lines.append("")
     lines.append(f"EM, {EM['iters']} iterations (tol=0), N={EM['N']} T={EM['T']} D={EM['D']} K={EM['K']}; cold = first fit in a fresh process (imports apart)")
@@ -588,6 +668,7 @@ def main(argv=None):
     p.add_argument("--hmmlearn-timeout", type=float, default=180.0, help="seconds per hmmlearn subprocess (a thread setting can be very slow)")
     p.add_argument("--skip-variant", action="store_true", help="skip the row with em.initial_model under jit")
     p.add_argument("--quick", action="store_true", help="3 repeats, 1 cold process per row")
+    p.add_argument("--forward-only", action="store_true", help="the forward rows only (no EM)")
     p.add_argument("--worker", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
 
