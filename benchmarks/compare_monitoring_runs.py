@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cflow_jax.experiments.monitor_eval import ROW_VARIANTS
 from cflow_jax.experiments.monitoring_report import interval
 from cflow_jax.monitor_feature_choice import CANDIDATES
 
@@ -169,7 +170,8 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", help="NAME=DIRECTORY of each run")
     p.add_argument("--baseline", help="the run the others are paired against (default: the first)")
-    p.add_argument("--variant", default="cross-fit-folds", choices=("in-sample", "cross-fit", "cross-fit-folds"))
+    p.add_argument("--variant", default="cross-fit-folds", choices=ROW_VARIANTS,
+                   help="the monitor: 'default' is cj.fit_monitor's defaults, '1nn-dtw' the knn-dtw kind's only one")
     p.add_argument("--negatives", default="nm", choices=("nm", "reversed"))
     p.add_argument("--per-k", action="store_true", help="also the mean F1 at every K")
     p.add_argument("--kfree", action="store_true", help="the K-free rows instead: ensemble - select, and each against the best K")

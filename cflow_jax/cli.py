@@ -24,7 +24,7 @@ from pathlib import Path
 # The model kinds of cflow_jax.experiments.models, written out so that parsing the command
 # line imports nothing heavy (tests check that the two lists agree).
 MODEL_KINDS = ("hmm", "genhmm-2", "genhmm-5", "cflow", "cflow-fixed", "cflow-thesis", "cflow-mix")
-REFERENCE_KINDS = ("hmmlearn",)
+REFERENCE_KINDS = ("hmmlearn", "knn-dtw")
 # The near-miss families of cflow_jax.data.near_miss, likewise (a test checks they agree).
 NEAR_MISS_FAMILIES = ("truncation", "end_offset", "detour", "time_warp")
 # The monitoring feature sets of cflow_jax.monitoring_features, likewise.
@@ -169,6 +169,7 @@ def _monitor(args) -> int:
 
 def _experiment(args) -> int:
     from cflow_jax.experiments import monitoring, transfer
+    from cflow_jax.experiments.monitoring_report import OVERVIEW_FIGURE
     from cflow_jax.experiments.store import ProtocolMismatchError
 
     out = Path(args.out or f"results/{args.name}")
@@ -227,6 +228,9 @@ def _experiment(args) -> int:
         summary = run(protocol, out, resume=args.resume)
     except ProtocolMismatchError as e:
         raise SystemExit(f"error: {e}") from None
+    figure = out / OVERVIEW_FIGURE
+    if figure.exists():
+        print(f"figure: {figure}")
     print((out / "table.md").read_text())
     print(f"finished in {summary['seconds']:.0f} s; results, table and plots in {out}/")
     return 0
@@ -246,7 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue an interrupted run, skipping finished work")
     p.add_argument("--shapes", nargs="+", help="LASA shapes; pool several as A+B")
     p.add_argument("--models", nargs="+", metavar="KIND",
-                   help=f"monitoring: model kinds among {', '.join(MODEL_KINDS + REFERENCE_KINDS)}; transfer: rows of "
+                   help=f"monitoring: model kinds among {', '.join(MODEL_KINDS + REFERENCE_KINDS)} (knn-dtw: 1-NN with "
+                   "dynamic time warping on the labelled training executions, no goal model); transfer: rows of "
                    "the table, e.g. 'state traversal' 'hmm target only' (default all)")
     p.add_argument("--num-states", nargs="+", type=int, help="values of K")
     p.add_argument("--repeats", type=int)

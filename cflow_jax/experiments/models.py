@@ -24,7 +24,10 @@ MODEL_KINDS: dict[str, Callable[[int], HMMConfig]] = {
     "cflow-mix": lambda k: CFlowHMMConfig(num_states=k, base_components=2),
 }
 
-REFERENCE_KINDS = ("hmmlearn",)
+REFERENCE_KINDS = ("hmmlearn", "knn-dtw")
+"""Outside references: hmmlearn's GaussianHMM (a goal model), and 1-NN with DTW on the labelled
+training executions (``cflow_jax.experiments.knn_dtw``), which fits no goal model."""
+MODEL_FREE_KINDS = ("knn-dtw",)
 
 ALL_KINDS = tuple(MODEL_KINDS) + REFERENCE_KINDS
 
@@ -139,6 +142,8 @@ def fit_over_k(kind: str, demos, num_states, seed: int, progress: bool = False, 
     import cflow_jax as cj
 
     num_states = tuple(int(k) for k in num_states)
+    if kind in MODEL_FREE_KINDS:
+        raise ValueError(f"{kind!r} fits no goal model: it has no K (cflow_jax.experiments.knn_dtw)")
     if kind == "hmmlearn":
         return FittedOverK({k: fit_hmmlearn(demos, k, seed) for k in num_states}, feature_set=feature_set, train=demos)
     if like is not None:

@@ -19,6 +19,10 @@ Variants (how the classifier's training features and the test decisions are made
                        and the decisions averaged, so that training and test features come
                        from the same kind of model (fitted on the same number of demos).
 
+Beside them (``cflow_jax.experiments.baseline_rows``): ``default``, the library's default
+monitor (``cj.fit_monitor`` with its defaults) on the same models, and ``1nn-dtw``, the
+1-NN DTW baseline of the model kind ``knn-dtw``.
+
 K-free rows over the K of a sweep: ``ensemble`` averages the K monitors' test decisions and
 thresholds the mean at 0, ``cj.fit_kfree_monitor``'s ``combine="ensemble"`` (earlier runs divided
 each K's decisions by the standard deviation of its training decisions first, a rule the
@@ -48,6 +52,9 @@ from cflow_jax.monitor_classifier import DEFAULT_L2
 from cflow_jax.monitor_feature_choice import AUTO, CANDIDATES, choose_feature_set, columns, dim_of
 
 VARIANTS = ("in-sample", "cross-fit", "cross-fit-folds")
+DEFAULT_VARIANT = "default"  # cj.fit_monitor at its defaults (experiments.baseline_rows)
+KNN_VARIANT = "1nn-dtw"  # the knn-dtw kind's 1-NN DTW classifier (experiments.baseline_rows)
+ROW_VARIANTS = (*VARIANTS, DEFAULT_VARIANT, KNN_VARIANT)  # every monitor a table may show
 THESIS_COLUMNS = [0, 1]  # the thesis' two features come first in every set, "all" included
 NEGATIVES = ("nm", "reversed")
 FEATURES = ("2d", "1d")
@@ -178,13 +185,17 @@ def evaluate_family(family: str, full: dict, oof: dict | None, folds: list, num_
                     fold_tests = [test_set(f, k) for f in folds_k]
                     by_variant["cross-fit-folds"][k] = monitor_decisions(oof_k["pos"][k], oof_k[neg_name][k], fold_tests, feat, n, chosen)
             for variant, by_k in by_variant.items():
-                if not by_k:
-                    continue
-                prefix = f"{family}/{neg}/{feat}/{variant}"
-                for k, d in by_k.items():
-                    for name, value in score(y_true, d.test).items():
-                        rows[k][f"{prefix}/{name}"] = value
-                for row, values in k_free(by_k, y_true).items():
-                    for name, value in values.items():
-                        rows[row][f"{prefix}/{name}"] = value
+                if by_k:
+                    record_scores(rows, f"{family}/{neg}/{feat}/{variant}", by_k, y_true)
     return rows
+
+
+def record_scores(rows: dict, prefix: str, by_k: dict, y_true: np.ndarray) -> None:
+    """Writes the scores of {K: Decisions} into rows[K] and their K-free rows into rows["ensemble"]
+    and rows["select"], as "<prefix>/<score>" (in place)."""
+    for k, d in by_k.items():
+        for name, value in score(y_true, d.test).items():
+            rows[k][f"{prefix}/{name}"] = value
+    for row, values in k_free(by_k, y_true).items():
+        for name, value in values.items():
+            rows[row][f"{prefix}/{name}"] = value

@@ -9,7 +9,10 @@ without it (the fold models). Monitors are fitted on the two monitoring features
 near-miss (of the same family) or reversed negatives, "2d" or "1d" features, and scored
 on the test successes against the test near-misses of each family, three ways
 (``monitor_eval``: in-sample, cross-fit, cross-fit-folds), at every K and K-free
-(ensemble over K, K selected by its training score). Every unit's numbers go to
+(ensemble over K, K selected by its training score); beside them, with cross-fitting, the
+library's default monitor on the same models (``baseline_rows``). The kind ``knn-dtw`` is
+no goal model: 1-NN with DTW on the same labelled training executions (``knn_dtw``), the
+baseline a user would pick instead, scored on the same test sets. Every unit's numbers go to
 ``results.jsonl`` as it finishes; ``monitoring_report`` summarises them (mean and a 95 %
 t interval over shapes and repeats), writes ``table.md``, ``results.json`` and plots.
 """
@@ -29,7 +32,8 @@ from cflow_jax.data.split import num_train_demos
 from cflow_jax.monitor_crossfit import assign_folds
 from cflow_jax.monitor_feature_choice import AUTO
 from cflow_jax.monitoring_features import check_feature_set
-from cflow_jax.experiments.models import check_kinds, chooses_capacity, fit_over_k
+from cflow_jax.experiments.baseline_rows import default_monitor_rows, knn_dtw_rows
+from cflow_jax.experiments.models import MODEL_FREE_KINDS, check_kinds, chooses_capacity, fit_over_k
 from cflow_jax.experiments.monitor_eval import K_FREE, evaluate_family
 from cflow_jax.experiments.monitoring_report import shape_name, summarize, write_outputs
 from cflow_jax.experiments.store import ResultStore
@@ -50,11 +54,13 @@ __all__ = [
 class MonitoringProtocol:
     """What to run. shapes: names, or tuples of names pooled as one skill (multi-object).
 
-    The default is sized for ``make demo`` (under 10 minutes on 2 cores): two shapes, one
-    of them multi-modal, 2 repeats, K in {3, 5, 7}, the Gaussian HMM and the C-FlowHMM (its
-    default, which chooses its capacity on held-out demos, and the thesis' standard-normal
-    base at its fixed setting), every near-miss family. FULL_PROTOCOL: 11 shapes, K = 3..9,
-    5 repeats, every model kind (GenHMM-2 and -5 too).
+    The default is ``make demo``'s (8 min 18 s of CPU time from an empty compilation cache,
+    docs/baselines.md): two shapes, one of them multi-modal, 2 repeats, K in {3, 5, 7}, every
+    model kind of the thesis' comparison but GenHMM-5 (the Gaussian HMM, GenHMM-2, the
+    C-FlowHMM, by default choosing its capacity on held-out demos, and the thesis' C-FlowHMM,
+    standard-normal base at its fixed setting), hmmlearn and the 1-NN DTW baseline, every
+    near-miss family, the thesis' monitors beside the library's default one. FULL_PROTOCOL:
+    11 shapes, K = 3..9, 5 repeats, GenHMM-5 too.
     velocity: "finite_difference" (default) or "stored" (LASA's stored velocity, 0 at
     every success's end). feature_set: the monitors' features (a name of
     ``cflow_jax.monitoring_features.FEATURE_SETS``), or "auto": every column is computed and each
@@ -63,10 +69,13 @@ class MonitoringProtocol:
     train_fraction: the share of each shape's 7 demonstrations that train, round(0.3 * 7) = 2
     by default (the thesis' 30 %); ``train_demos(n)`` gives the fraction for n demos
     (``--train-demos`` of the CLI). 1 to 6 demos; cross-fitting needs 2.
+    default_monitor: with cross_fit, also the library's default monitor (``cj.fit_monitor``
+    at its defaults, on the same models and their fold models; ``baseline_rows``), the rows
+    of variant "default", beside the thesis' monitors on ``feature_set``.
     """
 
     shapes: tuple = ("Angle", "Multi_Models_1")
-    models: tuple = ("hmm", "cflow", "cflow-thesis")
+    models: tuple = ("hmm", "genhmm-2", "cflow", "cflow-thesis", "hmmlearn", "knn-dtw")
     num_states: tuple = (3, 5, 7)
     repeats: int = 2
     train_fraction: float = 0.3
@@ -75,6 +84,7 @@ class MonitoringProtocol:
     near_miss_families: tuple = NEAR_MISS_FAMILIES
     velocity: str = "finite_difference"
     feature_set: str = "thesis"
+    default_monitor: bool = True
 
     def __post_init__(self):
         check_kinds(self.models)
@@ -104,12 +114,12 @@ def train_demos(n: int) -> float:
 
 FULL_PROTOCOL = MonitoringProtocol(
     shapes=("Angle", "CShape", "GShape", "JShape", "Leaf_1", "Sine", "Snake", "Multi_Models_1", "Multi_Models_2", "Multi_Models_3", "Multi_Models_4"),
-    models=("hmm", "genhmm-2", "genhmm-5", "cflow", "cflow-thesis", "hmmlearn"),
+    models=("hmm", "genhmm-2", "genhmm-5", "cflow", "cflow-thesis", "hmmlearn", "knn-dtw"),
     num_states=tuple(range(3, 10)),
     repeats=5,
 )
 
-MULTI_OBJECT_PROTOCOL = MonitoringProtocol(shapes=(("JShape", "JShape_2"), ("Leaf_1", "Leaf_2")))
+MULTI_OBJECT_PROTOCOL = MonitoringProtocol(shapes=(("JShape", "JShape_2"), ("Leaf_1", "Leaf_2")), models=("hmm", "cflow", "cflow-thesis", "knn-dtw"))
 MULTI_OBJECT_FULL_PROTOCOL = dataclasses.replace(FULL_PROTOCOL, shapes=MULTI_OBJECT_PROTOCOL.shapes)
 
 
@@ -148,15 +158,19 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
         splits[family] = train_test_split(data, k_split, train_fraction=protocol.train_fraction)
     train, test = splits[families[0]]
     num_states = tuple(protocol.num_states)
+    train_nm = {f: splits[f][0].near_miss for f in families}
+    test_sets = {f: (test.success, splits[f][1].near_miss) for f in families}
+    if kind in MODEL_FREE_KINDS:
+        return knn_dtw_rows(train, train_nm, test_sets, num_states)
 
     t0 = time.perf_counter()
     computed = "all" if protocol.feature_set == AUTO else protocol.feature_set
     fitted = fit_over_k(kind, train.success, num_states, seed=repeat, progress=progress, groups=train.success_ids, feature_set=computed)
     fit_seconds = time.perf_counter() - t0
     test_nm = {f: splits[f][1].near_miss for f in families}
-    full = _feature_sets(fitted, train.success, {f: splits[f][0].near_miss for f in families}, test.success, test_nm)
+    full = _feature_sets(fitted, train.success, train_nm, test.success, test_nm)
 
-    folds, oof = [], None
+    folds, fold_fits, oof = [], [], None
     if protocol.cross_fit:
         # The library's folds (leave-one-demo-out: one fold per training demonstration id).
         pos_fold, _ = assign_folds(train.success_ids, train.success_ids, None)
@@ -168,6 +182,7 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
             fold_fitted = fit_over_k(kind, train.success[keep], num_states, seed=repeat, like=like, feature_set=computed)
             held_nm = {f: splits[f][0].near_miss[nm_fold[f] == fold] for f in families}
             folds.append(_feature_sets(fold_fitted, train.success[~keep], held_nm, test.success, test_nm))
+            fold_fits.append((train.success[keep], fold_fitted))
         oof = _out_of_fold(folds, num_states)
 
     records = {}
@@ -192,6 +207,10 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
     for family in families:
         num_test = (len(test.success), len(test_nm[family]))
         for row, values in evaluate_family(family, full, oof, folds, num_states, num_test, feature_set=protocol.feature_set).items():
+            records[row].update(values)
+    if protocol.cross_fit and protocol.default_monitor:
+        nm_ids = {f: splits[f][0].near_miss_ids for f in families}
+        for row, values in default_monitor_rows(kind, fitted, fold_fits, train, train_nm, nm_ids, test_sets, num_states, repeat).items():
             records[row].update(values)
     return records
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from cflow_jax.data.lasa import LASA_NUM_DEMOS
 from cflow_jax.data.split import num_train_demos
-from cflow_jax.experiments.monitor_eval import FEATURES, K_FREE, NEGATIVES, VARIANTS
+from cflow_jax.experiments.monitor_eval import DEFAULT_VARIANT, FEATURES, K_FREE, KNN_VARIANT, NEGATIVES, ROW_VARIANTS, VARIANTS
 from cflow_jax.experiments.store import markdown_table, write_json
 
 MEAN_OVER_K = "mean_over_K"
@@ -52,7 +52,8 @@ def summarize(records: Sequence[dict], protocol) -> dict:
     shapes = {shape_name(s) for s in protocol.shapes}
     ks = [int(k) for k in protocol.num_states]
     rows = [str(k) for k in ks] + list(K_FREE)
-    out = {"families": list(protocol.near_miss_families), "variants": list(VARIANTS), "rows": rows + [MEAN_OVER_K], "interval": INTERVAL, "models": {}}
+    out = {"families": list(protocol.near_miss_families), "variants": list(ROW_VARIANTS), "rows": rows + [MEAN_OVER_K], "interval": INTERVAL, "models": {},
+           "default_monitor": sorted({r["default_monitor"] for r in records if r.get("default_monitor")})}
     for kind in protocol.models:
         mine = [r for r in records if r["key"]["model"] == kind and r["key"]["shape"] in shapes]
         per_row = {}
@@ -94,8 +95,10 @@ def _cell(entry: dict | None, metric: str) -> str:
     return f"{v['mean']:.2f}" if v.get("ci95") is None else f"{v['mean']:.2f} ± {v['ci95']:.2f}"
 
 
-def _variants_present(summary: dict, prefix: str) -> list[str]:
-    return [v for v in VARIANTS if any(f"{prefix}/{v}/f1" in e for per in summary["models"].values() for e in per.values())]
+def _variants_present(summary: dict, prefix: str, per: dict | None = None) -> list[str]:
+    """The monitors with an F1 under ``prefix``: in any model's rows, or in ``per`` (one model's) alone."""
+    pers = summary["models"].values() if per is None else [per]
+    return [v for v in ROW_VARIANTS if any(f"{prefix}/{v}/f1" in e for p in pers for e in p.values())]
 
 
 def family_table(summary: dict, family: str, score: str = "f1", negatives: str = "nm", features: str = "2d") -> str:
@@ -105,7 +108,7 @@ def family_table(summary: dict, family: str, score: str = "f1", negatives: str =
     header = ["model", "monitor"] + [f"K={k}" for k in rows_k] + ["K-free ensemble", "K-select", "mean over K"]
     rows = []
     for kind, per in summary["models"].items():
-        for variant in _variants_present(summary, prefix):
+        for variant in _variants_present(summary, prefix, per):
             metric = f"{prefix}/{variant}/{score}"
             rows.append([kind, variant] + [_cell(per.get(r), metric) for r in (*rows_k, *K_FREE, MEAN_OVER_K)])
     return markdown_table(header, rows)
@@ -117,7 +120,7 @@ def threshold_table(summary: dict, family: str, negatives: str = "nm", features:
     header = ["model", "monitor", "fitted F1 (mean over K)", "best-threshold F1", "gap", "ensemble fitted", "ensemble best", "ensemble gap"]
     rows = []
     for kind, per in summary["models"].items():
-        for variant in _variants_present(summary, prefix):
+        for variant in _variants_present(summary, prefix, per):
             row = [kind, variant]
             for r in (MEAN_OVER_K, "ensemble"):
                 f1 = per.get(r, {}).get(f"{prefix}/{variant}/f1", {}).get("mean", float("nan"))
@@ -133,7 +136,7 @@ def overview_table(summary: dict, score: str = "f1", row: str = MEAN_OVER_K) -> 
     header = ["model", "monitor"] + families
     rows = []
     for kind, per in summary["models"].items():
-        for variant in VARIANTS:
+        for variant in ROW_VARIANTS:
             cells = [_cell(per.get(row), f"{f}/nm/2d/{variant}/{score}") for f in families]
             if any(c != "–" for c in cells):
                 rows.append([kind, variant] + cells)
@@ -143,7 +146,7 @@ def overview_table(summary: dict, score: str = "f1", row: str = MEAN_OVER_K) -> 
 def other_monitors_table(summary: dict) -> str:
     """Mean macro-F1 over K and families of every (negatives, features, variant)."""
     families = summary["families"]
-    combos = [(n, f, v) for n in NEGATIVES for f in FEATURES for v in VARIANTS]
+    combos = [(n, f, v) for n in NEGATIVES for f in FEATURES for v in ROW_VARIANTS]
     combos = [c for c in combos if any(f"{fam}/{c[0]}/{c[1]}/{c[2]}/f1" in e for fam in families for per in summary["models"].values() for e in per.values())]
     rows = []
     for kind, per in summary["models"].items():
@@ -158,17 +161,62 @@ def other_monitors_table(summary: dict) -> str:
     return markdown_table(["model"] + [f"{n} {f} {v}" for n, f, v in combos] + ["failed fits"], rows)
 
 
+OVERVIEW_FIGURE = "overview.png"
+THESIS_VARIANT = "in-sample"
+
+
+def _metric_of(per: dict, family: str, variant: str, row: str) -> str:
+    """The F1 metric a model's rows hold for ``variant``: its own, or the 1-NN DTW baseline's."""
+    own = f"{family}/nm/2d/{variant}/f1"
+    return own if own in per.get(row, {}) else f"{family}/nm/2d/{KNN_VARIANT}/f1"
+
+
+def _family_bars(summary: dict, variant: str) -> dict:
+    """{model: (mean F1 per family, half-width per family)} of one monitor (mean over K), the
+    1-NN DTW baseline beside every monitor."""
+    bars = {}
+    for kind, per in summary["models"].items():
+        entry = per.get(MEAN_OVER_K, {})
+        cells = [entry.get(_metric_of(per, f, variant, MEAN_OVER_K)) for f in summary["families"]]
+        if any(cells):
+            bars[kind] = ([c["mean"] if c else np.nan for c in cells], [(c["ci95"] or 0.0) if c else np.nan for c in cells])
+    return bars
+
+
+def _monitors_paragraph(summary: dict, feature_set: str) -> str:
+    default = "; ".join(summary.get("default_monitor") or []) or "not run"
+    return (f"Monitors: **{THESIS_VARIANT}** the thesis' (classifier fitted on the full model's features of its own training "
+            f"demos, features {feature_set}); **cross-fit** / **cross-fit-folds** the same features, the classifier fitted "
+            f"out of fold, tested with the full model / the fold models; **{DEFAULT_VARIANT}** the library's default monitor, "
+            f"`cj.fit_monitor(model, successes, near_misses, groups=...)` with its defaults on the same models ({default}); "
+            f"**{KNN_VARIANT}** the model kind knn-dtw, 1-NN with dynamic time warping on the same labelled training "
+            "executions (standardised by the training successes), the baseline a user would pick instead: no K, its one "
+            "score stands in every K row.")
+
+
 def write_outputs(summary: dict, out: Path, title: str) -> None:
     from cflow_jax import plots
 
     write_json(out / "results.json", summary)
-    parts = [f"# {title}", "", f"Test scores, mean ± half-width of the {INTERVAL}.", ""]
+    parts = [f"# {title}", ""]
     protocol = summary.get("protocol")
+    feature_set = protocol["feature_set"] if protocol else "thesis"
+    panels = {}
+    for variant, name in ((THESIS_VARIANT, f"thesis' monitor (in-sample, {feature_set} features)"), (DEFAULT_VARIANT, "library's default monitor (cj.fit_monitor)")):
+        if variant in _variants_present(summary, f"{summary['families'][0]}/nm/2d"):
+            panels[f"{name}, mean over K"] = _family_bars(summary, variant)
+    if panels:
+        fig = plots.f1_by_family(panels, summary["families"], title=f"{title}: test macro-F1, near-miss negatives (95 % t interval)")
+        plots.save(fig, out / OVERVIEW_FIGURE)
+        parts += [f"![macro-F1 of every near-miss family: every model with the thesis' and the library's default monitor]({OVERVIEW_FIGURE})", ""]
+    parts += [f"Test scores, mean ± half-width of the {INTERVAL}.", ""]
     if protocol:
         shapes = ", ".join(shape_name(s) for s in protocol["shapes"])
         num_train = num_train_demos(protocol["train_fraction"], LASA_NUM_DEMOS)
         parts += [f"Shapes {shapes}; {num_train} training demos per shape, {protocol['repeats']} repeats, "
-                  f"features {protocol['feature_set']}.", ""]
+                  f"features {protocol['feature_set']}. K in {{{', '.join(str(k) for k in protocol['num_states'])}}}; "
+                  f"models {', '.join(protocol['models'])}.", ""]
+    parts += [_monitors_paragraph(summary, feature_set), ""]
     parts += ["## macro-F1 of every family (2-D monitor, near-miss negatives, mean over K)", "", overview_table(summary), ""]
     parts += ["## ROC AUC of every family (mean over K)", "", overview_table(summary, "auc"), ""]
     for family in summary["families"]:
@@ -179,15 +227,15 @@ def write_outputs(summary: dict, out: Path, title: str) -> None:
     (out / "table.md").write_text("\n".join(parts))
     ks = [r for r in summary["rows"] if r not in (*K_FREE, MEAN_OVER_K)]
     for family in summary["families"]:
-        for variant in VARIANTS:
-            metric = f"{family}/nm/2d/{variant}/f1"
+        for variant in (*VARIANTS, DEFAULT_VARIANT):
             curves = {}
             for kind, per in summary["models"].items():
+                metric = _metric_of(per, family, variant, ks[0])
                 have = [k for k in ks if metric in per.get(k, {})]
                 if have:
                     half = [per[k][metric]["ci95"] or 0.0 for k in have]
                     curves[kind] = ([int(k) for k in have], [per[k][metric]["mean"] for k in have], half)
-            if curves:
+            if variant in _variants_present(summary, f"{family}/nm/2d"):
                 fig = plots.f1_against_k(curves, title=f"{title}: {family}, {variant} (95 % t interval)")
                 plots.save(fig, out / f"f1_vs_k_{family}_{variant}.png")
     write_trace_plot(out, title)

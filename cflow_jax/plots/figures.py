@@ -1,5 +1,5 @@
 """Matplotlib figures: monitoring F1 against K (thesis figures 5.5-5.8) or the number of
-training demos, log-likelihood traces (figure 5.9), densities and samples in 2-D (figures
+training demos, F1 of every near-miss family by model and monitor, log-likelihood traces (figure 5.9), densities and samples in 2-D (figures
 5.11-5.13)."""
 
 from __future__ import annotations
@@ -61,6 +61,34 @@ def f1_against_training_demos(panels: Mapping[str, Mapping[str, tuple[Sequence[i
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
+    return fig
+
+
+def f1_by_family(panels: Mapping[str, Mapping[str, tuple[Sequence[float], Sequence[float]]]], families: Sequence[str], title: str = ""):
+    """Grouped bars, one panel per monitor and one bar per model at every near-miss family:
+    panels[monitor][model] = (mean F1 per family, half-width of its interval per family; NaN:
+    no bar). A model keeps its colour across panels. Returns the figure."""
+    plt = _pyplot()
+    names = list(dict.fromkeys(m for bars in panels.values() for m in bars))
+    colours = {m: f"C{i % 10}" for i, m in enumerate(names)}
+    fig, axes = plt.subplots(1, len(panels), figsize=(max(4.0, 1.3 * len(families)) * len(panels), 3.9), squeeze=False, sharey=True)
+    x = np.arange(len(families))
+    for ax, (panel, bars) in zip(axes[0], panels.items()):
+        width = 0.8 / max(1, len(bars))
+        for i, (name, (mean, half)) in enumerate(bars.items()):
+            mean, half = np.asarray(mean, float), np.nan_to_num(np.asarray(half, float))
+            ax.bar(x + (i - (len(bars) - 1) / 2) * width, mean, width, yerr=half, color=colours[name], label=name, capsize=1.5,
+                   error_kw={"lw": 0.7})
+        ax.set_xticks(x, families, fontsize=8)
+        ax.set_ylim(0.0, 1.05)
+        ax.set_title(panel, fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].set_ylabel("macro-F1 (test)")
+    handles = {label: h for ax in axes[0] for h, label in zip(*ax.get_legend_handles_labels())}
+    fig.legend([handles[m] for m in names], names, loc="lower center", ncol=min(len(names), 7), fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     return fig
 
 
