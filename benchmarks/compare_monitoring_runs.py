@@ -16,7 +16,9 @@ the units, chosen on the test labels), and ensemble - select pooled over familie
 With ``--gaps`` instead: the threshold gap of every run, model kind and family,
 best-threshold F1 (the oracle threshold on the test decisions) - fitted F1, mean over K per
 unit, with the 95 % t interval over units, and what the oracle gains on scores with no or
-little signal. With ``--curve`` instead (runs named by their ``--train-demos``, e.g. ``2=DIR
+little signal. With ``--pair A B`` instead: the paired difference of two rows MODEL:MONITOR of every run (e.g.
+``hmm:default knn-dtw:1nn-dtw``, the library's default monitor against 1-NN DTW), per family
+and pooled over families. With ``--curve`` instead (runs named by their ``--train-demos``, e.g. ``2=DIR
 5=DIR``): F1, AUC and threshold gap of every model kind and family against the number of
 training demonstrations, and with ``--plot PATH`` its figure.
 
@@ -24,6 +26,7 @@ training demonstrations, and with ``--plot PATH`` its figure.
         --baseline thesis --variant cross-fit-folds
     .venv/bin/python benchmarks/compare_monitoring_runs.py A=results/a B=results/b --kfree
     .venv/bin/python benchmarks/compare_monitoring_runs.py A=results/a B=results/b --gaps
+    .venv/bin/python benchmarks/compare_monitoring_runs.py demo=results/monitoring --pair hmm:default knn-dtw:1nn-dtw
     .venv/bin/python benchmarks/compare_monitoring_runs.py 2=results/n2 5=results/n5 --curve --plot demos.png
 """
 
@@ -140,6 +143,30 @@ def curve_report(records: dict, variant: str, negatives: str, plot: str | None) 
         print(f"figure: {plot}")
 
 
+def pair_report(records: dict, a: str, b: str, negatives: str) -> None:
+    """Prints, in every run, the paired macro-F1 difference of two rows MODEL:MONITOR (e.g.
+    hmm:default knn-dtw:1nn-dtw) per family and pooled over families: per (shape, repeat) unit
+    the mean over K of each, then the 95 % t interval over the units both ran."""
+    (kind_a, variant_a), (kind_b, variant_b) = (x.split(":", 1) for x in (a, b))
+    print(f"paired macro-F1 {a} - {b}, {negatives} negatives, 2-D; mean over K per unit, 95 % t over units")
+    print("\n| run | family | units | " + f"{a} | {b} | difference |\n|---|---|---|---|---|---|")
+    for name, recs in records.items():
+        pooled: dict = defaultdict(list)
+        for family in FAMILIES:
+            mine_a = per_unit(recs, f"{family}/{negatives}/2d/{variant_a}/f1")
+            mine_b = per_unit(recs, f"{family}/{negatives}/2d/{variant_b}/f1")
+            units = sorted({u[1:] for u in mine_a if u[0] == kind_a} & {u[1:] for u in mine_b if u[0] == kind_b})
+            if not units:
+                continue
+            va = [np.mean(list(mine_a[(kind_a, *u)].values())) for u in units]
+            vb = [np.mean(list(mine_b[(kind_b, *u)].values())) for u in units]
+            for u, d in zip(units, np.subtract(va, vb)):
+                pooled[u].append(d)
+            print(f"| {name} | {family} | {len(units)} | {_fmt(interval(va))} | {_fmt(interval(vb))} | {_fmt(interval(np.subtract(va, vb)))} |")
+        if pooled:
+            print(f"| {name} | pooled | {len(pooled)} | | | {_fmt(interval([np.mean(v) for v in pooled.values()]))} |")
+
+
 def _oracle_of_weak_scores(target_auc: float, num_each: int = 30, draws: int = 2000) -> float:
     """Mean best-threshold macro-F1 of N(0, 1) negatives and N(delta, 1) positives, AUC = Phi(delta / sqrt 2)."""
     from scipy.stats import norm
@@ -179,11 +206,16 @@ def main(argv=None) -> None:
     p.add_argument("--curve", action="store_true",
                    help="F1 against the number of training demos instead: name each run by it (2=DIR 5=DIR)")
     p.add_argument("--plot", help="with --curve: write the figure here (PNG)")
+    p.add_argument("--pair", nargs=2, metavar=("A", "B"),
+                   help="the paired difference of two rows MODEL:MONITOR instead, e.g. hmm:default knn-dtw:1nn-dtw")
     p.add_argument("--models", nargs=2, metavar=("A", "B"), default=("cflow", "hmm"),
                    help="also the paired difference A - B of two model kinds in every run (default cflow hmm)")
     args = p.parse_args(argv)
     runs = dict(item.split("=", 1) for item in args.runs)
     records = {name: load(Path(d)) for name, d in runs.items()}
+    if args.pair:
+        pair_report(records, *args.pair, args.negatives)
+        return
     if args.kfree:
         kfree_report(records, args.variant, args.negatives)
         return

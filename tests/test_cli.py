@@ -248,6 +248,7 @@ def test_experiment_monitoring_writes_results_and_resumes(tmp_path, capsys):
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "| hmm | cross-fit-folds |" in printed and "## detour" in printed and "K-free ensemble" in printed
+    assert printed.startswith(f"figure: {out / 'overview.png'}\n") and "| hmm | default |" in printed  # the library's default monitor
     summary = json.loads((out / "results.json").read_text())
     assert summary["families"] == ["truncation", "detour"]
     per_row = summary["models"]["hmm"]

@@ -154,7 +154,7 @@ def other_monitors_table(summary: dict) -> str:
         row = [kind]
         for n, f, v in combos:
             vals = [entry[f"{fam}/{n}/{f}/{v}/f1"]["mean"] for fam in families if f"{fam}/{n}/{f}/{v}/f1" in entry]
-            row.append(float(np.mean(vals)) if vals else float("nan"))
+            row.append(float(np.mean(vals)) if vals else "–")
         fails = sum(e.get("failed", 0) for r, e in per.items() if r not in (*K_FREE, MEAN_OVER_K))
         n = sum(e.get("n", 0) for r, e in per.items() if r not in (*K_FREE, MEAN_OVER_K))
         rows.append(row + [f"{fails}/{n}"])
