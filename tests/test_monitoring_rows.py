@@ -25,11 +25,17 @@ def split():
 
 
 @pytest.fixture(scope="module")
-def units():
-    """{kind: run_unit records} of repeat 0; cj.fit may not run: the default monitor reuses the unit's fold models."""
+def units(split):
+    """{kind: run_unit records} of repeat 0, with cj.fit refusing the training successes: the
+    default monitor reuses the unit's fold models (a feature set may still fit other models, on
+    the negatives)."""
+    successes = {s.tobytes() for s in split[0].success.to_sequences()}
+    fit = training.fit
 
-    def no_refit(*args, **kwargs):
-        raise AssertionError("the default monitor refitted a fold model the unit already holds")
+    def no_refit(config, demos, *args, **kwargs):
+        if all(s.tobytes() in successes for s in demos.to_sequences()):
+            raise AssertionError("the default monitor refitted a fold model the unit already holds")
+        return fit(config, demos, *args, **kwargs)
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(training, "fit", no_refit)
@@ -64,11 +70,11 @@ def test_default_monitor_row_equals_fit_monitor_through_the_public_api(units, sp
     y = _labels(test)
     model = cj.fit(cj.GaussianHMMConfig(num_states=3), train.success, key=0)
     rec = units["hmm"][3]
-    for neg, negatives, neg_ids in (("nm", train.near_miss, train.near_miss_ids), ("reversed", "reversed", None)):
-        mon = cj.fit_monitor(model, train.success, negatives, groups=(train.success_ids, neg_ids))
-        d = np.r_[np.asarray(mon.decision_function(test.success)), np.asarray(mon.decision_function(test.near_miss))]
-        got = {name: rec[f"{FAMILY}/{neg}/2d/default/{name}"] for name in ("f1", "auc", "best_f1")}
-        assert got == pytest.approx(_scores(y, d), abs=1e-6)
+    mon = cj.fit_monitor(model, train.success, train.near_miss, groups=(train.success_ids, train.near_miss_ids))
+    d = np.r_[np.asarray(mon.decision_function(test.success)), np.asarray(mon.decision_function(test.near_miss))]
+    got = {name: rec[f"{FAMILY}/nm/2d/default/{name}"] for name in ("f1", "auc", "best_f1")}
+    assert got == pytest.approx(_scores(y, d), abs=1e-6)
+    assert not any("/reversed/2d/default/" in m for m in rec)
     assert f"feature_set={mon.feature_set!r}" in rec["default_monitor"] and f"predict_with={mon.predict_with!r}" in rec["default_monitor"]
     # the thesis' monitor of the same unit is still there, on the thesis' two features
     assert 0.0 <= rec[f"{FAMILY}/nm/2d/in-sample/f1"] <= 1.0

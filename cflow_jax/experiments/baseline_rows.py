@@ -9,8 +9,9 @@
   (``fold_fitter``): the unit refits the same folds (one per training demonstration) with the
   same config and key as ``cj.fit_monitor`` would, hmmlearn's by hmmlearn, so nothing is fitted
   twice; a fold the unit does not hold is refitted as ``cj.fit_monitor`` refits it. Negatives
-  "nm" (the family's training near-misses) and "reversed"; K-free rows as for the thesis'
-  monitors (``monitor_eval.k_free``, on the monitor's decisions of its own training features).
+  "nm" only (the family's training near-misses: the call a user with near-misses makes; a
+  feature set that fits a model on the negatives, as "contrast" does, costs a fit per monitor
+  and fold); K-free rows as for the thesis' monitors (``monitor_eval.k_free``, on the monitor's decisions of its own training features).
   A model that failed to fit, or a monitor that cannot be fitted on it (a ValueError, e.g.
   non-finite features), is a monitor that calls every sequence a success.
 * ``1nn-dtw`` (``KNN_VARIANT``), the model kind ``knn-dtw``: ``knn_dtw.fit_knn_dtw`` on the
@@ -118,19 +119,17 @@ def default_monitor_rows(kind: str, fitted, folds: list, train, near_miss: dict,
     "default_monitor": how the fitted monitor is set up (its kind, feature set, predict_with).
     """
     tests = _test_set(test)
-    by_k: dict = {(family, neg): {} for family in tests for neg in ("nm", "reversed")}
+    by_family: dict = {family: {} for family in tests}
     rows: dict = {k: {} for k in (*num_states, *K_FREE)}
     for k in num_states:
         model = fitted.models[k]
         fold_fitter = _fold_fitter(kind, model, k, folds, seed)
-        reversed_mon = _fit_default(model, train.success, "reversed", (train.success_ids, None), seed, fold_fitter)
         for family, (batch, _) in tests.items():
             groups = (train.success_ids, near_miss_ids[family])
-            nm_mon = _fit_default(model, train.success, near_miss[family], groups, seed, fold_fitter)
-            for neg, mon in (("nm", nm_mon), ("reversed", reversed_mon)):
-                by_k[(family, neg)][k] = _decisions(mon, batch)
-                if mon is not None:
-                    rows[k]["default_monitor"] = _described(mon)
-    for (family, neg), decisions in by_k.items():
-        record_scores(rows, f"{family}/{neg}/2d/{DEFAULT_VARIANT}", decisions, tests[family][1])
+            mon = _fit_default(model, train.success, near_miss[family], groups, seed, fold_fitter)
+            by_family[family][k] = _decisions(mon, batch)
+            if mon is not None:
+                rows[k]["default_monitor"] = _described(mon)
+    for family, decisions in by_family.items():
+        record_scores(rows, f"{family}/nm/2d/{DEFAULT_VARIANT}", decisions, tests[family][1])
     return rows
