@@ -172,7 +172,8 @@ def test_predictive_feature_set_runs_a_unit_and_the_1d_monitor_keeps_the_thesis_
 
     with pytest.raises(ValueError, match="feature_set"):
         MonitoringProtocol(feature_set="everything")
-    protocol = MonitoringProtocol(shapes=("Angle",), models=("hmm",), num_states=(3,), repeats=1, near_miss_families=("detour",), feature_set="predictive")
+    protocol = MonitoringProtocol(shapes=("Angle",), models=("hmm",), num_states=(3,), repeats=1, near_miss_families=("detour",), feature_set="predictive",
+                                  default_monitor=False)
     records = run_unit("Angle", "hmm", 0, protocol)
     rec = records[3]
     for variant in ("in-sample", "cross-fit", "cross-fit-folds"):
@@ -185,7 +186,7 @@ def test_predictive_feature_set_runs_a_unit_and_the_1d_monitor_keeps_the_thesis_
 def test_auto_feature_set_equals_a_run_with_the_chosen_set():
     from cflow_jax.experiments.monitoring import run_unit
 
-    base = dict(shapes=("Angle",), models=("hmm",), num_states=(3,), repeats=1, near_miss_families=("end_offset",))
+    base = dict(shapes=("Angle",), models=("hmm",), num_states=(3,), repeats=1, near_miss_families=("end_offset",), default_monitor=False)
     auto = run_unit("Angle", "hmm", 0, MonitoringProtocol(**base, feature_set="auto"))[3]
     flags = {name: auto[f"end_offset/nm/2d/set_{name}"] for name in CANDIDATES}
     assert sorted(flags.values()) == [0.0] * (len(CANDIDATES) - 1) + [1.0]

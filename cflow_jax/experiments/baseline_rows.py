@@ -8,12 +8,13 @@
   ``monitor.decision_function`` on the test sets. Its fold models are the unit's own
   (``fold_fitter``): the unit refits the same folds (one per training demonstration) with the
   same config and key as ``cj.fit_monitor`` would, hmmlearn's by hmmlearn, so nothing is fitted
-  twice; a fold the unit does not hold is refitted as ``cj.fit_monitor`` refits it. Negatives
-  "nm" only (the family's training near-misses: the call a user with near-misses makes; a
-  feature set that fits a model on the negatives, as "contrast" does, costs a fit per monitor
-  and fold); K-free rows as for the thesis' monitors (``monitor_eval.k_free``, on the monitor's decisions of its own training features).
-  A model that failed to fit, or a monitor that cannot be fitted on it (a ValueError, e.g.
-  non-finite features), is a monitor that calls every sequence a success.
+  twice; a fold the unit does not hold is refitted as ``cj.fit_monitor`` refits it (a feature
+  set that fits models on the negatives still fits those, per monitor and fold). Negatives
+  "nm" only: the family's training near-misses, the call a user with near-misses makes.
+  K-free rows as for the thesis' monitors (``monitor_eval.k_free``, on the monitor's
+  decisions of its own training features). A model that failed to fit, or a monitor that
+  cannot be fitted on it (a ValueError, e.g. non-finite features), is a monitor that calls
+  every sequence a success.
 * ``1nn-dtw`` (``KNN_VARIANT``), the model kind ``knn-dtw``: ``knn_dtw.fit_knn_dtw`` on the
   unit's training successes against the family's training near-misses ("nm") or the reversed
   training successes ("reversed"), scored on the same test sets; it has no K, so every K row
@@ -78,7 +79,7 @@ def _fold_fitter(kind: str, model, k: int, folds: list, seed: int):
         else:
             refit = training.fit(model.config, positives, key=seed)  # as cj.fit_monitor refits without a fold_fitter
         if refit is None:
-            raise ValueError(f"hmmlearn failed to fit fold {fold}")
+            raise ValueError(f"the {kind} model of fold {fold} failed to fit")
         return refit
 
     return fit_fold
