@@ -13,7 +13,9 @@ intact (a crash between the two renames of an overwrite leaves it as ``.NAME.old
 ``path``). A killed save leaves its temporary ``.NAME.tmp-PID-*`` directory behind; the next
 save of ``path`` removes those whose process is gone.
 
-A checkpoint keeps the float dtype it was saved in; loading a float64 checkpoint while
+A model's capacity-search fold models (``capacity.FoldFits``) are not stored: they only spare
+a cross-fitted monitor its refits, and a loaded model's monitor refits them. A checkpoint keeps
+the float dtype it was saved in; loading a float64 checkpoint while
 ``jax_enable_x64`` is off warns that its arrays are rounded to float32.
 """
 
@@ -29,9 +31,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from cflow_jax._atomic_dir import atomic_directory
+from cflow_jax.capacity import without_fold_fits
 from cflow_jax.checkpoint_codec import ARRAYS_DIR, FORMAT, META_FILE, VERSION, flatten
 from cflow_jax.checkpoint_templates import describe, template
 from cflow_jax.emissions.base import HMMConfig
+from cflow_jax.hmm import HMM
 
 __all__ = ["save_tree", "load_tree", "exists", "save_fit_state", "load_fit_state"]
 
@@ -86,6 +90,8 @@ def save_tree(obj, path, overwrite: bool = False, *, _extra: dict | None = None)
     Returns the path.
     """
     path = Path(os.path.abspath(os.fspath(path)))
+    if isinstance(obj, HMM):
+        obj = without_fold_fits(obj)
     meta = describe(obj)
     if _extra:
         meta.update(_extra)

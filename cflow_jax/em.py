@@ -140,7 +140,7 @@ def em_continue(
         stats = e_step(model, z, lengths, seq_weights)
         trace = trace.at[i].set(stats.mean_log_likelihood - log_scale_per_demo)
         streak = jnp.where(_criterion(trace, i, rule), streak + 1, 0)
-        model, opt_state = m_step(model, opt_state, stats, z, lengths, k_m, freeze)
+        model, opt_state = m_step(model, opt_state, stats, z, lengths, k_m, freeze, seq_weights)
         if progress:
             progress_callback(i, trace[i])
         return EMState(i + 1, model, opt_state, trace, streak, key)

@@ -76,13 +76,31 @@ def closed_form_probabilities(config: HMMConfig, stats: Statistics, lengths: Arr
     return log_initial, log_transition, log_end
 
 
-def m_step(model: HMM, opt_state, stats: Statistics, z: Array, lengths: Array, key, freeze: tuple = ()):
-    """One M-step. Returns (model, opt_state)."""
+def point_keys(key, num_sequences: int, max_length: int, seq_weights: Array | None = None) -> Array:
+    """(R * T_max, ...) the PRNG key of every keyframe, in the order of ``z.reshape(-1, D)``:
+    keyframe t of the sequence of rank r gets fold_in(fold_in(key, r), t), r counting only the
+    sequences of weight > 0 (all of them without ``seq_weights``). A keyframe's key therefore
+    depends neither on padding nor on left-out sequences: a fit with weights 0 draws for every
+    kept keyframe what the fit of the kept sequences alone draws."""
+    if seq_weights is None:
+        rank = jnp.arange(num_sequences)
+    else:
+        rank = jnp.cumsum(seq_weights > 0) - 1
+    steps = jnp.arange(max_length)
+    per_sequence = jax.vmap(lambda r: jax.random.fold_in(key, r))(rank)
+    keys = jax.vmap(lambda k: jax.vmap(lambda t: jax.random.fold_in(k, t))(steps))(per_sequence)
+    return keys.reshape((-1,) + keys.shape[2:])
+
+
+def m_step(model: HMM, opt_state, stats: Statistics, z: Array, lengths: Array, key, freeze: tuple = (), seq_weights: Array | None = None):
+    """One M-step. key: this iteration's key (split into ``point_keys``); seq_weights: as in
+    ``e_step``. Returns (model, opt_state)."""
     family = family_of(model.config)
     log_initial, log_transition, log_end = closed_form_probabilities(model.config, stats, lengths, model.state_mask)
     points = z.reshape(-1, z.shape[-1])
     weights = lax.stop_gradient(stats.smoothed.reshape(-1, stats.smoothed.shape[-1]))
-    emission, opt_state_new = family.m_step(model.config, model.emission, opt_state, points, weights, key)
+    keys = point_keys(key, z.shape[0], z.shape[1], seq_weights)
+    emission, opt_state_new = family.m_step(model.config, model.emission, opt_state, points, weights, keys)
     keep = lambda name, new, old: old if name in freeze else new
     model = model.replace(
         log_initial=keep("initial", log_initial, model.log_initial),

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cflow_jax import metrics as _metrics
-from cflow_jax import monitor_crossfit
+from cflow_jax import monitor_crossfit, training
 from cflow_jax._validation import as_demos, as_key, check_feature_dim
 from cflow_jax.data.demos import Demos
 from cflow_jax.fitted_monitor import Monitor, MonitorFitInfo
@@ -165,6 +165,8 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         pos_ids, neg_ids = monitor_crossfit.resolve_groups(groups, len(positives), len(negatives), reversed_mode)
         key = as_key(key)
         config = model.config if refit_config is None else refit_config
+        if fold_fitter is None:  # a capacity search's fold models of the same folds, config and key
+            fold_fitter = training.fold_fitter(model, config, key)
         cf = monitor_crossfit.cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, computed, fold_fitter)
         pos_f, neg_f = cf.pos_features, cf.neg_features
         extra = dict(predict_with=predict_with, fold_models=cf.models, fold_reference=cf.reference)

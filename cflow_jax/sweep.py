@@ -226,8 +226,8 @@ def _auto_capacity_sweep(config: HMMConfig, demos: Demos, num_states, seeds, hel
     with progress_bar(len(num_states) * len(seeds), enabled=progress, desc=f"sweep {type(config).__name__} (capacity auto)") as bar:
         for k in num_states:
             for seed in seeds:
-                model, train_ll = capacity.search(config, shared, jax.random.PRNGKey(int(seed)), np.arange(config.num_states) < k, folds)
-                model = model.replace(config=config)
+                model, train_ll = capacity.search(config, demos, jax.random.PRNGKey(int(seed)), np.arange(config.num_states) < k, folds, shared=shared)
+                model = capacity.without_fold_fits(model).replace(config=config)
                 members.append(model)
                 train.append(jnp.mean(train_ll))
                 if held_out is not None:

@@ -10,32 +10,19 @@ killed fit resumes where it stopped.
 
 from __future__ import annotations
 
-import hashlib
-
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from cflow_jax import checkpoint_io, em
 from cflow_jax._memory_maps import release_if_crowded
 from cflow_jax._progress import progress_bar
 from cflow_jax._validation import as_demos, as_key, check_fit_trace, check_num_states, is_integer, warn_few_demos
-from cflow_jax.capacity import fit_auto_capacity
+from cflow_jax.capacity import data_fingerprint, fit_auto_capacity
 from cflow_jax.data.demos import Demos
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.hmm import HMM
 
-__all__ = ["fit", "data_fingerprint"]
-
-
-def data_fingerprint(demos: Demos, *extra) -> str:
-    """A hash of the valid keyframes, the lengths and ``extra`` (to refuse resuming on other data)."""
-    x = np.asarray(demos.x, np.float64)[np.asarray(demos.mask)]
-    h = hashlib.sha256()
-    h.update(np.ascontiguousarray(np.asarray(demos.lengths, np.int64)).tobytes())
-    h.update(np.ascontiguousarray(x).tobytes())
-    h.update(repr(extra).encode())
-    return h.hexdigest()
+__all__ = ["fit", "data_fingerprint", "fold_fitter"]
 
 
 def fit(
@@ -105,6 +92,23 @@ def fit(
     else:
         fitted = _checkpointed_fit(config, demos, key, init_model, freeze, progress, checkpoint_path, checkpoint_every, resume)
     return fitted if selection is None else fitted.replace(info=fitted.info.replace(capacity=selection))
+
+
+def fold_fitter(model: HMM, config: HMMConfig, key):
+    """(fold, training demos) -> ``fit(config, train, key)`` for cross-fitting ``model``, or None
+    when the model carries no fold fits: where its capacity search fitted this config on exactly
+    these demos with this key (``model.info.capacity.fold_fits``), that model is returned
+    instead of being fitted again (the same fit, to float rounding)."""
+    selection = getattr(model.info, "capacity", None)
+    fold_fits = getattr(selection, "fold_fits", None)
+    if fold_fits is None:
+        return None
+
+    def fit_fold(fold, train):
+        shared = fold_fits.lookup(config, train, key)
+        return fit(config, train, key) if shared is None else shared
+
+    return fit_fold
 
 
 def _checkpointed_fit(config: HMMConfig, demos: Demos, key, init_model, freeze: tuple, progress: bool, path, every, resume: bool) -> HMM:

@@ -7,7 +7,7 @@ import pytest
 
 import cflow_jax as cj
 from conftest import SMALL_FLOW, shapes_hmm
-from cflow_jax import capacity, em
+from cflow_jax import capacity, em, training
 from cflow_jax.emissions import flow
 from cflow_jax.emissions.flow_capacity import DEFAULT_LEVELS, capacity_from_level
 from cflow_jax.emissions.gaussian import gaussian_log_prob
@@ -63,7 +63,7 @@ def test_zero_sequence_weights_equal_leaving_the_sequences_out(x64, rng):
 def test_auto_capacity_chooses_by_held_out_demos_and_refits_the_choice(x64, rng):
     seqs = shapes_hmm(rng, 6)
     groups = np.repeat([0, 1, 2], 2)
-    cfg = cj.CFlowHMMConfig(num_states=3, capacity_levels=LEVELS, **AUTO)
+    cfg = cj.CFlowHMMConfig(num_states=3, capacity_levels=LEVELS, capacity_patience=2, **AUTO)
     model = cj.fit(cfg, seqs, key=jax.random.PRNGKey(3), groups=groups)
     sel = model.info.capacity
     assert sel.num_folds == 3 and np.asarray(sel.held_out).shape == (2,)
@@ -74,17 +74,58 @@ def test_auto_capacity_chooses_by_held_out_demos_and_refits_the_choice(x64, rng)
     # The returned model is cj.fit of the chosen level.
     again = cj.fit(model.config, seqs, key=jax.random.PRNGKey(3))
     np.testing.assert_allclose(cj.log_likelihood(model, seqs), cj.log_likelihood(again, seqs), rtol=1e-6)
-    # Reproducible under the key, and the held-out scores are those of refits without each fold.
+    # Reproducible under the key, and each level's held-out score is that of cj.fit of the level
+    # on the other folds' demos, scored on the fold's.
     twice = cj.fit(cfg, seqs, key=jax.random.PRNGKey(3), groups=groups)
     np.testing.assert_array_equal(np.asarray(twice.info.capacity.held_out), np.asarray(sel.held_out))
     demos = cj.Demos.from_sequences(seqs)
-    shared = capacity.shared_data(demos)
-    total = 0.0
-    for fold in range(3):
-        w = jnp.asarray(groups != fold, jnp.float64)
-        _, ll = capacity._member_jit(cfg.replace(capacity="fixed"), jax.random.PRNGKey(3), jnp.ones(3, bool), w, jnp.asarray(LEVELS[1]), shared)
-        total += float(np.sum(np.asarray(ll)[groups == fold]))
-    np.testing.assert_allclose(sel.held_out[1], total / np.sum(np.asarray(demos.lengths)), rtol=1e-10)
+    for i, lv in enumerate(LEVELS):
+        level_cfg = cfg.replace(capacity="fixed", **capacity.level_config(cfg, lv))
+        total = sum(
+            float(np.sum(np.asarray(cj.log_likelihood(cj.fit(level_cfg, demos[groups != f], key=jax.random.PRNGKey(3)), demos[groups == f]))))
+            for f in range(3)
+        )
+        np.testing.assert_allclose(sel.held_out[i], total / np.sum(np.asarray(demos.lengths)), rtol=1e-6)
+
+
+def test_fold_fits_are_fits_of_the_chosen_level_on_the_other_folds(x64, rng):
+    """A fold member (weights 0 on the fold, the standardisation and input noise of its own
+    sequences) is cj.fit of the chosen level on the other folds' demos, and is found by them."""
+    demos = cj.Demos.from_sequences(shapes_hmm(rng, 6))
+    groups = np.array([4, 4, 9, 9, 2, 2])
+    cfg = cj.CFlowHMMConfig(num_states=3, capacity_levels=((1.0, 0.2, 1.0, 1e-2),), **AUTO)
+    model = cj.fit(cfg, demos, key=jax.random.PRNGKey(5), groups=groups)
+    fits = model.info.capacity.fold_fits
+    folds = capacity.demo_folds(len(demos), groups, cfg.capacity_folds)
+    assert len(fits.models) == 3
+    for f in range(3):
+        train = demos[np.flatnonzero(folds != f)]
+        shared = fits.lookup(model.config, train, jax.random.PRNGKey(5))
+        alone = cj.fit(model.config, train, key=jax.random.PRNGKey(5))
+        assert shared.config == alone.config and int(shared.info.iterations) == int(alone.info.iterations)
+        np.testing.assert_allclose(cj.log_likelihood(shared, demos), cj.log_likelihood(alone, demos), rtol=1e-7)
+        np.testing.assert_allclose(np.asarray(shared.shift), np.asarray(alone.shift), rtol=1e-12)
+    # Another key, config or training set finds nothing.
+    train = demos[np.flatnonzero(folds != 0)]
+    assert fits.lookup(model.config, train, jax.random.PRNGKey(6)) is None
+    assert fits.lookup(model.config.replace(input_noise=0.3), train, jax.random.PRNGKey(5)) is None
+    assert fits.lookup(model.config, demos[np.flatnonzero(folds != 0)[1:]], jax.random.PRNGKey(5)) is None
+
+
+def test_the_search_stops_at_the_first_level_that_does_not_improve(rng):
+    demos = cj.Demos.from_sequences(shapes_hmm(rng, 4))
+    groups = [0, 0, 1, 1]
+    levels = ((0.0, 0.0, 1.0, 1e-2), (1.0, 0.2, 1.0, 1e-2), (1.0, 0.05, 3.0, 0.0))
+    full = cj.fit(cj.CFlowHMMConfig(num_states=3, capacity_levels=levels, capacity_patience=3, **AUTO), demos, groups=groups)
+    curve = np.asarray(full.info.capacity.held_out)
+    assert np.all(np.isfinite(curve))
+    stop = 1 + next((i for i in range(1, 3) if curve[i] <= curve[:i].max()), 2)  # levels fitted with patience 1
+    early = cj.fit(cj.CFlowHMMConfig(num_states=3, capacity_levels=levels, **AUTO), demos, groups=groups)
+    assert stop < 3, "the sharp level should not improve on these 4 sequences (else nothing stops)"
+    got = np.asarray(early.info.capacity.held_out)
+    np.testing.assert_array_equal(got[:stop], curve[:stop])
+    assert np.all(np.isnan(got[stop:]))
+    assert int(early.info.capacity.chosen) == int(np.argmax(curve[:stop]))
 
 
 def test_vmap_and_loop_strategies_agree(rng):
@@ -127,6 +168,8 @@ def test_bad_capacity_input_says_what_to_pass(rng):
         cj.CFlowHMMConfig(num_states=3, capacity_levels=((2.0, 0.1, 1.0, 0.0),))
     with pytest.raises(ValueError, match="flow_gate"):
         cj.CFlowHMMConfig(num_states=3, base="standard", flow_gate=0.0)
+    with pytest.raises(ValueError, match="capacity_patience"):
+        cj.CFlowHMMConfig(num_states=3, capacity_patience=0)
     with pytest.raises(ValueError, match="groups is used only"):
         cj.fit(cj.GaussianHMMConfig(num_states=2), seqs, groups=[0, 1, 2])
     assert cj.CFlowHMMConfig(num_states=3).capacity_levels == DEFAULT_LEVELS
@@ -136,8 +179,33 @@ def test_auto_model_saves_and_loads_with_its_selection(tmp_path, rng):
     seqs = shapes_hmm(rng, 4)
     cfg = cj.CFlowHMMConfig(num_states=3, capacity_levels=LEVELS, **AUTO)
     model = cj.fit(cfg, seqs, groups=[0, 0, 1, 1])
+    assert model.info.capacity.fold_fits is not None
     cj.save(model, tmp_path / "m")
     back = cj.load(tmp_path / "m")
     assert back.config == model.config
+    assert back.info.capacity.fold_fits is None  # not stored: a monitor of the loaded model refits them
     np.testing.assert_array_equal(np.asarray(back.info.capacity.held_out), np.asarray(model.info.capacity.held_out))
     np.testing.assert_allclose(cj.log_likelihood(back, seqs), cj.log_likelihood(model, seqs), rtol=1e-6)
+
+
+def test_a_monitor_of_the_searched_folds_uses_the_fold_fits_and_equals_refitting(x64, rng, monkeypatch):
+    pos = cj.Demos.from_sequences(shapes_hmm(rng, 6))
+    neg = cj.Demos.from_sequences(shapes_hmm(rng, 4, noise=0.6))
+    pos_ids, neg_ids = np.repeat([0, 1, 2], 2), np.array([0, 1, 2, 2])
+    cfg = cj.CFlowHMMConfig(num_states=3, capacity_levels=LEVELS, **AUTO)
+    model = cj.fit(cfg, pos, key=jax.random.PRNGKey(1), groups=pos_ids)
+    fits = []
+    real_fit = training.fit
+    monkeypatch.setattr(training, "fit", lambda *a, **k: fits.append(a) or real_fit(*a, **k))
+    kwargs = dict(groups=(pos_ids, neg_ids), key=jax.random.PRNGKey(1))
+    shared = cj.fit_monitor(model, pos, neg, **kwargs)
+    assert not fits  # every fold model came from the capacity search
+    refit = cj.fit_monitor(capacity.without_fold_fits(model), pos, neg, **kwargs)
+    assert len(fits) == 3
+    np.testing.assert_allclose(np.asarray(shared.info.features), np.asarray(refit.info.features), rtol=1e-6, atol=1e-8)
+    test = cj.Demos.from_sequences(shapes_hmm(rng, 6, noise=0.4))
+    np.testing.assert_array_equal(np.asarray(shared.predict(test)), np.asarray(refit.predict(test)))
+    # Two folds over ids 0, 1, 2 hold out {0, 2} (a training set the search never fitted: refit)
+    # and {1} (the search's fold 1: shared).
+    cj.fit_monitor(model, pos, neg, groups=(pos_ids, neg_ids), num_folds=2, key=jax.random.PRNGKey(1))
+    assert len(fits) == 3 + 1

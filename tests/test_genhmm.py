@@ -67,7 +67,7 @@ def test_m_step_mixture_weights_are_the_closed_form_update(x64):
     x = jax.random.normal(jax.random.PRNGKey(0), (40, 2)) * 2
     w = jax.nn.softmax(jax.random.normal(jax.random.PRNGKey(1), (40, 3)), axis=-1)
     opt = genhmm.init_optimizer(cfg, params)
-    new, _ = jax.jit(lambda p, o: genhmm.m_step(cfg, p, o, x, w, jax.random.PRNGKey(2)))(params, opt)
+    new, _ = jax.jit(lambda p, o: genhmm.m_step(cfg, p, o, x, w, jax.random.split(jax.random.PRNGKey(2), 40)))(params, opt)
     comp = np.asarray(jax.jit(lambda p: genhmm.component_log_probs(cfg, p, x))(params)) + np.asarray(params.log_weights)
     resp = np.asarray(w)[..., None] * np.asarray(jax.nn.softmax(comp, axis=-1))
     want = resp.sum(0) / np.asarray(w).sum(0)[:, None]

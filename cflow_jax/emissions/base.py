@@ -9,8 +9,9 @@ An emission family is a module that defines a frozen config dataclass (a subclas
     x: (..., D); log p(x | s = k) for every state at once.
 ``init_optimizer(config, params) -> opt_state``
     state carried across EM iterations (an empty tuple for closed-form M-steps).
-``m_step(config, params, opt_state, x, weights, key) -> (params, opt_state)``
-    x: (N, D), weights: (N, K) posteriors, zero on padding.
+``m_step(config, params, opt_state, x, weights, keys) -> (params, opt_state)``
+    x: (N, D), weights: (N, K) posteriors, zero on padding; keys: (N, ...) one PRNG key per
+    point (``em_steps.point_keys``), so random draws of a point do not depend on the batch.
 ``sample(config, params, key, states) -> (N, D)``
     one draw from p(x | s) for each entry of states (N,) int.
 ``select_states(config, params, num_states) -> params``

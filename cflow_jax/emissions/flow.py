@@ -194,8 +194,9 @@ def init_optimizer(config: CFlowHMMConfig, params: CFlowParams):
     return flow_training.init_optimizer(_optimizer(config, trainable), trainable)
 
 
-def m_step(config: CFlowHMMConfig, params: CFlowParams, opt_state, x: Array, weights: Array, key):
-    """m_step_steps AdamW steps on the posterior-weighted log-likelihood. x (N, D), weights (N, K).
+def m_step(config: CFlowHMMConfig, params: CFlowParams, opt_state, x: Array, weights: Array, keys):
+    """m_step_steps AdamW steps on the posterior-weighted log-likelihood. x (N, D), weights (N, K),
+    keys (N, ...) one PRNG key per point (its input noise).
 
     The capacity (``params.capacity``) sets the input noise and the decay and is not trained.
     With gate 0 the couplings are the identity, so instead the affine layer takes the
@@ -212,7 +213,7 @@ def m_step(config: CFlowHMMConfig, params: CFlowParams, opt_state, x: Array, wei
     tx = _optimizer(config, trainable, capacity.weight_decay)
 
     def gradient(_):
-        return flow_training.gradient_steps(config, tx, loss, trainable, opt_state, x, key, input_noise=capacity.input_noise)
+        return flow_training.gradient_steps(config, tx, loss, trainable, opt_state, x, keys, input_noise=capacity.input_noise)
 
     if trainable.affine is None:
         new, opt_new = gradient(None)

@@ -64,6 +64,9 @@ class FlowTrainingConfig(HMMConfig):
         sharp flow.
     capacity_folds: at most this many folds over the demonstrations (leave-one-demo-out
         when there are fewer demos).
+    capacity_patience: the search fits the levels in order and stops once this many levels
+        in a row have not beaten the best held-out score before them (1: stop at the first
+        level that does not improve; len(capacity_levels) fits every level).
     EM (overrides HMMConfig): max_iters=100, tol=0.05 nats per demo per iteration,
         window=5, patience=3: the change is averaged over 5 iterations and must stay
         below tol 3 times in a row, which tolerates the noise of the M-step.
@@ -71,7 +74,7 @@ class FlowTrainingConfig(HMMConfig):
 
     TRAINING_FIELDS: ClassVar[tuple] = HMMConfig.TRAINING_FIELDS + (
         "learning_rate", "lr_half_life", "lr_floor", "m_step_steps", "grad_clip", "weight_decay", "input_noise",
-        "capacity", "capacity_levels", "capacity_folds",
+        "capacity", "capacity_levels", "capacity_folds", "capacity_patience",
     )
 
     max_iters: int = 100
@@ -94,6 +97,7 @@ class FlowTrainingConfig(HMMConfig):
     capacity: str = "auto"
     capacity_levels: tuple = DEFAULT_LEVELS
     capacity_folds: int = 5
+    capacity_patience: int = 1
 
     def __post_init__(self):
         super().__post_init__()
@@ -120,6 +124,8 @@ class FlowTrainingConfig(HMMConfig):
         object.__setattr__(self, "capacity_levels", check_levels(self.capacity_levels))
         if not isinstance(self.capacity_folds, int) or isinstance(self.capacity_folds, bool) or self.capacity_folds < 2:
             raise ValueError(f"capacity_folds must be an integer >= 2; got {self.capacity_folds!r}")
+        if not isinstance(self.capacity_patience, int) or isinstance(self.capacity_patience, bool) or self.capacity_patience < 1:
+            raise ValueError(f"capacity_patience must be an integer >= 1; got {self.capacity_patience!r}")
 
 
 def optimizer(config: FlowTrainingConfig, decay_mask: Array | None = None, weight_decay=None) -> optax.GradientTransformation:
@@ -159,29 +165,34 @@ def init_optimizer(tx, params):
     return tx.init(ravel_pytree(params)[0])
 
 
-def gradient_steps(config: FlowTrainingConfig, tx, loss_fn, params, opt_state, x: Array, key, input_noise=None):
+def gradient_steps(config: FlowTrainingConfig, tx, loss_fn, params, opt_state, x: Array, keys, input_noise=None):
     """config.m_step_steps optimiser steps on loss_fn(params, noisy_x); fresh input noise each step.
 
-    input_noise: the noise std, may be traced (default config.input_noise).
+    x: (N, D); keys: (N, ...) one PRNG key per point (``em_steps.point_keys``): point n's noise at
+    every step is drawn from its own key alone, so a point's noise does not depend on the other
+    points of the batch (padding, sequences of weight 0). input_noise: the noise std, may be
+    traced (default config.input_noise).
     The optimiser works on the flattened parameters (``opt_state`` from ``init_optimizer``).
     A step whose result is not finite is skipped (parameters and optimiser state kept),
     so no data can turn a model into NaN.
     """
     flat, unravel = ravel_pytree(params)
     flat_loss = lambda v, xb: loss_fn(unravel(v), xb)
+    std = config.input_noise if input_noise is None else input_noise
+    steps = config.m_step_steps
+    if input_noise is None and config.input_noise == 0:
+        noise = jnp.zeros((steps, 1, 1), x.dtype)
+    else:  # (steps, N, D): one draw per point for all steps
+        noise = std * jnp.moveaxis(jax.vmap(lambda k: jax.random.normal(k, (steps, x.shape[-1]), x.dtype))(keys), 1, 0)
 
-    def step(carry, k):
+    def step(carry, step_noise):
         v, s = carry
-        if input_noise is None:
-            xb = x + config.input_noise * jax.random.normal(k, x.shape, x.dtype) if config.input_noise > 0 else x
-        else:
-            xb = x + input_noise * jax.random.normal(k, x.shape, x.dtype)
-        grads = jax.grad(flat_loss)(v, xb)
+        grads = jax.grad(flat_loss)(v, x + step_noise)
         updates, s_new = tx.update(grads, s, v)
         v_new = v + updates
         ok = jnp.all(jnp.isfinite(v_new))
         s_new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), s_new, s)
         return (jnp.where(ok, v_new, v), s_new), None
 
-    (flat, opt_state), _ = lax.scan(step, (flat, opt_state), jax.random.split(key, config.m_step_steps))
+    (flat, opt_state), _ = lax.scan(step, (flat, opt_state), noise)
     return unravel(flat), opt_state

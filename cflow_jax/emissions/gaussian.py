@@ -125,8 +125,8 @@ def init_optimizer(config, params):
     return ()
 
 
-def m_step(config: GaussianHMMConfig, params: GaussianParams, opt_state, x: Array, weights: Array, key):
-    del key
+def m_step(config: GaussianHMMConfig, params: GaussianParams, opt_state, x: Array, weights: Array, keys):
+    del keys
     return weighted_moments(x, weights, config.min_covar, config.covariance_prior, params), opt_state
 
 

@@ -215,8 +215,9 @@ def init_optimizer(config: GenHMMConfig, params: GenHMMParams):
     return flow_training.init_optimizer(_optimizer(config, trainable), trainable)
 
 
-def m_step(config: GenHMMConfig, params: GenHMMParams, opt_state, x: Array, weights: Array, key):
-    """Closed-form mixture weights, then gradient steps on the flows. x (N, D), weights (N, K)."""
+def m_step(config: GenHMMConfig, params: GenHMMParams, opt_state, x: Array, weights: Array, keys):
+    """Closed-form mixture weights, then gradient steps on the flows. x (N, D), weights (N, K),
+    keys (N, ...) one PRNG key per point (its input noise)."""
     comp = component_log_probs(config, params, x)  # (N, K, M)
     resp = jax.lax.stop_gradient(weights[..., None] * jax.nn.softmax(comp + params.log_weights, axis=-1))
     m = config.num_components
@@ -234,7 +235,7 @@ def m_step(config: GenHMMConfig, params: GenHMMParams, opt_state, x: Array, weig
         return -jnp.sum(jnp.where(resp > 0, resp * lp, 0.0)) / total
 
     tx = _optimizer(config, trainable, capacity.weight_decay)
-    new, opt_state = flow_training.gradient_steps(config, tx, loss, trainable, opt_state, x, key, input_noise=capacity.input_noise)
+    new, opt_state = flow_training.gradient_steps(config, tx, loss, trainable, opt_state, x, keys, input_noise=capacity.input_noise)
     return new.replace(log_weights=log_weights, capacity=params.capacity), opt_state
 
 
