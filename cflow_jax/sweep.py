@@ -42,7 +42,7 @@ from cflow_jax.em import _standardized, em_done, fit_standardizer, stopping_prog
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.emissions.gaussian import GaussianHMMConfig
 from cflow_jax.sweep_program import compiled, mean_log_likelihood_jit, put, to_host
-from cflow_jax.sweep_result import SweepResult, select_states  # noqa: F401 (re-exported)
+from cflow_jax.sweep_result import SweepResult, pad_states, select_states  # noqa: F401 (re-exported)
 
 __all__ = ["SweepResult", "sweep", "select_states"]
 
@@ -93,8 +93,9 @@ def sweep(
         member count padded to a multiple of the device count). None: the default device.
     progress: a progress bar (EM runs in chunks between which the bar advances).
     groups: (R,) demonstration ids for flow configs with capacity="auto": every member then
-        chooses its capacity as ``cj.fit`` does (``cflow_jax.capacity``; one compiled member
-        program looped over members on CPU, members batched on accelerators; devices unused).
+        chooses its capacity as ``cj.fit`` does (``cflow_jax.capacity``): the search of its own
+        K, the Ks side by side (a level's fold members batched on accelerators; devices and
+        strategy unused).
     strategy: "vmap" (all members as one batched program) or "loop" (the same program, one
         member per call, calls side by side on the CPU's cores); default ``default_strategy(cfg, devices)``: "loop" for flow
         kinds on CPU without devices, else "vmap". Both give the same members.
@@ -215,29 +216,36 @@ def _one_member_per_call(config: HMMConfig, members: dict, shared: dict, count: 
 
 
 def _auto_capacity_sweep(config: HMMConfig, demos: Demos, num_states, seeds, held_out, groups, progress: bool) -> SweepResult:
-    """Every (K, seed) member chooses its capacity on held-out demos (``capacity.search``)."""
+    """Every (K, seed) member chooses its capacity on held-out demos as ``cj.fit`` does: the
+    search of ``cj.fit(config.replace(num_states=K))`` (exactly K state slots: on CPU a flow's
+    run time grows with its slots, and a K = 3 member padded to 9 slots took 3x as long), the
+    model then padded to K_max. The Ks run side by side, each K's seeds one after another (its
+    program is compiled once)."""
     shared = capacity.shared_data(demos)
     folds = capacity.demo_folds(len(demos), groups, config.capacity_folds)
     if held_out is not None:
         held_out = as_demos(held_out)
         check_feature_dim(demos.num_features, held_out)
         held_x = jnp.asarray(held_out.x, shared["x"].dtype)
-    members, train, held = [], [], []
+
+    def members_of(k):
+        out = []
+        for seed in seeds:
+            model, train_ll = capacity.search(config.replace(num_states=k), demos, jax.random.PRNGKey(int(seed)), np.ones(k, bool), folds, shared=shared)
+            model = capacity.without_fold_fits(model)
+            held = None if held_out is None else mean_log_likelihood_jit(model, held_x, held_out.lengths)
+            out.append(jax.device_get((pad_states(model, config.num_states).replace(config=config), jnp.mean(train_ll), held)))
+            if bar is not None:
+                bar.update(1)
+        return out
+
     with progress_bar(len(num_states) * len(seeds), enabled=progress, desc=f"sweep {type(config).__name__} (capacity auto)") as bar:
-        for k in num_states:
-            for seed in seeds:
-                model, train_ll = capacity.search(config, demos, jax.random.PRNGKey(int(seed)), np.arange(config.num_states) < k, folds, shared=shared)
-                model = capacity.without_fold_fits(model).replace(config=config)
-                members.append(model)
-                train.append(jnp.mean(train_ll))
-                if held_out is not None:
-                    held.append(mean_log_likelihood_jit(model, held_x, held_out.lengths))
-                if bar is not None:
-                    bar.update(1)
+        members = [m for per_k in map_side_by_side(members_of, num_states) for m in per_k]
+    models, train, held = zip(*members)
     shape = (len(num_states), len(seeds))
     stack = lambda *leaves: jnp.stack(leaves).reshape(shape + jnp.shape(leaves[0]))
     return SweepResult(
-        models=jax.tree_util.tree_map(stack, *members),
+        models=jax.tree_util.tree_map(stack, *models),
         train_log_likelihood=jnp.stack(train).reshape(shape),
         held_out_log_likelihood=None if held_out is None else jnp.stack(held).reshape(shape),
         num_states=num_states,

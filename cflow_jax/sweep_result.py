@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from cflow_jax.em_start import initial_model
 from cflow_jax.emissions import family_of
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.emissions.flow_capacity import level_config
@@ -19,7 +20,7 @@ from cflow_jax.hmm import HMM
 
 Array = jax.Array
 
-__all__ = ["SweepResult", "select_states"]
+__all__ = ["SweepResult", "pad_states", "select_states"]
 
 
 @struct.dataclass
@@ -127,6 +128,39 @@ def select_states(model: HMM, num_states: int) -> HMM:
     config = model.config.replace(num_states=num_states)
     emission = family_of(model.config).select_states(model.config, model.emission, num_states)
     return _sliced_model(model, config, emission, num_states)
+
+
+def pad_states(model: HMM, num_slots: int) -> HMM:
+    """A model with K states as a padded model of ``num_slots`` >= K state slots, the first K
+    active (the inverse of ``select_states``: ``select_states(pad_states(m, n), K)`` is m).
+
+    The inactive slots take -inf initial, end and incoming-transition log-probabilities,
+    uniform outgoing transitions over the active states (as a sweep's inactive states) and
+    zero emission parameters (finite, never used: their states are masked).
+    """
+    k, d = model.num_states, model.num_features
+    if num_slots == k:
+        return model
+    config = model.config.replace(num_states=num_slots)
+    dtype = model.shift.dtype
+    template = jax.eval_shape(lambda: initial_model(config, jax.random.PRNGKey(0), jnp.zeros((num_slots, 2, d), dtype),
+                                                    jnp.full((num_slots,), 2, jnp.int32), model.shift, model.scale).emission)
+    pad = lambda a, t: a if a.shape == t.shape else jnp.pad(a, [(0, n - m) for m, n in zip(a.shape, t.shape)])
+    emission = jax.tree_util.tree_map(pad, model.emission, template)
+    extra = num_slots - k
+    log_transition = jnp.pad(model.log_transition, ((0, 0), (0, extra)), constant_values=-jnp.inf)
+    uniform = jnp.where(jnp.arange(num_slots) < k, -jnp.log(k), -jnp.inf).astype(log_transition.dtype)
+    return HMM(
+        config=config,
+        log_initial=jnp.pad(model.log_initial, (0, extra), constant_values=-jnp.inf),
+        log_transition=jnp.concatenate([log_transition, jnp.broadcast_to(uniform, (extra, num_slots))]),
+        log_end=jnp.pad(model.log_end, (0, extra), constant_values=-jnp.inf),
+        emission=emission,
+        shift=model.shift,
+        scale=model.scale,
+        state_mask=jnp.pad(model.state_mask, (0, extra)),
+        info=model.info,
+    )
 
 
 def _with_own_capacity(model: HMM) -> HMM:

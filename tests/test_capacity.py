@@ -140,13 +140,16 @@ def test_vmap_and_loop_strategies_agree(rng):
 
 def test_sweep_members_choose_their_capacity_as_fit_does(x64, rng):
     seqs = shapes_hmm(rng, 4)
+    held = shapes_hmm(rng, 2)
     cfg = cj.CFlowHMMConfig(num_states=4, capacity_levels=LEVELS, **AUTO)
-    res = cj.sweep(cfg, seqs, num_states=(3, 4), seeds=(0,))
-    for k in (3, 4):
+    res = cj.sweep(cfg, seqs, num_states=(3, 4), seeds=(0,), held_out=held)
+    for i, k in enumerate((3, 4)):
         member = res.model(num_states=k, seed=0)
-        alone = cj.fit(cfg.replace(num_states=k), seqs, key=jax.random.PRNGKey(0))
+        alone = capacity.without_fold_fits(cj.fit(cfg.replace(num_states=k), seqs, key=jax.random.PRNGKey(0)))
         assert member.config == alone.config
-        np.testing.assert_allclose(cj.log_likelihood(member, seqs), cj.log_likelihood(alone, seqs), rtol=1e-6)
+        # the same search on the same data: the same model, bit for bit
+        jax.tree_util.tree_map(np.testing.assert_array_equal, member, alone)
+        np.testing.assert_allclose(float(res.held_out_log_likelihood[i, 0]), np.mean(np.asarray(cj.log_likelihood(alone, held))), rtol=1e-12)
 
 
 def test_one_demonstration_warns_and_uses_the_config_level(rng):

@@ -14,6 +14,7 @@ import pytest
 import cflow_jax as cj
 from cflow_jax import emissions
 from cflow_jax.em import em_continue
+from cflow_jax.sweep_result import pad_states, select_states
 
 
 def ramp_sequences(rng, count=12, dim=3):
@@ -141,6 +142,17 @@ def small_config(cls):
 
     names = {f.name for f in dataclasses.fields(cls)}
     return cls(num_states=3, max_iters=2, **{k: v for k, v in SMALL.items() if k in names})
+
+
+@pytest.mark.parametrize("config_cls", list(emissions._REGISTRY), ids=lambda c: c.__name__)
+def test_padding_a_model_to_more_state_slots_is_undone_by_selecting_them(config_cls, rng):
+    seqs = ramp_sequences(rng, count=4, dim=2)
+    model = cj.fit(small_config(config_cls).replace(num_states=2, max_iters=2), seqs)
+    padded = pad_states(model, 5)
+    assert padded.num_states == 5 and np.asarray(padded.state_mask).tolist() == [True, True, False, False, False]
+    assert all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree_util.tree_leaves(padded.emission))
+    np.testing.assert_allclose(cj.log_likelihood(padded, seqs), cj.log_likelihood(model, seqs), rtol=1e-6)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, select_states(padded, 2), model)
 
 
 @pytest.mark.parametrize("config_cls", list(emissions._REGISTRY), ids=lambda c: c.__name__)
