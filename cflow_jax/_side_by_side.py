@@ -57,12 +57,13 @@ def _thread_local_settings() -> list:
     return settings
 
 
-def map_side_by_side(fn: Callable, items: Sequence, on_result: Callable | None = None) -> list:
+def map_side_by_side(fn: Callable, items: Sequence, on_result: Callable | None = None, first_alone: bool = True) -> list:
     """[fn(item) for item in items], the first call alone and the rest on ``worker_count()`` threads.
 
     fn must block until its result is on the host (e.g. end in np.asarray / jax.device_get),
     so a thread is busy exactly while its program runs. on_result(result) is called once per
     result, in input order (e.g. to advance a progress bar). Exceptions propagate.
+    first_alone=False: every call on the threads (the program is compiled already).
     """
     items = list(items)
     results = []
@@ -74,7 +75,10 @@ def map_side_by_side(fn: Callable, items: Sequence, on_result: Callable | None =
 
     if not items:
         return results
-    keep(fn(items[0]))
+    rest = items
+    if first_alone:
+        keep(fn(items[0]))
+        rest = items[1:]
     settings = _thread_local_settings()
 
     def in_callers_settings(item):
@@ -83,12 +87,12 @@ def map_side_by_side(fn: Callable, items: Sequence, on_result: Callable | None =
                 stack.enter_context(state(value))
             return fn(item)
 
-    workers = min(worker_count(), len(items) - 1)
+    workers = min(worker_count(), len(rest))
     if workers <= 1:
-        for item in items[1:]:
+        for item in rest:
             keep(fn(item))
         return results
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="cflow_jax") as pool:
-        for result in pool.map(in_callers_settings, items[1:]):
+        for result in pool.map(in_callers_settings, rest):
             keep(result)
     return results

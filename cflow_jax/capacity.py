@@ -12,7 +12,8 @@ how much data there is, so it is chosen from the data:
    folds: ONE compiled member program for every fold and level (a fold leaves sequences out
    by giving them weight 0 in EM, so all members share the padded batch; each member has
    the standardisation of its own training sequences, and a keyframe's input noise depends
-   only on its own key, so a member IS ``cj.fit`` of the level on those sequences);
+   only on its own key, so a member IS ``cj.fit`` of the level on those sequences, to float
+   rounding, for every start that draws nothing over the batch: ``fold_members_are_fits``);
 3. a level's score is the held-out log-likelihood per keyframe, summed over every held-out
    sequence of every fold; the search stops once ``capacity_patience`` levels in a row have
    not beaten the best score before them (levels run from the Gaussian end to the sharpest
@@ -22,7 +23,8 @@ how much data there is, so it is chosen from the data:
    ``cj.fit(config.replace(capacity="fixed", **chosen level), demos, key)`` and its config
    says so (so cross-fitting refits the same level); ``model.info.capacity`` holds the levels,
    the held-out curve, the choice and the chosen level's fold models (``FoldFits``), which a
-   cross-fitted monitor of the same folds, config and key uses instead of refitting them.
+   cross-fitted monitor of the same folds, config and key uses instead of refitting them
+   (kept only where a fold member is such a fit).
 
 With one demonstration nothing can be held out: the config's own fields are used and a
 warning says so.
@@ -50,7 +52,10 @@ from cflow_jax.hmm import HMM, emission_log_likes
 
 Array = jax.Array
 
-__all__ = ["CapacitySelection", "FoldFits", "data_fingerprint", "demo_folds", "fit_auto_capacity", "fold_fit_key", "search", "without_fold_fits"]
+__all__ = [
+    "CapacitySelection", "FoldFits", "data_fingerprint", "demo_folds", "fit_auto_capacity", "fold_fit_key", "fold_members_are_fits",
+    "search", "without_fold_fits",
+]
 
 
 @struct.dataclass
@@ -81,7 +86,8 @@ class CapacitySelection:
     chosen: () int32 index of the chosen level.
     num_folds: the number of folds (demonstration groups) used.
     fold_fits: the chosen level's fold models (``FoldFits``), or None (one demonstration, a
-        sweep member, a loaded checkpoint: checkpoints do not store them).
+        start that draws over the batch (``fold_members_are_fits``), a sweep member, a loaded
+        checkpoint: checkpoints do not store them).
     """
 
     levels: Array
@@ -113,6 +119,14 @@ def without_fold_fits(model: HMM) -> HMM:
     if selection is None or selection.fold_fits is None:
         return model
     return model.replace(info=model.info.replace(capacity=selection.replace(fold_fits=None)))
+
+
+def fold_members_are_fits(config: HMMConfig) -> bool:
+    """Whether a fold member of ``config`` is ``cj.fit`` of its level on the fold's training demos
+    (so its model may stand in for that fit): nothing at the start may draw over the whole
+    batch's points, which k-means starts (init="kmeans") and mixtures (base_components,
+    num_components > 1: seeds drawn over the keyframes) do."""
+    return config.init == "segments" and getattr(config, "base_components", 1) == 1 and getattr(config, "num_components", 1) == 1
 
 
 def searched_levels(config: HMMConfig) -> tuple:
@@ -182,19 +196,22 @@ def shared_data(demos: Demos) -> dict:
     return {"x": jnp.asarray(demos.x), "lengths": demos.lengths}
 
 
-def _fit_members(base: HMMConfig, key, state_mask, members: list, shared: dict, strategy: str) -> list:
-    """[(model, (R,) log p(x))] of members [(weights, level, shift, scale)], host arrays."""
+def _fit_members(base: HMMConfig, key, state_mask, members: list, shared: dict, strategy: str, compiled: bool) -> list:
+    """[(model, (R,) log p(x))] of members [(weights, level, shift, scale)]; compiled: the
+    member program has run before (so no call needs to run alone to compile it)."""
     if strategy == "vmap":
         stacked = [jnp.stack(column) for column in zip(*members)]
         models, ll = _vmapped(base)(key, state_mask, *stacked, shared)
         ll = np.asarray(ll)
         return [(jax.tree_util.tree_map(lambda a, i=i: a[i], models), ll[i]) for i in range(len(members))]
-    return map_side_by_side(lambda m: jax.block_until_ready(_member_jit(base, key, state_mask, *m, shared)), members)
+    return map_side_by_side(lambda m: jax.block_until_ready(_member_jit(base, key, state_mask, *m, shared)), members, first_alone=not compiled)
 
 
-def _fold_member(demos: Demos, train: np.ndarray, level, dtype) -> tuple:
-    shift, scale = fit_standardizer(demos[np.flatnonzero(train)])
-    return jnp.asarray(train, dtype), jnp.asarray(level, dtype), shift, scale
+def _fold_member(host: Demos, train: np.ndarray, level, dtype) -> tuple:
+    """(weights, level, shift, scale) of the member fitted on the sequences ``train`` (R,) bool;
+    host: the demos as numpy arrays (no device op per fold)."""
+    shift, scale = fit_standardizer(host[np.flatnonzero(train)])
+    return np.asarray(train, dtype), np.asarray(level, dtype), shift, scale
 
 
 def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, strategy: str | None = None, shared: dict | None = None):
@@ -210,6 +227,7 @@ def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, 
     if strategy not in ("vmap", "loop"):
         raise ValueError(f"strategy must be 'vmap' or 'loop'; got {strategy!r}")
     shared = shared_data(demos) if shared is None else shared
+    host = Demos(x=np.asarray(demos.x), lengths=np.asarray(demos.lengths))
     base = config.replace(capacity="fixed")
     dtype = shared["x"].dtype
     num_folds = int(folds.max()) + 1
@@ -230,8 +248,8 @@ def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, 
         scores = np.full(len(levels), np.nan)
         fitted, best, stale = {}, -np.inf, 0
         for i, level in enumerate(levels):
-            members = [_fold_member(demos, folds != f, level, dtype) for f in range(num_folds)]
-            fitted[i] = _fit_members(base, key, state_mask, members, shared, strategy)
+            members = [_fold_member(host, folds != f, level, dtype) for f in range(num_folds)]
+            fitted[i] = _fit_members(base, key, state_mask, members, shared, strategy, compiled=i > 0)
             held = sum(np.asarray(ll, np.float64)[folds == f].sum() for f, (_, ll) in enumerate(fitted[i]))
             scores[i] = held / lengths.sum() if np.isfinite(held) else -np.inf
             stale = 0 if scores[i] > best else stale + 1
@@ -241,10 +259,10 @@ def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, 
         chosen = int(np.argmax(np.where(np.isnan(scores), -np.inf, scores)))
         fold_models = [m for m, _ in fitted[chosen]]
     chosen_config = base.replace(**level_config(base, levels[chosen]))
-    model, train_ll = _member_jit(base, key, state_mask, *_fold_member(demos, np.ones(len(folds), bool), levels[chosen], dtype), shared)
+    model, train_ll = _member_jit(base, key, state_mask, *_fold_member(host, np.ones(len(folds), bool), levels[chosen], dtype), shared)
     fold_fits = None
-    if fold_models is not None:
-        trains = [demos[np.flatnonzero(folds != f)] for f in range(num_folds)]
+    if fold_models is not None and fold_members_are_fits(config):
+        trains = [host[np.flatnonzero(folds != f)] for f in range(num_folds)]
         fold_fits = FoldFits(
             models=tuple(m.replace(config=chosen_config) for m in fold_models),
             keys=tuple(fold_fit_key(chosen_config, t, key) for t in trains),

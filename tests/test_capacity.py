@@ -105,6 +105,10 @@ def test_fold_fits_are_fits_of_the_chosen_level_on_the_other_folds(x64, rng):
         assert shared.config == alone.config and int(shared.info.iterations) == int(alone.info.iterations)
         np.testing.assert_allclose(cj.log_likelihood(shared, demos), cj.log_likelihood(alone, demos), rtol=1e-7)
         np.testing.assert_allclose(np.asarray(shared.shift), np.asarray(alone.shift), rtol=1e-12)
+    # A start that draws over the batch's points keeps no fold fits (its members are not such fits).
+    assert capacity.fold_members_are_fits(cfg)
+    assert not capacity.fold_members_are_fits(cfg.replace(init="kmeans"))
+    assert not capacity.fold_members_are_fits(cfg.replace(base_components=2))
     # Another key, config or training set finds nothing.
     train = demos[np.flatnonzero(folds != 0)]
     assert fits.lookup(model.config, train, jax.random.PRNGKey(6)) is None
