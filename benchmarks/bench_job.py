@@ -8,7 +8,7 @@ demonstration, the default features, predicting with the fold models), for the G
 HMM and for the default C-FlowHMM (``capacity="auto"`` with the demo ids). Every row is a
 fresh process with the compilation cache off (CFLOW_JAX_CACHE_DIR=off), data loading
 excluded; it times the job twice: the first call (cold: compilation included) and the
-second (warm: same shapes, new key for the fit and the monitor alike). The rows alternate
+second (warm: the same call again, so the same work without compilation). The rows alternate
 (Gaussian, C-FlowHMM, Gaussian, ...), so both see the same load; the ratios C-FlowHMM /
 Gaussian are the figures to read. ``--library DIR`` (repeatable) times the cflow_jax found
 under DIR instead of this checkout (e.g. an older commit unpacked with ``git archive``),
@@ -40,12 +40,12 @@ def worker(kind: str, shape: str, num_states: int) -> dict:
     flow = kind == "cflow"
     cfg = cj.CFlowHMMConfig(num_states=num_states) if flow else cj.GaussianHMMConfig(num_states=num_states)
     out = {"library": os.path.dirname(os.path.dirname(os.path.abspath(cj.__file__)))}
-    for call, key in (("first", 0), ("second", 1)):
+    for call in ("first", "second"):
         t0 = time.perf_counter()
-        model = cj.fit(cfg, train.success, key=key, groups=train.success_ids if flow else None)
+        model = cj.fit(cfg, train.success, key=0, groups=train.success_ids if flow else None)
         jax.block_until_ready(model.log_initial)
         t1 = time.perf_counter()
-        mon = cj.fit_monitor(model, train.success, train.near_miss, groups=(train.success_ids, train.near_miss_ids), key=key)
+        mon = cj.fit_monitor(model, train.success, train.near_miss, groups=(train.success_ids, train.near_miss_ids), key=0)
         jax.block_until_ready(mon.weights)
         t2 = time.perf_counter()
         out.update({f"fit_{call}": t1 - t0, f"monitor_{call}": t2 - t1, f"job_{call}": t2 - t0})

@@ -4,9 +4,10 @@
 model of a checkpointed fit) is compiled for one data shape and config and run once: each fold
 of a cross-fitted monitor, each transfer, each new data set has shapes of its own, so on CPU
 its compilation is most of the wait. XLA's legacy CPU emitters compile it about a third faster
-than the newer fusion emitters, at a run-time cost (measured: README, Start-up). Programs run
-many times keep XLA's defaults: scoring (bucketed, reused), the capacity search's member
-program (one per config, run for every fold and level), checkpointed EM chunks and sweeps.
+than the newer fusion emitters, at a run-time cost (measured: README, Start-up). The capacity
+search's member program (one per config, run for a few folds and levels) takes them too
+(docs/flow_cost.md: the C-FlowHMM's fit 46 -> 38 s cold). Programs run many times keep XLA's
+defaults: scoring (bucketed, reused), checkpointed EM chunks and sweeps.
 ``CFLOW_JAX_FAST_COMPILE=off`` (read at import) compiles fit programs with the defaults too.
 """
 
