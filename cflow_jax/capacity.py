@@ -214,6 +214,40 @@ def _fold_member(host: Demos, train: np.ndarray, level, dtype) -> tuple:
     return np.asarray(train, dtype), np.asarray(level, dtype), shift, scale
 
 
+def _held_out_curve(base: HMMConfig, key, state_mask, host: Demos, folds: np.ndarray, levels, shared: dict, strategy: str, patience: int):
+    """The levels fitted in order on every fold until ``patience`` levels in a row do not beat
+    the best score. Returns (scores (L,), NaN where not fitted; {level: [(fold model, (R,)
+    log p(x))]}; {level: (all-demos model, (R,) log p(x))} of the levels already refitted).
+
+    Beside a level's folds the best level so far is fitted on all demos: it is the model the
+    search returns when this level does not beat it (the usual last level), so that fit runs
+    while a core would wait for the slowest fold instead of after them.
+    """
+    dtype = shared["x"].dtype
+    num_folds = len(np.unique(folds))
+    total_length = np.asarray(host.lengths).sum()
+    scores = np.full(len(levels), np.nan)
+    fitted, refits = {}, {}
+    best, stale = -np.inf, 0
+    for i, level in enumerate(levels):
+        members = [_fold_member(host, folds != f, level, dtype) for f in range(num_folds)]
+        leader = int(np.nanargmax(scores)) if np.isfinite(best) else None
+        spare = leader is not None and leader not in refits
+        if spare:
+            members.append(_fold_member(host, np.ones(len(folds), bool), levels[leader], dtype))
+        out = _fit_members(base, key, state_mask, members, shared, strategy, compiled=i > 0)
+        if spare:
+            refits[leader] = out.pop()
+        fitted[i] = out
+        held = sum(np.asarray(ll, np.float64)[folds == f].sum() for f, (_, ll) in enumerate(out))
+        scores[i] = held / total_length if np.isfinite(held) else -np.inf
+        stale = 0 if scores[i] > best else stale + 1
+        best = max(best, scores[i])
+        if stale >= patience and np.isfinite(best):
+            break
+    return scores, fitted, refits
+
+
 def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, strategy: str | None = None, shared: dict | None = None):
     """Held-out scores of the levels (in order, until ``capacity_patience`` levels in a row do
     not improve), then the all-demos fit of the best.
@@ -232,7 +266,7 @@ def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, 
     dtype = shared["x"].dtype
     num_folds = int(folds.max()) + 1
     state_mask = jnp.asarray(state_mask)
-    fold_models = None
+    fold_models, refits = None, {}
     if num_folds < 2:
         warnings.warn(
             "capacity='auto' needs at least 2 demonstrations to hold one out; fitting the config's own "
@@ -244,22 +278,14 @@ def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, 
         scores, chosen = np.full(1, np.nan), 0
     else:
         levels = searched_levels(config)
-        lengths = np.asarray(shared["lengths"])
-        scores = np.full(len(levels), np.nan)
-        fitted, best, stale = {}, -np.inf, 0
-        for i, level in enumerate(levels):
-            members = [_fold_member(host, folds != f, level, dtype) for f in range(num_folds)]
-            fitted[i] = _fit_members(base, key, state_mask, members, shared, strategy, compiled=i > 0)
-            held = sum(np.asarray(ll, np.float64)[folds == f].sum() for f, (_, ll) in enumerate(fitted[i]))
-            scores[i] = held / lengths.sum() if np.isfinite(held) else -np.inf
-            stale = 0 if scores[i] > best else stale + 1
-            best = max(best, scores[i])
-            if stale >= config.capacity_patience and np.isfinite(best):
-                break
+        scores, fitted, refits = _held_out_curve(base, key, state_mask, host, folds, levels, shared, strategy, config.capacity_patience)
         chosen = int(np.argmax(np.where(np.isnan(scores), -np.inf, scores)))
         fold_models = [m for m, _ in fitted[chosen]]
     chosen_config = base.replace(**level_config(base, levels[chosen]))
-    model, train_ll = _member_jit(base, key, state_mask, *_fold_member(host, np.ones(len(folds), bool), levels[chosen], dtype), shared)
+    if chosen in refits:
+        model, train_ll = refits[chosen]
+    else:
+        model, train_ll = _member_jit(base, key, state_mask, *_fold_member(host, np.ones(len(folds), bool), levels[chosen], dtype), shared)
     fold_fits = None
     if fold_models is not None and fold_members_are_fits(config):
         trains = [host[np.flatnonzero(folds != f)] for f in range(num_folds)]

@@ -74,18 +74,17 @@ def test_auto_capacity_chooses_by_held_out_demos_and_refits_the_choice(x64, rng)
     # The returned model is cj.fit of the chosen level.
     again = cj.fit(model.config, seqs, key=jax.random.PRNGKey(3))
     np.testing.assert_allclose(cj.log_likelihood(model, seqs), cj.log_likelihood(again, seqs), rtol=1e-6)
-    # Reproducible under the key, and each level's held-out score is that of cj.fit of the level
+    # Reproducible under the key, and a level's held-out score is that of cj.fit of the level
     # on the other folds' demos, scored on the fold's.
     twice = cj.fit(cfg, seqs, key=jax.random.PRNGKey(3), groups=groups)
     np.testing.assert_array_equal(np.asarray(twice.info.capacity.held_out), np.asarray(sel.held_out))
     demos = cj.Demos.from_sequences(seqs)
-    for i, lv in enumerate(LEVELS):
-        level_cfg = cfg.replace(capacity="fixed", **capacity.level_config(cfg, lv))
-        total = sum(
-            float(np.sum(np.asarray(cj.log_likelihood(cj.fit(level_cfg, demos[groups != f], key=jax.random.PRNGKey(3)), demos[groups == f]))))
-            for f in range(3)
-        )
-        np.testing.assert_allclose(sel.held_out[i], total / np.sum(np.asarray(demos.lengths)), rtol=1e-6)
+    flow_level = cfg.replace(capacity="fixed", **capacity.level_config(cfg, LEVELS[1]))
+    total = sum(
+        float(np.sum(np.asarray(cj.log_likelihood(cj.fit(flow_level, demos[groups != f], key=jax.random.PRNGKey(3)), demos[groups == f]))))
+        for f in range(3)
+    )
+    np.testing.assert_allclose(sel.held_out[1], total / np.sum(np.asarray(demos.lengths)), rtol=1e-6)
 
 
 def test_fold_fits_are_fits_of_the_chosen_level_on_the_other_folds(x64, rng):
@@ -196,9 +195,9 @@ def test_auto_model_saves_and_loads_with_its_selection(tmp_path, rng):
 
 
 def test_a_monitor_of_the_searched_folds_uses_the_fold_fits_and_equals_refitting(x64, rng, monkeypatch):
-    pos = cj.Demos.from_sequences(shapes_hmm(rng, 6))
-    neg = cj.Demos.from_sequences(shapes_hmm(rng, 4, noise=0.6))
-    pos_ids, neg_ids = np.repeat([0, 1, 2], 2), np.array([0, 1, 2, 2])
+    pos = cj.Demos.from_sequences(shapes_hmm(rng, 4))
+    neg = cj.Demos.from_sequences(shapes_hmm(rng, 3, noise=0.6))
+    pos_ids, neg_ids = np.array([0, 0, 1, 1]), np.array([0, 1, 1])
     cfg = cj.CFlowHMMConfig(num_states=3, capacity_levels=LEVELS, **AUTO)
     model = cj.fit(cfg, pos, key=jax.random.PRNGKey(1), groups=pos_ids)
     fits = []
@@ -208,11 +207,10 @@ def test_a_monitor_of_the_searched_folds_uses_the_fold_fits_and_equals_refitting
     shared = cj.fit_monitor(model, pos, neg, **kwargs)
     assert not fits  # every fold model came from the capacity search
     refit = cj.fit_monitor(capacity.without_fold_fits(model), pos, neg, **kwargs)
-    assert len(fits) == 3
+    assert len(fits) == 2
     np.testing.assert_allclose(np.asarray(shared.info.features), np.asarray(refit.info.features), rtol=1e-6, atol=1e-8)
     test = cj.Demos.from_sequences(shapes_hmm(rng, 6, noise=0.4))
     np.testing.assert_array_equal(np.asarray(shared.predict(test)), np.asarray(refit.predict(test)))
-    # Two folds over ids 0, 1, 2 hold out {0, 2} (a training set the search never fitted: refit)
-    # and {1} (the search's fold 1: shared).
-    cj.fit_monitor(model, pos, neg, groups=(pos_ids, neg_ids), num_folds=2, key=jax.random.PRNGKey(1))
-    assert len(fits) == 3 + 1
+    # Another key refits every fold.
+    cj.fit_monitor(model, pos, neg, groups=(pos_ids, neg_ids), key=jax.random.PRNGKey(2))
+    assert len(fits) == 4

@@ -43,6 +43,11 @@ def test_results_in_input_order_first_call_alone_and_errors_propagate(monkeypatc
     with pytest.raises(ValueError, match="member 4 failed"):
         _side_by_side.map_side_by_side(bad, range(8))
 
+    # first_alone=False (the program is compiled already): the first call overlaps the others too.
+    seen.clear()
+    assert _side_by_side.map_side_by_side(fn, range(2), first_alone=False) == [0, 1]
+    assert max(r for _, r, _ in seen) == 2 and all(name.startswith("cflow_jax") for _, _, name in seen)
+
 
 def test_workers_run_under_the_callers_jax_settings(monkeypatch):
     monkeypatch.setattr(_side_by_side, "worker_count", lambda: 2)
