@@ -57,12 +57,13 @@ def main():
     p.add_argument("--shape", default="GShape")
     p.add_argument("--capacity", choices=("fixed", "auto"), default="fixed")
     p.add_argument("--rows", nargs="+", choices=ROWS, default=list(ROWS))
+    p.add_argument("--library", default=ROOT, help="the directory holding the cflow_jax package to time (default: this checkout)")
     p.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.worker:
         _timing.emit(worker(*args.worker))
         return
-    env = {"PYTHONPATH": ROOT, "CFLOW_JAX_CACHE_DIR": "off", "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
+    env = {"PYTHONPATH": os.path.abspath(args.library), "CFLOW_JAX_CACHE_DIR": "off", "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
     rows = [r for r in ROWS if r in args.rows]
     times, iterations = {r: [] for r in rows}, {}
     for _ in range(args.repeats):

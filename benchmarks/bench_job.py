@@ -10,7 +10,8 @@ fresh process with the compilation cache off (CFLOW_JAX_CACHE_DIR=off), data loa
 excluded; it times the job twice: the first call (cold: compilation included) and the
 second (warm: the same call again, so the same work without compilation). The rows alternate
 (Gaussian, C-FlowHMM, Gaussian, ...), so both see the same load; the ratios C-FlowHMM /
-Gaussian are the figures to read. ``--library DIR`` (repeatable) times the cflow_jax found
+Gaussian are the figures to read (of the medians, and the median of each run's own ratio, the
+Gaussian run just before it: robust to a load that drifts). ``--library DIR`` (repeatable) times the cflow_jax found
 under DIR instead of this checkout (e.g. an older commit unpacked with ``git archive``),
 each library in the same run.
 """
@@ -78,13 +79,15 @@ def main():
                 runs[(lib, kind)].append(out)
     med = {key: {k: statistics.median(r[k] for r in rs) for k in rs[0] if k.startswith(("fit_", "monitor_", "job_"))} for key, rs in runs.items()}
     print(f"fit + cross-fitted monitor, LASA {args.shape}, K={args.num_states}, fresh processes, cache off, medians of {args.repeats}")
-    print("| library | model | fit cold | monitor cold | job cold | job warm | job / Gaussian's, cold | warm |\n|---|---|---|---|---|---|---|---|")
+    print("| library | model | fit cold | monitor cold | job cold | job warm | job / Gaussian's, cold | warm | cold, median of the runs' ratios |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for lib in libraries:
         g = med[(lib, "gaussian")]
         for kind in KINDS:
             m = med[(lib, kind)]
+            paired = statistics.median(c["job_first"] / a["job_first"] for a, c in zip(runs[(lib, "gaussian")], runs[(lib, kind)]))
             print(f"| {lib} | {kind} | {m['fit_first']:.1f} s | {m['monitor_first']:.1f} s | {m['job_first']:.1f} s | {m['job_second']:.2f} s "
-                  f"| {m['job_first'] / g['job_first']:.2f}x | {m['job_second'] / g['job_second']:.1f}x |")
+                  f"| {m['job_first'] / g['job_first']:.2f}x | {m['job_second'] / g['job_second']:.1f}x | {paired:.2f}x |")
     info = _timing.machine_info()
     print(info)
     if args.out:

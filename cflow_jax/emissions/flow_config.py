@@ -25,7 +25,7 @@ class CFlowHMMConfig(FlowTrainingConfig):
         start the affine layer (as in GaussianHMMConfig).
     min_scale: the smallest std (standardised units) the affine layer can express; must
         be below sqrt(min_covar) so that every Gaussian start is representable exactly.
-    Capacity (flow_gate, capacity, capacity_levels, capacity_folds): see
+    Capacity (flow_gate, capacity, capacity_levels, capacity_folds, capacity_patience): see
     ``FlowTrainingConfig``; here flow_gate = 0 holds the couplings at the identity and fits
     the affine layer in closed form, i.e. exactly a Gaussian HMM (needs base="gaussian_init");
     with base="standard" levels whose gate is below 1 are not searched.
