@@ -240,7 +240,8 @@ def _auto_capacity_sweep(config: HMMConfig, demos: Demos, num_states, seeds, hel
         return out
 
     with progress_bar(len(num_states) * len(seeds), enabled=progress, desc=f"sweep {type(config).__name__} (capacity auto)") as bar:
-        members = [m for per_k in map_side_by_side(members_of, num_states) for m in per_k]
+        # Every K compiles a program of its own: no call needs to run alone first.
+        members = [m for per_k in map_side_by_side(members_of, num_states, first_alone=False) for m in per_k]
     models, train, held = zip(*members)
     shape = (len(num_states), len(seeds))
     stack = lambda *leaves: jnp.stack(leaves).reshape(shape + jnp.shape(leaves[0]))
