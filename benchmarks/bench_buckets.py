@@ -30,9 +30,9 @@ def main():
     import numpy as np
 
     import cflow_jax as cj
-    from cflow_jax import hmm
     from cflow_jax.data.buckets import pad_to_buckets
     from cflow_jax.data.demos import as_demos
+    from cflow_jax.model import hmm
 
     rng = np.random.default_rng(0)
     print("| R x T_max x D | padded to | bucketed call ms | unpadded call ms | first unpadded call of the shape s |")

@@ -387,7 +387,7 @@ def worker_em_ours(data, repeats, variant="fit"):
     if variant == "fit":
         fit = lambda: jax.block_until_ready(cj.fit(cfg, demos, key=jax.random.PRNGKey(0)))
     else:
-        # cj.fit with em.initial_model compiled as one program (the em.py change proposed
+        # cj.fit with em.initial_model compiled as one program (the em/loop.py change proposed
         # in the report); otherwise the same steps as em.fit.
         init_jit = jax.jit(em.initial_model, static_argnums=0)
 

@@ -29,7 +29,8 @@ def worker(what, k, t, n, repeats):
     import jax.numpy as jnp
     import numpy as np
 
-    from cflow_jax import inference, parallel_inference
+    from cflow_jax import inference
+    from cflow_jax.inference import parallel as parallel_inference
 
     rng = np.random.default_rng(0)
     log_init = jnp.log(jnp.asarray(rng.dirichlet(np.ones(k)), jnp.float32))

@@ -15,7 +15,7 @@ beside hmmlearn and dynamax; tracing vs compile time; and the HiddenMarkovModels
    float64): forward, forward-backward, 5 Baum-Welch iterations, warm medians, ours and hmmlearn;
    their published medians (HMMs.jl 1.19 / 1.95 / 12.5 ms, hmmlearn 3.15 / 4.43 / 28.1 ms) give
    the ratio hmmlearn / HMMs.jl to read ours against.
-4. The fit programs' compiler options (``cflow_jax._fit_compile``): first and second call of cj.fit
+4. The fit programs' compiler options (``cflow_jax._utils.fit_compile``): first and second call of cj.fit
    (Gaussian as in 1; C-FlowHMM K=5, 12 x 10 x 4, capacity="fixed") in fresh processes, cache
    off, with CFLOW_JAX_FAST_COMPILE on (legacy CPU emitters, the default) and off (XLA's defaults).
 """
@@ -127,7 +127,8 @@ def worker_stages():
     import numpy as np
 
     import cflow_jax as cj
-    from cflow_jax import em, hmm
+    from cflow_jax import em
+    from cflow_jax.model import hmm
 
     out = {}
     rng = np.random.default_rng(1)

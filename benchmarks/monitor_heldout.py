@@ -38,7 +38,7 @@ import numpy as np
 import cflow_jax as cj
 from cflow_jax.datasets import load_lasa_trajectories
 from cflow_jax.experiments.monitoring_report import interval
-from cflow_jax.monitor_classifier import fit_threshold
+from cflow_jax.monitor.classifier import fit_threshold
 
 SHAPES = ("CShape", "Sine", "NShape")
 FAMILIES = ("truncation", "end_offset", "detour")

@@ -83,8 +83,8 @@ def grid_density(log_prob_fn, half_width: float, num: int):
 @pytest.fixture(autouse=True)
 def _release_compiled_programs():
     """A worker runs hundreds of tests and compiles thousands of programs: keep it under the
-    kernel's memory-map limit, where XLA's CPU compiler would segfault (cflow_jax._memory_maps)."""
+    kernel's memory-map limit, where XLA's CPU compiler would segfault (cflow_jax._utils.memory_maps)."""
     yield
-    from cflow_jax._memory_maps import release_if_crowded
+    from cflow_jax._utils.memory_maps import release_if_crowded
 
     release_if_crowded(fraction=0.3)

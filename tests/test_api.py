@@ -202,7 +202,7 @@ def test_cflow_affine_layer_in_data_units(x64, seqs):
 
 
 def test_cflow_from_a_gaussian_hmm_reports_the_gaussian_parameters(x64, seqs):
-    from cflow_jax.flow_start import from_gaussian_hmm
+    from cflow_jax.fitting.flow_start import from_gaussian_hmm
 
     gauss = cj.fit(cj.GaussianHMMConfig(num_states=3, max_iters=10), seqs)
     flow = from_gaussian_hmm(cj.CFlowHMMConfig(num_states=3, **SMALL_FLOW), gauss, jax.random.PRNGKey(0))

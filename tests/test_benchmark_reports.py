@@ -72,11 +72,11 @@ def test_the_model_difference_is_pooled_over_families_per_unit(compare, tmp_path
 
 
 def test_the_rules_probe_scores_the_librarys_rule_as_the_experiment_does(capsys, rng):
-    """benchmarks/probe_monitor_rules.py on kept features: its LR row is the experiment's fold-model monitor."""
+    """benchmarks/probes/monitor_rules.py on kept features: its LR row is the experiment's fold-model monitor."""
     from cflow_jax import metrics
     from cflow_jax.experiments.monitor_eval import monitor_decisions
 
-    spec = importlib.util.spec_from_file_location("probe_monitor_rules", SCRIPT.parent / "probe_monitor_rules.py")
+    spec = importlib.util.spec_from_file_location("probe_monitor_rules", SCRIPT.parent / "probes/monitor_rules.py")
     probe = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(probe)
 

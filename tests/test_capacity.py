@@ -7,10 +7,12 @@ import pytest
 
 import cflow_jax as cj
 from conftest import SMALL_FLOW, shapes_hmm
-from cflow_jax import capacity, em, training
+from cflow_jax import em
 from cflow_jax.emissions import flow
 from cflow_jax.emissions.flow_capacity import DEFAULT_LEVELS, capacity_from_level
 from cflow_jax.emissions.gaussian import gaussian_log_prob
+from cflow_jax.fitting import capacity
+from cflow_jax.fitting import training
 
 AUTO = {**SMALL_FLOW, "capacity": "auto", "max_iters": 15}
 LEVELS = ((0.0, 0.0, 1.0, 1e-2), (1.0, 0.2, 1.0, 1e-2))

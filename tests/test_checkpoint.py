@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from cflow_jax import checkpoint, checkpoint_io, emissions
+from cflow_jax import emissions
+from cflow_jax.storage import checkpoint
+from cflow_jax.storage import io as checkpoint_io
 
 SMALL = {"num_layers": 2, "hidden_width": 8, "hidden_layers": 1, "m_step_steps": 2, "num_components": 2}
 
@@ -200,7 +202,7 @@ def test_save_after_a_sigkill_mid_save_cleans_up(tmp_path):
     script = textwrap.dedent(
         f"""
         import time, numpy as np, cflow_jax as cj
-        from cflow_jax import checkpoint_io
+        from cflow_jax.storage import io as checkpoint_io
         original = checkpoint_io._write_arrays
         def slow(directory, arrays):
             original(directory, arrays)

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from cflow_jax.monitor_fit import DEFAULT_CROSS_FIT_SET
+from cflow_jax.monitor.one_model import DEFAULT_CROSS_FIT_SET
 from cflow_jax.experiments import transfer
 from cflow_jax.cli import main
-from cflow_jax.monitor_defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
+from cflow_jax.monitor.defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
 
 
 @pytest.fixture
@@ -154,7 +154,8 @@ def test_model_choices_are_checked_by_argparse_and_match_the_experiments(demo_fi
     assert set(cli.MODEL_KINDS) == set(models.MODEL_KINDS) and cli.REFERENCE_KINDS == models.REFERENCE_KINDS
     assert cli.NEAR_MISS_FAMILIES == cj.datasets.NEAR_MISS_FAMILIES
     assert cli.FEATURE_SETS == tuple(cj.monitor.FEATURE_SETS)
-    from cflow_jax import _cli_files, checkpoint
+    from cflow_jax.cli import files as _cli_files
+    from cflow_jax.storage import checkpoint
 
     assert _cli_files.CHECKPOINT_META_FILE == checkpoint.META_FILE
     with pytest.raises(SystemExit) as err:
@@ -175,9 +176,10 @@ def test_parsing_imports_no_jax_and_help_is_fast():
 
 
 def test_help_gives_every_default_and_a_line_per_model_kind(capsys):
-    from cflow_jax import cli, monitor_fit
+    from cflow_jax import cli
     from cflow_jax.experiments.monitoring import MonitoringProtocol
     from cflow_jax.experiments.transfer import TransferProtocol
+    from cflow_jax.monitor import one_model as monitor_fit
 
     assert monitor_fit.DEFAULT_CROSS_FIT_SET == DEFAULT_CROSS_FIT_SET  # one constant
 
@@ -273,7 +275,7 @@ def test_monitor_cross_fits_one_labelled_file_by_demo_id(demo_files, capsys):
 
 
 def test_fit_defaults_to_the_gaussian_hmm_and_monitor_prints_what_it_decides_on_with_the_fits_seed(demo_files, capsys):
-    from cflow_jax.monitoring_features import feature_names
+    from cflow_jax.monitor.features import feature_names
 
     d = demo_files
     assert main(["fit", "--data", str(d / "train.csv"), "--num-states", "3", "--seed", "3", "--out", str(d / "m")]) == 0

@@ -141,8 +141,8 @@ def test_sweep_stays_the_function_after_its_module_is_imported():
 
     import cflow_jax as cj
 
-    importlib.import_module("cflow_jax.sweep")
-    from cflow_jax.sweep import sweep
+    importlib.import_module("cflow_jax.fitting.sweep")
+    from cflow_jax.fitting.sweep import sweep
 
     assert cj.sweep is sweep
 

@@ -11,10 +11,11 @@ import pytest
 from scipy.special import logsumexp
 
 import cflow_jax as cj
-from cflow_jax import flow_start, transfer
+from cflow_jax import transfer
 from cflow_jax.emissions import gaussian
 from cflow_jax.emissions.gaussian import COVARIANCE_TYPES
-from cflow_jax.state_traversal import traverse_states
+from cflow_jax.fitting import flow_start
+from cflow_jax.transfer.traversal import traverse_states
 
 K, D = 3, 3
 LENGTHS = (7, 3, 12, 1)  # one set of sequence lengths: the scoring programs compile once per type

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from cflow_jax.monitor_defaults import DEFAULT_CROSS_FIT_SET
+from cflow_jax.monitor.defaults import DEFAULT_CROSS_FIT_SET
 from conftest import SMALL_FLOW, shapes_hmm
 
 GAUSS = cj.GaussianHMMConfig(num_states=3, max_iters=8)

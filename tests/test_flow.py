@@ -7,8 +7,9 @@ import pytest
 
 import cflow_jax as cj
 from conftest import SMALL_FLOW as SMALL, badly_scaled_sequences, grid_density, shapes_hmm
-from cflow_jax import em, flow_start
+from cflow_jax import em
 from cflow_jax.emissions import affine, base_distributions, coupling, flow
+from cflow_jax.fitting import flow_start
 
 
 def randomized(params, key, scale=0.4):

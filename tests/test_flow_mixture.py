@@ -11,7 +11,7 @@ from conftest import grid_density
 from cflow_jax import em
 from cflow_jax.data.toy import gap_fraction, toy_clusters
 from cflow_jax.emissions import affine, base_distributions, coupling, flow
-from cflow_jax.sweep import select_states
+from cflow_jax.fitting.sweep import select_states
 
 
 def randomized(params, seed, scale=0.4):

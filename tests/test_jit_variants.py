@@ -12,7 +12,7 @@ import numpy as np
 import cflow_jax as cj
 from cflow_jax import em, inference
 from cflow_jax.emissions import family_of
-from cflow_jax.monitoring_features import features_core
+from cflow_jax.monitor.features import features_core
 from conftest import random_hmm_arrays, shapes_hmm
 
 K, T, LENGTH = 3, 7, 5

@@ -79,7 +79,7 @@ def test_bad_input(data):
 def test_auto_combine_is_select_for_fixed_capacity_flows_and_the_ensemble_otherwise(data):
     from conftest import SMALL_FLOW
 
-    from cflow_jax.kfree import default_combine
+    from cflow_jax.monitor.kfree import default_combine
 
     train, nm = data["train"], data["nm"]
     assert cj.fit_kfree_monitor(data["res"], train, nm).combine == "ensemble"

@@ -1,13 +1,14 @@
 """The layer rule, read from the package's imports (every import, inside functions too).
 
-Layers, from the bottom up (docs/architecture.md):
-  0 data and utilities; 1 inference and emissions; 2 the model (hmm, parameters);
-  3 EM (em_steps, em_start, em); 4 services above EM (capacity, sweeps, training,
-  checkpoints, monitors, transfer, the flow's Gaussian start); 5 experiments, plots, CLI.
+Layers, from the bottom up (docs/architecture.md), each one or more packages:
+  0 data/ (with validation), _utils/, metrics; 1 inference/, emissions/; 2 model/ (hmm,
+  parameters); 3 em/ (steps, start, loop); 4 what builds on EM: fitting/ (cj.fit, capacity,
+  sweeps, the flow's Gaussian start), storage/, monitor/, transfer/; 5 experiments/, plots/,
+  cli/, datasets.
 A module imports only its own layer and the layers below it, at module level and inside
 functions alike, and the imports of the whole package (lazy ones included) form no
 cycle, so within a layer too every import points downward. Exempt: the top-level
-package's lazy public-name loader (``cflow_jax/__init__.py``) and the CLI (``cli.py``).
+package's lazy public-name loader (``cflow_jax/__init__.py``) and the CLI (``cli/__init__.py``).
 """
 
 import ast
@@ -16,17 +17,12 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "cflow_jax"
 
 LAYERS = (
-    ("cflow_jax.data", "cflow_jax._validation", "cflow_jax._memory_maps", "cflow_jax._progress", "cflow_jax._side_by_side", "cflow_jax._atomic_dir", "cflow_jax._compile_cache", "cflow_jax._fit_compile", "cflow_jax.metrics"),
-    ("cflow_jax.inference", "cflow_jax.parallel_inference", "cflow_jax.emissions"),
-    ("cflow_jax.hmm", "cflow_jax.parameters"),
-    ("cflow_jax.em_steps", "cflow_jax.em_start", "cflow_jax.em"),
-    (
-        "cflow_jax.capacity", "cflow_jax.sweep_program", "cflow_jax.sweep_result", "cflow_jax.sweep", "cflow_jax.checkpoint_codec",
-        "cflow_jax.checkpoint_templates", "cflow_jax.checkpoint_io", "cflow_jax.checkpoint", "cflow_jax.training", "cflow_jax.flow_start",
-        "cflow_jax.state_traversal", "cflow_jax.traversable", "cflow_jax.transfer", "cflow_jax.monitoring_goal", "cflow_jax.monitoring_steps", "cflow_jax.monitoring_features", "cflow_jax.monitor_alarm", "cflow_jax.monitor_classifier", "cflow_jax.monitor_feature_choice", "cflow_jax.monitor_crossfit",
-        "cflow_jax.monitor_defaults", "cflow_jax.fitted_monitor", "cflow_jax.monitor_fit", "cflow_jax.monitor", "cflow_jax.kfree", "cflow_jax.online", "cflow_jax.monitor_stream", "cflow_jax.monitor_checkpoint",
-    ),
-    ("cflow_jax.experiments", "cflow_jax.plots", "cflow_jax.datasets", "cflow_jax._cli_files", "cflow_jax._cli_monitor", "cflow_jax._cli_stream", "cflow_jax.cli", "cflow_jax"),
+    ("cflow_jax.data", "cflow_jax._utils", "cflow_jax.metrics"),
+    ("cflow_jax.inference", "cflow_jax.emissions"),
+    ("cflow_jax.model",),
+    ("cflow_jax.em",),
+    ("cflow_jax.fitting", "cflow_jax.storage", "cflow_jax.monitor", "cflow_jax.transfer"),
+    ("cflow_jax.experiments", "cflow_jax.plots", "cflow_jax.cli", "cflow_jax.datasets", "cflow_jax"),
 )
 EXEMPT = ("cflow_jax", "cflow_jax.cli")
 
@@ -117,10 +113,10 @@ def test_lower_layers_import_nothing_above_them():
     imports = _imports()
     allowed = {
         "cflow_jax.data": ("cflow_jax.data",),
-        "cflow_jax.inference": ("cflow_jax.inference", "cflow_jax.data"),
-        "cflow_jax.parallel_inference": ("cflow_jax.parallel_inference", "cflow_jax.inference", "cflow_jax.data"),
-        "cflow_jax.emissions": ("cflow_jax.emissions", "cflow_jax.data", "cflow_jax._validation"),
-        "cflow_jax.em": ("cflow_jax.em", "cflow_jax.hmm", "cflow_jax.emissions", "cflow_jax.inference", "cflow_jax.parallel_inference", "cflow_jax.data", "cflow_jax._"),
+        "cflow_jax.inference": ("cflow_jax.inference", "cflow_jax.data", "cflow_jax._utils"),
+        "cflow_jax.inference.parallel": ("cflow_jax.inference", "cflow_jax.data"),
+        "cflow_jax.emissions": ("cflow_jax.emissions", "cflow_jax.data"),
+        "cflow_jax.em": ("cflow_jax.em", "cflow_jax.model.hmm", "cflow_jax.emissions", "cflow_jax.inference", "cflow_jax.data", "cflow_jax._utils"),
     }
     bad = []
     for module, found in imports.items():

@@ -1,4 +1,4 @@
-"""The guard that keeps a long process under the kernel's memory-map limit (cflow_jax._memory_maps)."""
+"""The guard that keeps a long process under the kernel's memory-map limit (cflow_jax._utils.memory_maps)."""
 
 import sys
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from cflow_jax import _memory_maps
+from cflow_jax._utils import memory_maps as _memory_maps
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc (Linux only)")
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-import cflow_jax.training
+import cflow_jax.fitting.training
 from cflow_jax.monitor import fit_monitor_from_features, reversed_negatives
 
 CONFIG = cj.GaussianHMMConfig(num_states=4, max_iters=30)
@@ -104,7 +104,7 @@ def test_2d_classifier_is_class_balanced(rng):
 def test_2d_scale_floor_keeps_a_nearly_constant_column_from_deciding(monkeypatch):
     """A column that barely varies in training (here by 1e-3 nat) gets scale MIN_FEATURE_SCALE,
     so values inside its training range cannot outvote a column that separates by 4 std."""
-    import cflow_jax.monitor_classifier as classifier
+    import cflow_jax.monitor.classifier as classifier
 
     rng = np.random.default_rng(0)
     pos = np.c_[rng.normal(2.0, 1.0, 40), 1e-3 * rng.normal(size=40)]
@@ -187,13 +187,13 @@ def test_near_miss_negatives(data, kind):
 def test_cross_fit_uses_out_of_fold_models(data, monkeypatch):
     model, train, ids, nm, nm_ids = data["model"], data["train"], data["ids"], data["nm"], data["nm_ids"]
     calls = []
-    real_fit = cflow_jax.training.fit
+    real_fit = cflow_jax.fitting.training.fit
 
     def counting_fit(config, demos, key=None, **kw):
         calls.append(len(demos))
         return real_fit(config, demos, key, **kw)
 
-    monkeypatch.setattr(cflow_jax.training, "fit", counting_fit)
+    monkeypatch.setattr(cflow_jax.fitting.training, "fit", counting_fit)
     mon = cj.fit_monitor(model, train, nm, features="2d", feature_set="thesis", cross_fit=True, groups=(ids, nm_ids), key=jax.random.PRNGKey(0))
     assert len(calls) == 3 == mon.info.num_refits  # leave-one-demo-out over 3 demo ids
     assert calls == [int(np.sum(ids != d)) for d in (0, 1, 2)]  # each refit sees the other demos only
@@ -232,8 +232,8 @@ def test_cross_fit_uses_out_of_fold_models(data, monkeypatch):
 def test_cross_fit_num_folds_and_reversed(data, monkeypatch):
     model, train, ids = data["model"], data["train"], data["ids"]
     calls = []
-    real_fit = cflow_jax.training.fit
-    monkeypatch.setattr(cflow_jax.training, "fit", lambda *a, **k: calls.append(1) or real_fit(*a, **k))
+    real_fit = cflow_jax.fitting.training.fit
+    monkeypatch.setattr(cflow_jax.fitting.training, "fit", lambda *a, **k: calls.append(1) or real_fit(*a, **k))
     mon = cj.fit_monitor(model, train, "reversed", features="1d", cross_fit=True, groups=(ids, None), num_folds=2)
     assert len(calls) == 2 == mon.info.num_refits
     folds = np.asarray(mon.info.folds)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from cflow_jax.monitor_feature_choice import CANDIDATES, choose_feature_set, columns
-from cflow_jax.monitoring_features import feature_names
+from cflow_jax.monitor.feature_choice import CANDIDATES, choose_feature_set, columns
+from cflow_jax.monitor.features import feature_names
 from test_monitor import CONFIG, skill_sets
 
 

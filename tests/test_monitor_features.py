@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from cflow_jax import inference, monitoring_features as mf
-from cflow_jax.monitoring_features import FEATURE_SETS, PRIOR_COUNT
+from cflow_jax import inference
+from cflow_jax.monitor import features as mf
+from cflow_jax.monitor.features import FEATURE_SETS, PRIOR_COUNT
 from test_monitor import CONFIG, skill, skill_sets
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from cflow_jax.monitor_alarm import ALARM_MARGIN, MIN_ALARM_SPREAD
+from cflow_jax.monitor.alarm import ALARM_MARGIN, MIN_ALARM_SPREAD
 from test_monitor import CONFIG, skill_sets
 
 
@@ -37,7 +37,7 @@ def test_deviation_alarm_level_and_firing(data):
     column = cj.monitor.FEATURE_SETS["predictive"].index("progress_deviation")
     n_pos = int(np.sum(np.asarray(mon.info.labels)))
     oof_pos = np.asarray(mon.info.features, np.float64)[:n_pos, column]
-    # one alarm column: one spread below the worst out-of-fold success (monitor_alarm)
+    # one alarm column: one spread below the worst out-of-fold success (monitor.alarm)
     level = oof_pos.min() - ALARM_MARGIN * max(oof_pos.std(ddof=1), MIN_ALARM_SPREAD)
     assert mon.alarm_columns == ("progress_deviation",)
     np.testing.assert_allclose(np.asarray(mon.alarm_level), [level], rtol=1e-5)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from cflow_jax import monitoring_features as mf
-from cflow_jax._cli_stream import run_stream
-from cflow_jax.monitor_alarm import MIN_ALARM_SPREAD, alarm_columns, fit_alarm_levels
-from cflow_jax.monitor_classifier import fit_platt, platt_targets
+from cflow_jax.cli.stream import run_stream
+from cflow_jax.monitor import features as mf
+from cflow_jax.monitor.alarm import MIN_ALARM_SPREAD, alarm_columns, fit_alarm_levels
+from cflow_jax.monitor.classifier import fit_platt, platt_targets
 from test_monitor import CONFIG, skill_sets
 
 

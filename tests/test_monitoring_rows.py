@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from cflow_jax import training
 from cflow_jax.experiments.knn_dtw import fit_knn_dtw
 from cflow_jax.experiments.monitoring import MonitoringProtocol, run_unit
 from cflow_jax.experiments.monitoring_report import OVERVIEW_FIGURE, family_table, summarize, write_outputs
 from cflow_jax.experiments.store import ResultStore
+from cflow_jax.fitting import training
 
 FAMILY = "detour"
 PROTOCOL = MonitoringProtocol(shapes=("Angle",), models=("hmm", "knn-dtw"), num_states=(3,), repeats=1, near_miss_families=(FAMILY,))

@@ -12,7 +12,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import cflow_jax as cj
-from cflow_jax import inference, parallel_inference
+from cflow_jax import inference
+from cflow_jax.inference import parallel as parallel_inference
 from conftest import random_hmm_arrays
 from test_inference import _masked_and_reference, brute_force
 

@@ -11,10 +11,11 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import cflow_jax as cj
-from cflow_jax import em, hmm
+from cflow_jax import em
 from cflow_jax.data.buckets import bucket, pad_to_buckets
 from cflow_jax.emissions import family_of
-from cflow_jax.monitoring_features import features_of
+from cflow_jax.model import hmm
+from cflow_jax.monitor.features import features_of
 
 from conftest import SMALL_FLOW
 
@@ -189,7 +190,7 @@ def test_fit_programs_compile_with_legacy_emitters_unless_switched_off(tmp_path)
 
     code = (
         "import json, numpy as np, cflow_jax as cj\n"
-        "from cflow_jax import _fit_compile\n"
+        "from cflow_jax._utils import fit_compile as _fit_compile\n"
         "x = np.random.default_rng(0).normal(size=(12, 9, 3)) + np.linspace(0, 3, 9)[None, :, None]\n"
         "m = cj.fit(cj.GaussianHMMConfig(num_states=3, max_iters=10, tol=0.0), x, key=0)\n"
         "print(json.dumps({'options': _fit_compile.FIT_COMPILER_OPTIONS, 'means': np.asarray(m.emission.means).tolist(),"
@@ -225,7 +226,7 @@ def test_a_checkpointed_fit_shares_its_chunk_program_across_stopping_rules(tmp_p
 
 
 def test_a_sweep_shares_its_program_across_stopping_rules():
-    from cflow_jax import sweep_program
+    from cflow_jax.fitting import sweep_program
 
     seqs = _sequences(seed=6)
     cj.sweep(cj.GaussianHMMConfig(num_states=3, max_iters=30), seqs, num_states=(2, 3), seeds=(0,))

@@ -8,8 +8,9 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import cflow_jax as cj
-from cflow_jax import em, flow_start
+from cflow_jax import em
 from cflow_jax.emissions import flow
+from cflow_jax.fitting import flow_start
 from conftest import SMALL_FLOW, shapes_hmm
 
 

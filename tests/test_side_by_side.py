@@ -1,4 +1,4 @@
-"""Calls of one compiled program side by side on the CPU's cores (cflow_jax._side_by_side)."""
+"""Calls of one compiled program side by side on the CPU's cores (cflow_jax._utils.side_by_side)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from test_sweep import ramp_sequences, small_config
 
 import cflow_jax as cj
-from cflow_jax import _side_by_side
+from cflow_jax._utils import side_by_side as _side_by_side
 
 
 def test_results_in_input_order_first_call_alone_and_errors_propagate(monkeypatch):

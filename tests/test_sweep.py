@@ -14,7 +14,7 @@ import pytest
 import cflow_jax as cj
 from cflow_jax import emissions
 from cflow_jax.em import em_continue
-from cflow_jax.sweep_result import pad_states, select_states
+from cflow_jax.fitting.sweep_result import pad_states, select_states
 
 
 def ramp_sequences(rng, count=12, dim=3):
@@ -226,7 +226,7 @@ def test_sharded_sweep_equals_single_device():
 
 
 def test_flow_sweeps_loop_over_members_on_cpu_and_both_strategies_agree(x64, rng):
-    from cflow_jax.sweep import default_strategy
+    from cflow_jax.fitting.sweep import default_strategy
 
     seqs = ramp_sequences(rng, count=6)
     cfg = small_config(cj.CFlowHMMConfig).replace(max_iters=6, capacity="fixed")

@@ -254,8 +254,8 @@ def test_a_larger_coverage_opens_fewer_states():
 
 
 def test_a_cflowhmm_source_traverses_through_its_gaussian_affine_layer():
-    from cflow_jax.flow_start import from_gaussian_hmm
-    from cflow_jax.traversable import state_gaussians
+    from cflow_jax.fitting.flow_start import from_gaussian_hmm
+    from cflow_jax.transfer.traversable import state_gaussians
 
     gaussian = two_state_source()
     cfg = cj.CFlowHMMConfig(num_states=2, num_layers=2, hidden_width=8, hidden_layers=1, m_step_steps=2, capacity="fixed")

@@ -11,14 +11,14 @@ An emission family is a module that defines a frozen config dataclass (a subclas
     state carried across EM iterations (an empty tuple for closed-form M-steps).
 ``m_step(config, params, opt_state, x, weights, keys) -> (params, opt_state)``
     x: (N, D), weights: (N, K) posteriors, zero on padding; keys: (N, ...) one PRNG key per
-    point (``em_steps.point_keys``), so random draws of a point do not depend on the batch.
+    point (``em.steps.point_keys``), so random draws of a point do not depend on the batch.
 ``sample(config, params, key, states) -> (N, D)``
     one draw from p(x | s) for each entry of states (N,) int.
 ``select_states(config, params, num_states) -> params``
     the parameters of the first num_states of config.num_states state slots (how one
     member of a sweep, padded to K_max states, becomes a model with exactly K states).
 
-inference.py and em.py see an emission only through these functions.
+inference/sequential.py and em/loop.py see an emission only through these functions.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ class HMMConfig:
         so that a state that no data reaches keeps finite probabilities.
     init: "segments" (each sequence split left to right into K segments) or "kmeans".
     inference: the E-step's forward-backward, "sequential" (a scan over time) or "parallel"
-        (associative scans, ``parallel_inference``: for long sequences on an accelerator).
+        (associative scans, ``inference.parallel``: for long sequences on an accelerator).
 
     Two class-level field lists say which settings shape which compiled program:
     STOPPING_FIELDS are traced values of the EM program (``em.StoppingRule``), and

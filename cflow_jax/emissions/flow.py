@@ -33,7 +33,7 @@ Where a fit starts:
     sets the affine layer to the closed-form Gaussian moments of those responsibilities
     (the same floor and prior as ``GaussianHMMConfig``): ``cj.fit(CFlowHMMConfig(...))``
     starts exactly at the Gaussian HMM's *initial* model and then trains the flow by EM.
-  * ``cflow_jax.flow_start.from_gaussian_hmm(config, gaussian_model, key)`` builds a C-FlowHMM whose initial,
+  * ``cflow_jax.fitting.flow_start.from_gaussian_hmm(config, gaussian_model, key)`` builds a C-FlowHMM whose initial,
     transition, end probabilities, standardisation and affine layer are those of a
     FITTED Gaussian HMM, couplings at the identity: its log-likelihood equals the
     Gaussian HMM's. ``cj.fit(config, demos, key, init_model=...)`` then continues EM,
@@ -45,7 +45,7 @@ networks only) on the weighted objective
     - sum_n sum_k w_nk log p(x_n + noise | k) / sum_nk w_nk,
 which is (1/R) sum_r sum_t sum_k gamma_t^r(k) log p(x_t^r | k) up to the constant
 (total keyframes / R), so the step size does not depend on the amount of data. The
-optimiser state is carried across EM iterations (em.py threads it).
+optimiser state is carried across EM iterations (em/loop.py threads it).
 
 Finiteness: every coupling log-scale is bounded (scale_bound), the affine layer's scale
 has a floor (``min_scale``: the smallest std it can express, like a covariance floor),

@@ -3,7 +3,7 @@
 A flow's capacity is set by four numbers. They live in the emission parameters
 (``FlowCapacity``, scalar leaves excluded from the gradient), not in the static config, so
 that models that differ only in capacity share one compiled program and can be fitted
-side by side under ``vmap`` (``cflow_jax.capacity`` chooses among levels that way):
+side by side under ``vmap`` (``cflow_jax.fitting.capacity`` chooses among levels that way):
 
 gate: multiplies every coupling layer's log-scale and shift. 1 is the RealNVP flow; 0 holds
     the couplings at the identity whatever their weights, and the C-FlowHMM's

@@ -57,7 +57,7 @@ class FlowTrainingConfig(HMMConfig):
         the couplings held at the identity (the family's Gaussian end).
     capacity: "auto" (default): ``cj.fit`` chooses (flow_gate, input_noise, scale_bound,
         weight_decay) among ``capacity_levels`` by the held-out log-likelihood of whole
-        demonstrations (``cflow_jax.capacity``), then refits the chosen level on all demos;
+        demonstrations (``cflow_jax.fitting.capacity``), then refits the chosen level on all demos;
         "fixed": use this config's own values.
     capacity_levels: the candidate levels, tuples (gate, input_noise, scale_bound,
         weight_decay); default ``flow_capacity.DEFAULT_LEVELS``, from the Gaussian end to a
@@ -168,7 +168,7 @@ def init_optimizer(tx, params):
 def gradient_steps(config: FlowTrainingConfig, tx, loss_fn, params, opt_state, x: Array, keys, input_noise=None):
     """config.m_step_steps optimiser steps on loss_fn(params, noisy_x); fresh input noise each step.
 
-    x: (N, D); keys: (N, ...) one PRNG key per point (``em_steps.point_keys``): point n's noise at
+    x: (N, D); keys: (N, ...) one PRNG key per point (``em.steps.point_keys``): point n's noise at
     every step is drawn from its own key alone, so a point's noise does not depend on the other
     points of the batch (padding, sequences of weight 0). input_noise: the noise std, may be
     traced (default config.input_noise).

@@ -3,7 +3,7 @@
 * ``default`` (``DEFAULT_VARIANT``): the monitor a user gets, ``cj.fit_monitor(model,
   train.success, negatives, groups=(success_ids, negative_ids), key=<the key the model was
   fitted with>)`` with every other argument at its default (today: cross-fitted by
-  demonstration, predicting with the fold models, ``monitor_fit.DEFAULT_CROSS_FIT_SET``
+  demonstration, predicting with the fold models, ``monitor.one_model.DEFAULT_CROSS_FIT_SET``
   features; whatever ``cj.fit_monitor`` does by default, this row does), scored by
   ``monitor.decision_function`` on the test sets. Its fold models are the unit's own
   (``fold_fitter``): the unit refits the same folds (one per training demonstration) with the
@@ -30,10 +30,10 @@ import time
 
 import numpy as np
 
-from cflow_jax import training
 from cflow_jax.experiments.knn_dtw import fit_knn_dtw
 from cflow_jax.experiments.models import fit_hmmlearn
 from cflow_jax.experiments.monitor_eval import DEFAULT_VARIANT, K_FREE, KNN_VARIANT, Decisions, record_scores, score
+from cflow_jax.fitting import training
 
 __all__ = ["default_monitor_rows", "knn_dtw_rows"]
 

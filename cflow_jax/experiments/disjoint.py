@@ -60,7 +60,7 @@ def variant_configs(components: int = 2, base: str = "gaussian_init", **override
 def marginal_log_density(model, weights=None):
     """x (N, 2) -> log sum_k w_k p(x | k) in data units; w default: the stationary occupancy
     estimated from the model's own left-to-right chain (uniform if not given)."""
-    from cflow_jax.hmm import emission_log_likes
+    from cflow_jax.model.hmm import emission_log_likes
 
     k = model.num_states
     w = np.full(k, 1.0 / k) if weights is None else np.asarray(weights, np.float64)

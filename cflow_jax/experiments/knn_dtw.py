@@ -27,7 +27,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from cflow_jax._validation import as_demos
+from cflow_jax.data.validation import as_demos
 
 __all__ = ["KnnDtw", "dtw_distances", "fit_knn_dtw"]
 

@@ -89,7 +89,7 @@ class FittedOverK:
     """
 
     def __init__(self, models: dict, sweep=None, feature_set: str = "thesis", train=None):
-        from cflow_jax.monitoring_features import fit_reference, needs_reference
+        from cflow_jax.monitor.features import fit_reference, needs_reference
 
         self.models = models
         self.sweep = sweep
@@ -100,8 +100,8 @@ class FittedOverK:
 
     def features(self, demos) -> dict:
         """{K: (R, F) monitoring features, or None for a failed fit}."""
-        from cflow_jax.monitor import features_core, monitor_features
-        from cflow_jax.monitoring_features import numpy_features
+        from cflow_jax.monitor.features import numpy_features
+        from cflow_jax.monitor.fit import features_core, monitor_features
 
         if self.reference is not None:
             return {k: None if m is None else numpy_features(m, self.reference[k], demos, self.feature_set) for k, m in self.models.items()}
@@ -119,14 +119,14 @@ class FittedOverK:
 @functools.lru_cache(maxsize=None)
 def _stacked_features():
     """features_core vmapped over the (K, seed) member axes, compiled once per data shape."""
-    from cflow_jax.monitor import features_core
+    from cflow_jax.monitor.fit import features_core
 
     return jax.jit(jax.vmap(jax.vmap(features_core, (0, None)), (0, None)))
 
 
 def cj_demos(demos, dtype):
-    from cflow_jax._validation import as_demos
     from cflow_jax.data.demos import Demos
+    from cflow_jax.data.validation import as_demos
 
     demos = as_demos(demos)
     return Demos(x=jax.numpy.asarray(demos.x, dtype), lengths=demos.lengths)

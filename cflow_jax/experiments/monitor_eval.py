@@ -47,9 +47,9 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from cflow_jax import metrics
-from cflow_jax.monitor import fit_monitor_from_features
-from cflow_jax.monitor_classifier import DEFAULT_L2
-from cflow_jax.monitor_feature_choice import AUTO, CANDIDATES, choose_feature_set, columns, dim_of
+from cflow_jax.monitor.classifier import DEFAULT_L2
+from cflow_jax.monitor.feature_choice import AUTO, CANDIDATES, choose_feature_set, columns, dim_of
+from cflow_jax.monitor.fit import fit_monitor_from_features
 
 VARIANTS = ("in-sample", "cross-fit", "cross-fit-folds")
 DEFAULT_VARIANT = "default"  # cj.fit_monitor at its defaults (experiments.baseline_rows)

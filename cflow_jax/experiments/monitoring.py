@@ -29,9 +29,9 @@ import numpy as np
 from cflow_jax.data.lasa import LASA_NUM_DEMOS, lasa_keyframes, train_test_split
 from cflow_jax.data.near_miss import NEAR_MISS_FAMILIES, check_family, check_velocity
 from cflow_jax.data.split import num_train_demos
-from cflow_jax.monitor_crossfit import assign_folds
-from cflow_jax.monitor_feature_choice import AUTO
-from cflow_jax.monitoring_features import check_feature_set, needs_negative
+from cflow_jax.monitor.crossfit import assign_folds
+from cflow_jax.monitor.feature_choice import AUTO
+from cflow_jax.monitor.features import check_feature_set, needs_negative
 from cflow_jax.experiments.baseline_rows import default_monitor_rows, knn_dtw_rows
 from cflow_jax.experiments.models import MODEL_FREE_KINDS, check_kinds, chooses_capacity, fit_over_k
 from cflow_jax.experiments.monitor_eval import K_FREE, evaluate_family
@@ -63,7 +63,7 @@ class MonitoringProtocol:
     11 shapes, K = 3..9, 5 repeats, GenHMM-5 too.
     velocity: "finite_difference" (default) or "stored" (LASA's stored velocity, 0 at
     every success's end). feature_set: the monitors' features (a name of
-    ``cflow_jax.monitoring_features.FEATURE_SETS``), or "auto": every column is computed and each
+    ``cflow_jax.monitor.features.FEATURE_SETS``), or "auto": every column is computed and each
     2-D cross-fitted monitor chooses its set as ``cj.fit_monitor(feature_set="auto")`` does, on
     the out-of-fold training features; its in-sample monitor uses the same choice.
     train_fraction: the share of each shape's 7 demonstrations that train, round(0.3 * 7) = 2

@@ -54,7 +54,7 @@ from cflow_jax.experiments.models import model_config
 from cflow_jax.experiments.monitoring import _progress
 from cflow_jax.experiments.monitoring_report import interval
 from cflow_jax.experiments.store import ResultStore, markdown_table, write_json
-from cflow_jax.monitoring_features import check_feature_set
+from cflow_jax.monitor.features import check_feature_set
 
 MODELS = ("state traversal", "cflow state traversal", "hmm fine-tuned", "cflow fine-tuned", "hmm target only", "cflow target only",
           "hmm source only", "cflow source only", "hmm pooled", "cflow pooled")
@@ -78,7 +78,7 @@ class TransferProtocol:
     models: tuple = MODELS
     traversal: tuple = ()  # extra keyword arguments of state_traversal_transfer, as (name, value) pairs
     near_miss: str = "truncation"  # the near-miss family of every monitor's negatives (cflow_jax.data.near_miss)
-    feature_set: str = "thesis"  # the monitors' features (cflow_jax.monitoring_features.FEATURE_SETS)
+    feature_set: str = "thesis"  # the monitors' features (cflow_jax.monitor.features.FEATURE_SETS)
     seed: int = 0
 
     def __post_init__(self):
@@ -157,7 +157,7 @@ def _evaluate(procedure, train: LasaKeyframes, test: LasaKeyframes, feature_set:
     """{"cross-fit": {"f1", "auc"}, "in-sample": {...}, "states": K'} of one model procedure."""
     import cflow_jax as cj
     from cflow_jax import metrics
-    from cflow_jax.monitor_crossfit import assign_folds
+    from cflow_jax.monitor.crossfit import assign_folds
 
     one_demo = np.unique(train.success_ids).size == 1
     pos_ids, neg_ids = (_draw_ids(train.success_ids), _draw_ids(train.near_miss_ids)) if one_demo else (train.success_ids, train.near_miss_ids)

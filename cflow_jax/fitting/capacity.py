@@ -1,0 +1,314 @@
+"""Choosing a flow's capacity on held-out demonstrations (``capacity="auto"``).
+
+A C-FlowHMM's flexibility is four traced numbers (``emissions.flow_capacity``: the coupling
+gate, input noise, scale bound and weight decay). ``CFlowHMMConfig.capacity_levels`` is a
+path of such levels, from the Gaussian HMM (gate 0: couplings held at the identity, the
+affine layer fitted in closed form) to a sharp flow. Which one suits a data set depends on
+how much data there is, so it is chosen from the data:
+
+1. the demonstrations (``groups``: one id per sequence; without ids every sequence is its
+   own demonstration) are dealt round robin into F = min(#demos, capacity_folds) folds;
+2. the levels are fitted in order; for a level, every fold's model is fitted on the other
+   folds: ONE compiled member program for every fold and level (a fold leaves sequences out
+   by giving them weight 0 in EM, so all members share the padded batch; each member has
+   the standardisation of its own training sequences, and a keyframe's input noise depends
+   only on its own key, so a member IS ``cj.fit`` of the level on those sequences, to float
+   rounding, for every start that draws nothing over the batch: ``fold_members_are_fits``);
+3. a level's score is the held-out log-likelihood per keyframe, summed over every held-out
+   sequence of every fold; the search stops once ``capacity_patience`` levels in a row have
+   not beaten the best score before them (levels run from the Gaussian end to the sharpest
+   flow, so one that overfits is followed by ones that overfit more); the best level wins
+   (ties: the earlier, lower-capacity level);
+4. the model returned is that level fitted on all demos. It equals
+   ``cj.fit(config.replace(capacity="fixed", **chosen level), demos, key)`` and its config
+   says so (so cross-fitting refits the same level); ``model.info.capacity`` holds the levels,
+   the held-out curve, the choice and the chosen level's fold models (``FoldFits``), which a
+   cross-fitted monitor of the same folds, config and key uses instead of refitting them
+   (kept only where a fold member is such a fit).
+
+With one demonstration nothing can be held out: the config's own fields are used and a
+warning says so.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from cflow_jax import inference
+from cflow_jax._utils.fit_compile import fit_jit
+from cflow_jax._utils.side_by_side import map_side_by_side
+from cflow_jax.data.demos import Demos, length_mask
+from cflow_jax.em.loop import em_continue, em_init, em_result, fit_standardizer, initial_model, standardized
+from cflow_jax.emissions.base import HMMConfig
+from cflow_jax.emissions.flow_capacity import LEVEL_FIELDS, capacity_from_level, level_config
+from cflow_jax.model.hmm import HMM, emission_log_likes
+
+Array = jax.Array
+
+__all__ = [
+    "CapacitySelection", "FoldFits", "data_fingerprint", "demo_folds", "fit_auto_capacity", "fold_fit_key", "fold_members_are_fits",
+    "search", "without_fold_fits",
+]
+
+
+@struct.dataclass
+class FoldFits:
+    """The chosen level's fold models of a capacity search.
+
+    models: tuple of F HMMs, model f fitted (``cj.fit`` of the chosen level, same key) on the
+        sequences outside fold f.
+    keys: tuple of F ``fold_fit_key`` strings: config, training data and key of each model.
+    """
+
+    models: tuple
+    keys: tuple = struct.field(pytree_node=False, default=())
+
+    def lookup(self, config: HMMConfig, demos: Demos, key):
+        """The fold model fitted with this config on exactly these demos with this key, or None."""
+        wanted = fold_fit_key(config, demos, key)
+        return next((m for m, k in zip(self.models, self.keys) if k == wanted), None)
+
+
+@struct.dataclass
+class CapacitySelection:
+    """How a capacity was chosen.
+
+    levels: (L, 4) the candidate (gate, input_noise, scale_bound, weight_decay).
+    held_out: (L,) held-out log-likelihood per keyframe of each level (data units); NaN for
+        the levels the search stopped before.
+    chosen: () int32 index of the chosen level.
+    num_folds: the number of folds (demonstration groups) used.
+    fold_fits: the chosen level's fold models (``FoldFits``), or None (one demonstration, a
+        start that draws over the batch (``fold_members_are_fits``), a sweep member, a loaded
+        checkpoint: checkpoints do not store them).
+    """
+
+    levels: Array
+    held_out: Array
+    chosen: Array
+    num_folds: int = struct.field(pytree_node=False, default=0)
+    fold_fits: FoldFits | None = None
+
+
+def data_fingerprint(demos: Demos, *extra) -> str:
+    """A hash of the valid keyframes, the lengths and ``extra`` (to tell fits on other data apart)."""
+    x = np.asarray(demos.x, np.float64)[np.asarray(demos.mask)]
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(np.asarray(demos.lengths, np.int64)).tobytes())
+    h.update(np.ascontiguousarray(x).tobytes())
+    h.update(repr(extra).encode())
+    return h.hexdigest()
+
+
+def fold_fit_key(config: HMMConfig, demos: Demos, key) -> str:
+    """What makes ``cj.fit(config, demos, key)`` the fit it is: the config, the data and the key."""
+    key_data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    return data_fingerprint(demos, repr(config), np.asarray(key_data).tolist())
+
+
+def without_fold_fits(model: HMM) -> HMM:
+    """The model without its capacity search's fold models (what a checkpoint stores)."""
+    selection = getattr(model.info, "capacity", None)
+    if selection is None or selection.fold_fits is None:
+        return model
+    return model.replace(info=model.info.replace(capacity=selection.replace(fold_fits=None)))
+
+
+def fold_members_are_fits(config: HMMConfig) -> bool:
+    """Whether a fold member of ``config`` is ``cj.fit`` of its level on the fold's training demos
+    (so its model may stand in for that fit): nothing at the start may draw over the whole
+    batch's points, which k-means starts (init="kmeans") and mixtures (base_components,
+    num_components > 1: seeds drawn over the keyframes) do."""
+    return config.init == "segments" and getattr(config, "base_components", 1) == 1 and getattr(config, "num_components", 1) == 1
+
+
+def searched_levels(config: HMMConfig) -> tuple:
+    """The levels of ``config.capacity_levels`` that apply (the standard base has no Gaussian end)."""
+    levels = config.capacity_levels
+    if getattr(config, "base", None) == "standard":
+        levels = tuple(level for level in levels if level[0] >= 1.0)
+    if not levels:
+        raise ValueError("no capacity level applies: with base='standard' give capacity_levels with gate 1")
+    return levels
+
+
+def demo_folds(num_sequences: int, groups, max_folds: int) -> np.ndarray:
+    """(R,) fold index of every sequence: distinct demo ids dealt round robin (sorted) into
+    min(#ids, max_folds) folds. groups None: every sequence is its own demonstration."""
+    if groups is None:
+        ids = np.arange(num_sequences)
+    else:
+        ids = np.asarray(groups)
+        if ids.shape != (num_sequences,):
+            raise ValueError(
+                f"groups must give one demonstration id per sequence, shape ({num_sequences},); got shape {ids.shape}"
+            )
+    unique, inverse = np.unique(ids, return_inverse=True)
+    return (inverse % min(len(unique), max_folds)).astype(np.int64)
+
+
+def _member(config: HMMConfig, key, state_mask, weights, level, shift, scale, shared):
+    """One (fold, level) member: init + EM on the weighted batch, standardised by (shift, scale)
+    (D,) of its own training sequences. -> (model, per-sequence log p(x) (R,))."""
+    x, lengths = shared["x"], shared["lengths"]
+    z = standardized(x, shift, scale, length_mask(lengths, x.shape[1]))
+    k_init, k_em = jax.random.split(key)  # as cj.fit splits its key
+    model = initial_model(config, k_init, z, lengths, shift, scale, state_mask, seq_weights=weights)
+    model = model.replace(emission=model.emission.replace(capacity=capacity_from_level(level, z.dtype)))
+    fitted = em_result(em_continue(em_init(model, z, k_em), z, lengths, seq_weights=weights))
+    log_likes = emission_log_likes(fitted, x)
+    ll = jax.vmap(inference.log_marginal, in_axes=(None, None, 0, 0))(fitted.log_initial, fitted.log_transition, log_likes, lengths)
+    return fitted, ll
+
+
+# One program for every fold and level of a config (the level is a traced value), compiled
+# with the fit programs' options: it is compiled once per search and run a few times.
+_member_jit = fit_jit(_member, static_argnums=0)
+
+
+@functools.lru_cache(maxsize=None)
+def _vmapped(config: HMMConfig):
+    """jit(vmap(_member)) over (weights, level, shift, scale) members, one compiled program per config."""
+    return jax.jit(jax.vmap(lambda key, mask, *member: _member(config, key, mask, *member), in_axes=(None, None, 0, 0, 0, 0, None)))
+
+
+def default_strategy() -> str:
+    """"vmap" (a level's fold members as one batched program) on accelerators, "loop" on CPU.
+
+    On CPU a batch of flows costs the sum of its members and waits for the slowest one,
+    while a loop over one compiled single-member program lets every member stop on its own
+    criterion and lets the Gaussian level skip the gradient steps (``lax.cond``); its calls
+    run side by side on the CPU's cores (``map_side_by_side``). Both compile one program and
+    give the same models.
+    """
+    return "loop" if jax.default_backend() == "cpu" else "vmap"
+
+
+def shared_data(demos: Demos) -> dict:
+    """The raw padded batch every member shares (each standardises it with its own shift and scale)."""
+    return {"x": jnp.asarray(demos.x), "lengths": demos.lengths}
+
+
+def _fit_members(base: HMMConfig, key, state_mask, members: list, shared: dict, strategy: str, compiled: bool) -> list:
+    """[(model, (R,) log p(x))] of members [(weights, level, shift, scale)]; compiled: the
+    member program has run before (so no call needs to run alone to compile it)."""
+    if strategy == "vmap":
+        stacked = [jnp.stack(column) for column in zip(*members)]
+        models, ll = _vmapped(base)(key, state_mask, *stacked, shared)
+        ll = np.asarray(ll)
+        return [(jax.tree_util.tree_map(lambda a, i=i: a[i], models), ll[i]) for i in range(len(members))]
+    return map_side_by_side(lambda m: jax.block_until_ready(_member_jit(base, key, state_mask, *m, shared)), members, first_alone=not compiled)
+
+
+def _fold_member(host: Demos, train: np.ndarray, level, dtype) -> tuple:
+    """(weights, level, shift, scale) of the member fitted on the sequences ``train`` (R,) bool;
+    host: the demos as numpy arrays (no device op per fold)."""
+    shift, scale = fit_standardizer(host[np.flatnonzero(train)])
+    return np.asarray(train, dtype), np.asarray(level, dtype), shift, scale
+
+
+def _held_out_curve(base: HMMConfig, key, state_mask, host: Demos, folds: np.ndarray, levels, shared: dict, strategy: str, patience: int):
+    """The levels fitted in order on every fold until ``patience`` levels in a row do not beat
+    the best score. Returns (scores (L,), NaN where not fitted; {level: [(fold model, (R,)
+    log p(x))]}; {level: (all-demos model, (R,) log p(x))} of the levels already refitted).
+
+    Beside a level's folds the best level so far is fitted on all demos: it is the model the
+    search returns when this level does not beat it (the usual last level), so that fit runs
+    while a core would wait for the slowest fold instead of after them.
+    """
+    dtype = shared["x"].dtype
+    num_folds = len(np.unique(folds))
+    total_length = np.asarray(host.lengths).sum()
+    scores = np.full(len(levels), np.nan)
+    fitted, refits = {}, {}
+    best, stale = -np.inf, 0
+    for i, level in enumerate(levels):
+        members = [_fold_member(host, folds != f, level, dtype) for f in range(num_folds)]
+        leader = int(np.nanargmax(scores)) if np.isfinite(best) else None
+        spare = leader is not None and leader not in refits
+        if spare:
+            members.append(_fold_member(host, np.ones(len(folds), bool), levels[leader], dtype))
+        out = _fit_members(base, key, state_mask, members, shared, strategy, compiled=i > 0)
+        if spare:
+            refits[leader] = out.pop()
+        fitted[i] = out
+        held = sum(np.asarray(ll, np.float64)[folds == f].sum() for f, (_, ll) in enumerate(out))
+        scores[i] = held / total_length if np.isfinite(held) else -np.inf
+        stale = 0 if scores[i] > best else stale + 1
+        best = max(best, scores[i])
+        if stale >= patience and np.isfinite(best):
+            break
+    return scores, fitted, refits
+
+
+def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, strategy: str | None = None, shared: dict | None = None):
+    """Held-out scores of the levels (in order, until ``capacity_patience`` levels in a row do
+    not improve), then the all-demos fit of the best.
+
+    config: a flow config (capacity="auto"); demos: the training Demos; state_mask: (K,) bool;
+    folds: (R,) ``demo_folds``; shared: ``shared_data(demos)`` if already built. Returns (model
+    with capacity="fixed" at the chosen level and info.capacity set, its per-sequence training
+    log-likelihoods (R,) in data units).
+    """
+    strategy = default_strategy() if strategy is None else strategy
+    if strategy not in ("vmap", "loop"):
+        raise ValueError(f"strategy must be 'vmap' or 'loop'; got {strategy!r}")
+    shared = shared_data(demos) if shared is None else shared
+    host = Demos(x=np.asarray(demos.x), lengths=np.asarray(demos.lengths))
+    base = config.replace(capacity="fixed")
+    dtype = shared["x"].dtype
+    num_folds = int(folds.max()) + 1
+    state_mask = jnp.asarray(state_mask)
+    fold_models, refits = None, {}
+    if num_folds < 2:
+        warnings.warn(
+            "capacity='auto' needs at least 2 demonstrations to hold one out; fitting the config's own "
+            f"capacity (flow_gate={config.flow_gate}, input_noise={config.input_noise}, "
+            f"scale_bound={config.scale_bound}); pass groups= with demo ids, or set capacity='fixed' to silence this",
+            stacklevel=4,
+        )
+        levels = (tuple(getattr(config, f) for f in LEVEL_FIELDS),)
+        scores, chosen = np.full(1, np.nan), 0
+    else:
+        levels = searched_levels(config)
+        scores, fitted, refits = _held_out_curve(base, key, state_mask, host, folds, levels, shared, strategy, config.capacity_patience)
+        chosen = int(np.argmax(np.where(np.isnan(scores), -np.inf, scores)))
+        fold_models = [m for m, _ in fitted[chosen]]
+    chosen_config = base.replace(**level_config(base, levels[chosen]))
+    if chosen in refits:
+        model, train_ll = refits[chosen]
+    else:
+        model, train_ll = _member_jit(base, key, state_mask, *_fold_member(host, np.ones(len(folds), bool), levels[chosen], dtype), shared)
+    fold_fits = None
+    if fold_models is not None and fold_members_are_fits(config):
+        trains = [host[np.flatnonzero(folds != f)] for f in range(num_folds)]
+        fold_fits = FoldFits(
+            models=tuple(m.replace(config=chosen_config) for m in fold_models),
+            keys=tuple(fold_fit_key(chosen_config, t, key) for t in trains),
+        )
+    selection = CapacitySelection(
+        levels=jnp.asarray(levels, dtype),
+        held_out=jnp.asarray(scores, dtype),
+        chosen=jnp.asarray(chosen, jnp.int32),
+        num_folds=max(num_folds, 1),
+        fold_fits=fold_fits,
+    )
+    return model.replace(config=chosen_config, info=model.info.replace(capacity=selection)), train_ll
+
+
+def fit_auto_capacity(config: HMMConfig, demos: Demos, key, groups=None, strategy: str | None = None) -> HMM:
+    """``cj.fit`` with capacity="auto" (see the module docstring). demos: validated Demos; key: PRNGKey.
+
+    Returns the all-demos model of the chosen level, its config set to that level
+    (capacity="fixed") and ``info.capacity`` a CapacitySelection.
+    """
+    folds = demo_folds(len(demos), groups, config.capacity_folds)
+    model, _ = search(config, demos, key, np.ones(config.num_states, bool), folds, strategy)
+    return model

@@ -1,0 +1,195 @@
+"""Cross-fitting a monitor: out-of-fold features from models refitted without each fold.
+
+Features of the very demonstrations a flexible model was trained on are over-confident. The
+training demos are split into folds by demonstration id; every fold's positives and
+negatives are scored by a model refitted (same config, same key) on the positives of the
+other folds. Those fold models are kept: a monitor that predicts with them sees at test
+time the same kind of features it was trained on.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from cflow_jax.data.validation import as_demos
+from cflow_jax.fitting import training
+from cflow_jax.monitor.features import fit_reference, needs_negative, numpy_features
+
+__all__ = ["CrossFit", "assign_folds", "check_ids", "cross_fit", "fit_negative_model", "fold_assignment", "groups_from_ids",
+           "resolve_groups"]
+
+
+class CrossFit(NamedTuple):
+    """What cross-fitting produced.
+
+    pos_features: (R_pos, F) out-of-fold features of the positives.
+    neg_features: (R_neg, F) out-of-fold features of the negatives; NaN rows for negatives
+        whose demo id no positive has (no fold held them out: every fold model is out of sample).
+    pos_fold, neg_fold: (R_pos,), (R_neg,) int fold of each sequence (-1: none).
+    models: tuple of the fold models (fold f trained without fold f's positives).
+    reference: tuple of their References (None entries for a set without one).
+    train_folds: tuple of (R_pos,) bool masks, the positives each fold model was trained on.
+    """
+
+    pos_features: np.ndarray
+    neg_features: np.ndarray
+    pos_fold: np.ndarray
+    neg_fold: np.ndarray
+    models: tuple
+    reference: tuple
+    train_folds: tuple
+
+
+def check_ids(ids, num: int, name: str) -> np.ndarray:
+    ids = np.asarray(ids)
+    if ids.shape != (num,):
+        raise ValueError(
+            f"{name} must give one demonstration id per sequence, shape ({num},); got shape {ids.shape}: "
+            "pass an array with the id of the demonstration every sequence was drawn from"
+        )
+    return ids
+
+
+def groups_from_ids(positives, negatives) -> tuple | None:
+    """(pos_ids, neg_ids) from the Demos' own ids (``Demos.ids``), or None when the positives carry none.
+
+    negatives "reversed": (pos_ids, None). Negatives without ids count as demonstrations no
+    positive has (never held out with one; every fold model scores them)."""
+    pos_ids = getattr(positives, "ids", None)
+    if pos_ids is None:
+        return None
+    if isinstance(negatives, str):
+        return pos_ids, None
+    negatives = as_demos(negatives)
+    return pos_ids, _unmatched_ids(pos_ids, len(negatives)) if negatives.ids is None else negatives.ids
+
+
+def _unmatched_ids(pos_ids: np.ndarray, num: int) -> np.ndarray:
+    """num distinct ids that none of pos_ids equals."""
+    if pos_ids.dtype.kind in "biuf":
+        return np.max(pos_ids.astype(np.float64)) + 1 + np.arange(num)
+    taken, prefix = {str(i) for i in pos_ids.tolist()}, "negative "
+    while any(t.startswith(prefix) for t in taken):
+        prefix = "_" + prefix
+    return np.array([f"{prefix}{i}" for i in range(num)])
+
+
+def resolve_groups(groups, num_pos: int, num_neg: int, reversed_mode: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(pos_ids, neg_ids) from ``groups``, checked."""
+    if groups is None:
+        raise ValueError(
+            "cross_fit=True needs groups=(pos_ids, neg_ids): the demonstration id of every positive "
+            "and every negative sequence, so that folds never split a demonstration"
+        )
+    if not isinstance(groups, (tuple, list)) or len(groups) != 2:
+        raise ValueError("groups must be a pair (pos_ids, neg_ids)")
+    pos_ids = check_ids(groups[0], num_pos, "groups[0] (pos_ids)")
+    neg_raw = groups[1]
+    if neg_raw is None:
+        if not reversed_mode:
+            raise ValueError("groups[1] (neg_ids) may be None only with negatives='reversed'")
+        neg_raw = pos_ids
+    return pos_ids, check_ids(neg_raw, num_neg, "groups[1] (neg_ids)")
+
+
+def fold_assignment(pos_ids: np.ndarray, num_folds: int | None) -> dict:
+    """Unique positive demo id -> fold index (round robin over the sorted ids)."""
+    unique = np.unique(pos_ids)
+    if unique.size < 2:
+        raise ValueError(
+            f"cross_fit=True needs positives from at least 2 distinct demonstration ids; got only "
+            f"{unique.tolist()}: refitting without that demo would leave no training data "
+            "(pass the ids of at least two demonstrations, or use cross_fit=False)"
+        )
+    if num_folds is None:
+        num_folds = int(unique.size)
+    if not isinstance(num_folds, (int, np.integer)) or not (2 <= num_folds <= unique.size):
+        raise ValueError(f"num_folds must be an integer in 2..{unique.size} (the number of positive demo ids); got {num_folds!r}")
+    return {u.item(): i % int(num_folds) for i, u in enumerate(unique)}
+
+
+def assign_folds(pos_ids: np.ndarray, neg_ids: np.ndarray, num_folds: int | None,
+                 fold_unmatched: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(pos_fold (R_pos,), neg_fold (R_neg,)) int: every sequence's fold by its demonstration id
+    (``fold_assignment``); -1 for a negative whose id no positive has (no fold holds it out).
+    fold_unmatched: deal those negatives' own ids to the folds round robin instead (a negative
+    model is trained on negatives, so each must be held out by one fold to be scored out of fold)."""
+    fold_of_id = fold_assignment(np.asarray(pos_ids), num_folds)
+    pos_fold = np.array([fold_of_id[i.item()] for i in np.asarray(pos_ids)])
+    neg_fold = np.array([fold_of_id.get(i.item(), -1) for i in np.asarray(neg_ids)], dtype=int)
+    if fold_unmatched and (neg_fold < 0).any():
+        count = max(fold_of_id.values()) + 1
+        unmatched = np.unique(np.asarray(neg_ids)[neg_fold < 0])
+        extra = {u.item(): i % count for i, u in enumerate(unmatched)}
+        neg_fold = np.array([f if f >= 0 else extra[i.item()] for f, i in zip(neg_fold, np.asarray(neg_ids))], dtype=int)
+    return pos_fold, neg_fold
+
+
+def fit_negative_model(config, negatives, key):
+    """The negative model of a "contrast" monitor: a model of ``config`` fitted on the negatives
+    (``cj.fit``; a flow's config is the capacity level its goal model chose)."""
+    if len(negatives) == 0:
+        raise ValueError("the negative model needs training negatives: every negative is held out by this fold "
+                         "(give negatives from two or more demonstrations)")
+    return training.fit(config, negatives, key)
+
+
+def cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, feature_set: str, fit_fold=None) -> CrossFit:
+    """Refits one model per fold and scores the held-out sequences with it.
+
+    fit_fold: optional (fold index, training positives) -> model, in place of
+    ``training.fit(config, train, key)`` (``cj.fit``) (e.g. one member of a sweep over the fold's positives).
+    """
+    contrast = needs_negative(feature_set)
+    pos_fold, neg_fold = assign_folds(pos_ids, neg_ids, num_folds, fold_unmatched=contrast)
+    num_folds = int(pos_fold.max()) + 1
+    pos_f = neg_f = None
+    models, references, train_folds = [], [], []
+    for fold in range(num_folds):
+        held_pos = np.flatnonzero(pos_fold == fold)
+        held_neg = np.flatnonzero(neg_fold == fold)
+        in_train = pos_fold != fold
+        train = positives[np.flatnonzero(in_train)]
+        try:
+            refit = training.fit(config, train, key) if fit_fold is None else fit_fold(fold, train)
+            negative = fit_negative_model(refit.config, negatives[np.flatnonzero(neg_fold != fold)], key) if contrast else None
+        except ValueError as e:
+            raise ValueError(f"cross-fitting: refitting without fold {fold} failed: {e}") from e
+        reference = fit_reference(refit, train, feature_set, negative_model=negative)
+        f_pos = numpy_features(refit, reference, positives[held_pos], feature_set)
+        if pos_f is None:
+            pos_f = np.full((len(positives), f_pos.shape[1]), np.nan)
+            neg_f = np.full((len(negatives), f_pos.shape[1]), np.nan)
+        pos_f[held_pos] = f_pos
+        if held_neg.size:
+            neg_f[held_neg] = numpy_features(refit, reference, negatives[held_neg], feature_set)
+        models.append(refit)
+        references.append(reference)
+        train_folds.append(in_train)
+    return CrossFit(pos_f, neg_f, pos_fold, neg_fold, tuple(models), tuple(references), tuple(train_folds))
+
+
+def calibration_shift(model, reference, positives, cf: CrossFit, feature_set: str) -> np.ndarray:
+    """(F,) mean of (full model's features - fold model's features) over every (positive, fold
+    model trained on it) pair: how the two kinds of model differ on data both have seen."""
+    full = numpy_features(model, reference, positives, feature_set)
+    diffs = [
+        full[m] - numpy_features(fm, fp, positives[np.flatnonzero(m)], feature_set)
+        for fm, fp, m in zip(cf.models, cf.reference, cf.train_folds)
+    ]
+    return np.concatenate(diffs).mean(axis=0)
+
+
+def score_unseen(neg_f, cf: CrossFit, negatives, model, reference, feature_set: str, predict_with: str, shift) -> None:
+    """Fills the rows of negatives no fold held out (out of sample for every model) in place,
+    as the monitor will score a new execution."""
+    unseen = np.flatnonzero(cf.neg_fold < 0)
+    if not unseen.size:
+        return
+    demos = negatives[unseen]
+    if predict_with == "folds":
+        neg_f[unseen] = np.mean([numpy_features(m, p, demos, feature_set) for m, p in zip(cf.models, cf.reference)], axis=0)
+    else:
+        neg_f[unseen] = numpy_features(model, reference, demos, feature_set) - (0.0 if shift is None else shift)

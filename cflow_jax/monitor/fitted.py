@@ -1,0 +1,196 @@
+"""A fitted monitor: its linear rule on monitoring features and the models it scores with.
+
+``cflow_jax.monitor.fit_monitor`` builds one; this module holds the object and how it turns
+demonstrations into decisions (with its own model, its fold models, or calibrated features).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from cflow_jax.data.validation import as_demos
+from cflow_jax.model.hmm import HMM
+from cflow_jax.monitor.alarm import alarm_flags
+from cflow_jax.monitor.classifier import linear_decision
+from cflow_jax.monitor.features import bucketed_features, feature_names, monitor_features, needs_reference
+
+Array = jax.Array
+
+__all__ = ["Monitor", "MonitorFitInfo"]
+
+
+@struct.dataclass
+class MonitorFitInfo:
+    """How a monitor was fitted.
+
+    features: (N, F) the training features the classifier saw (out-of-fold when cross-fitted),
+        positives first, then negatives.
+    labels: (N,) bool, True for positives.
+    folds: (N,) int, the fold that scored each training sequence; -1 = no fold held it out
+        (no cross-fitting, or a negative whose demo id no positive has).
+    num_refits: number of models refitted for cross-fitting (0 without).
+    train_macro_f1: macro-F1 of the monitor on its training features.
+    feature_scores: with feature_set="auto", {candidate set: (nested macro-F1, nested ROC
+        AUC)} the choice was made on (``cflow_jax.monitor.feature_choice``); else None.
+    """
+
+    features: Array
+    labels: Array
+    folds: Array
+    num_refits: int = struct.field(pytree_node=False, default=0)
+    train_macro_f1: float = struct.field(pytree_node=False, default=float("nan"))
+    feature_scores: Any = struct.field(pytree_node=False, default=None)
+
+
+def _same_model(a: HMM, b: HMM) -> bool:
+    if a is b:
+        return True
+    if type(a.config) is not type(b.config) or a.config != b.config:
+        return False
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(la) == len(lb) and all(np.shape(x) == np.shape(y) and np.array_equal(x, y) for x, y in zip(la, lb))
+
+
+@struct.dataclass
+class Monitor:
+    """A fitted success / failure classifier on monitoring features.
+
+    kind: "1d" (threshold on f_1 + f_2) or "2d" (logistic regression on standardised features).
+    weights: (F,), bias: (), feature_mean: (F,), feature_scale: (F,), feature_low / feature_high:
+        (F,) the training range of each feature, or None (no clip; "1d"):
+        decision = ((clip(f, low, high) - feature_mean) / feature_scale) @ weights + bias;
+        success iff decision >= 0. For "1d" weights = (1, 1), mean 0, scale 1 and bias = -threshold.
+    info: MonitorFitInfo, or None.
+    feature_set: the features it classifies (a name of ``FEATURE_SETS``).
+    model: the model it was fitted for (None from ``fit_monitor_from_features``).
+    reference: the Reference of ``model`` (what its feature set fitted on the training
+        positives; None for "thesis").
+    fold_models, fold_reference: the cross-fitting fold models and their References (or None).
+    predict_with: "full" (score with ``model``), "folds" (decide on the fold models' mean
+        features) or "calibrated" (``model``'s features minus ``calibration``).
+    calibration: (F,) shift for "calibrated", or None.
+    alarm_level: (A,) levels of the alarm columns ``alarm_columns`` (``cflow_jax.monitor.alarm``),
+        fitted on out-of-fold successes; None or (0,) when the set has no alarm column.
+    alarm_columns: the names of the A alarm columns (static).
+    proba_slope, proba_intercept: () p(success) = sigmoid(slope * decision + intercept)
+        (``predict_proba``), fitted on held-out decisions; None: uncalibrated (slope 1).
+    """
+
+    kind: str = struct.field(pytree_node=False)
+    weights: Array
+    bias: Array
+    feature_mean: Array
+    feature_scale: Array
+    info: Any = None
+    feature_set: str = struct.field(pytree_node=False, default="thesis")
+    model: Any = None
+    reference: Any = None
+    fold_models: Any = None
+    fold_reference: Any = None
+    predict_with: str = struct.field(pytree_node=False, default="full")
+    calibration: Any = None
+    alarm_level: Any = None
+    feature_low: Any = None
+    feature_high: Any = None
+    alarm_columns: tuple = struct.field(pytree_node=False, default=())
+    proba_slope: Any = None
+    proba_intercept: Any = None
+
+    @property
+    def threshold(self) -> float:
+        """The "1d" threshold on f_1 + f_2."""
+        if self.kind != "1d":
+            raise ValueError(f"threshold is defined for a '1d' monitor; this one is {self.kind!r}")
+        return float(-self.bias)
+
+    def decide(self, features) -> Array:
+        """Decision values from features. (..., F) -> (...); >= 0 means success."""
+        return linear_decision(jnp.asarray(features), self.weights, self.bias, self.feature_mean, self.feature_scale,
+                               self.feature_low, self.feature_high)
+
+    def _model_and_demos(self, args):
+        if len(args) == 1:
+            model, demos = None, args[0]
+        elif len(args) == 2:
+            model, demos = args
+        else:
+            raise TypeError(f"pass demos, or (model, demos); got {len(args)} arguments")
+        own = model is None or (self.model is not None and _same_model(model, self.model))
+        if model is None:
+            if self.model is None:
+                raise ValueError("this monitor holds no model (fitted from features): pass (model, demos)")
+            model = self.model
+        elif not isinstance(model, HMM):
+            raise ValueError(f"model must be a fitted HMM; got {type(model).__name__}")
+        if not own and (self.predict_with != "full" or needs_reference(self.feature_set)):
+            raise ValueError(
+                f"this monitor (predict_with={self.predict_with!r}, feature_set={self.feature_set!r}) is "
+                "bound to the model it was fitted for: call it with the demos only"
+            )
+        return model, demos
+
+    def features(self, *args) -> Array:
+        """Features of the model it scores with, uncalibrated: (demos) or (model, demos) -> (R, F)."""
+        model, demos = self._model_and_demos(args)
+        return monitor_features(model, demos, self.feature_set, self.reference)
+
+    def scoring_features(self, *args) -> Array:
+        """The features its decision is made on. -> (R, F).
+
+        "folds": the mean of the fold models' features (for a rule that does not clip, its
+        decision is the mean of the folds' decisions); "calibrated": the
+        model's features minus ``calibration``; "full": the model's features.
+        """
+        model, demos = self._model_and_demos(args)
+        if self.predict_with == "folds":
+            demos = as_demos(demos)  # checked once for every fold model
+            per_fold = [bucketed_features(m, p, demos, self.feature_set) for m, p in zip(self.fold_models, self.fold_reference)]
+            return jnp.mean(jnp.stack(per_fold), axis=0)
+        f = monitor_features(model, demos, self.feature_set, self.reference)
+        return f - self.calibration if self.predict_with == "calibrated" else f
+
+    def decision_function(self, *args) -> Array:
+        """Signed score of each demo: (demos) or (model, demos) -> (R,); >= 0 means success."""
+        return self.decide(self.scoring_features(*args))
+
+    def probability(self, decisions) -> Array:
+        """p(success) of decision values: sigmoid(proba_slope * d + proba_intercept). (...) -> (...)."""
+        slope = 1.0 if self.proba_slope is None else self.proba_slope
+        intercept = 0.0 if self.proba_intercept is None else self.proba_intercept
+        return jax.nn.sigmoid(slope * jnp.asarray(decisions) + intercept)
+
+    def predict_proba(self, *args) -> Array:
+        """Calibrated p(success) of each demo: (demos) or (model, demos) -> (R,).
+
+        Platt's scaling of the decision values, fitted on decisions of training executions
+        the rule was not fitted on (``monitor.classifier.fit_platt``; module
+        ``cflow_jax.monitor``)."""
+        return self.probability(self.decision_function(*args))
+
+    def predict(self, *args) -> Array:
+        """(demos) or (model, demos) -> (R,) bool, True = success: ``predict_proba >= 0.5``."""
+        return self.predict_proba(*args) >= 0.5
+
+    def alarm_positions(self, num_features: int) -> tuple[int, ...]:
+        """Where the alarm columns sit among the feature columns (data dimension ``num_features``)."""
+        names = feature_names(self.feature_set, num_features)
+        return tuple(names.index(c) for c in self.alarm_columns)
+
+    def alarm(self, features, num_features: int) -> Array:
+        """(..., F) scoring features -> (...) bool: has the execution left the success path
+        (some alarm column below its level)? False everywhere without alarm columns."""
+        levels = jnp.zeros(0) if self.alarm_level is None else self.alarm_level
+        return alarm_flags(jnp.asarray(features), self.alarm_positions(num_features), levels)
+
+    def stream(self, state=None):
+        """A stream over one execution at a time, keyframe by keyframe (``cflow_jax.monitor.stream``):
+        ``out = stream.step(x_t)`` gives ``out.p_success``, ``out.alarm``, ``out.belief``; ``stream.reset()``
+        starts the next execution. state: a ``stream.state()`` snapshot to continue from."""
+        from cflow_jax.monitor.stream import MonitorStream
+
+        return MonitorStream(self, state=state)
