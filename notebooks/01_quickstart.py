@@ -125,7 +125,10 @@ print(flow.config)
 # %% [markdown]
 # The C-FlowHMM's default base (`base="gaussian_init"`) starts every state exactly where the Gaussian
 # HMM's initial model is and then learns the non-Gaussian part with a flow; its M-step is a few Adam
-# steps per EM iteration, so it needs more iterations than the closed-form Gaussian M-step.
+# steps per EM iteration, so it needs more iterations than the closed-form Gaussian M-step. Its
+# default `capacity="auto"` first chooses how flexible the flow may be on held-out demonstrations
+# (the training demos carry their demonstration ids, so whole demonstrations are held out); the
+# printed config is the one chosen (`capacity='fixed'` at the chosen level's settings).
 #
 # ## 3. Score demonstrations
 #
@@ -234,8 +237,12 @@ fig = plots.log_likelihood_traces(traces, title="EM on 12 'Angle' keyframe seque
 plt.show()
 
 # %% [markdown]
-# The flow ends well above the Gaussian HMM on its *training* data — it is the more flexible model.
-# Whether that flexibility helps on *held-out* executions is what the monitoring notebook measures.
+# The flow's trace is noisier (its M-step is a few gradient steps on keyframes with input noise
+# added) and here it ends *below* the Gaussian HMM's: on these two demonstrations the capacity
+# search chose a strongly regularised flow (the printed config: `input_noise=0.3`), close to a
+# Gaussian HMM, and held out (the table of section 3) the two score alike. With more demonstrations
+# the search picks sharper flows; whether a flow helps to *monitor* executions is what notebook 02
+# measures.
 #
 # The figure below (samples of the C-FlowHMM over the demonstrations, and the EM traces) is the one in
 # `notebooks/images/`, shown on the notebooks page of the documentation.

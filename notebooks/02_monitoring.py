@@ -162,8 +162,8 @@ display(Markdown("**Test macro-F1 (held-out successes vs near-misses)**\n\n" + "
 # How to read it: each cell is one monitor, fitted on the 12 training successes and 12 training negatives,
 # scored on 30 + 30 held-out sequences. Near-miss negatives show the classifier the failure mode it must
 # catch; reversed negatives are what one can use when no failures were recorded. The C-FlowHMM rows
-# suffer from the over-confident training features described above: whichever negatives are used, the
-# boundary sits close to the training successes' f₁ and many held-out successes fall on the wrong side.
+# suffer from the over-confident training features described above: the boundary sits close to the
+# training successes' f₁, so held-out successes fall on the wrong side (compare the Gaussian HMM's rows).
 # (These numbers come from one split and one seed; the thesis-style runs in
 # `cflow_jax.experiments.monitoring` average repeats and K.)
 #
@@ -232,15 +232,19 @@ plt.show()
 # `"goal_dims"` gives the same by coordinate (one column per dimension, so the classifier learns
 # which coordinates define the goal: here the end position, not the end velocity);
 # `"predictive"` adds three that localise a deviation along the way, `"all"` every column.
-# `"goal_dims"` is the default of a cross-fitted monitor: on LASA shapes no setting was tuned on it
-# beat letting the monitor choose ([the evidence](../docs/evidence/monitoring.md)). `feature_set="auto"` still chooses: it
+# `"contrast"`, the default of a cross-fitted monitor, adds to the goal by coordinate a **near-miss
+# model**: an HMM of the same kind fitted on the training near-misses (cross-fitted too), and the
+# per-keyframe log-likelihood ratio of the goal model against it (its mean, its minimum, and a running
+# sum as in a sequential test, which gives the monitor an alarm level). On LASA shapes it ties
+# `"goal_dims"` on the final verdict ([the evidence](../docs/monitoring_paths.md)) and adds the alarm.
+# `feature_set="auto"` still chooses: it
 # cross-fits once on every column and scores each candidate set's classifier on the out-of-fold
 # features of a demonstration it was not fitted on (no extra refits); with two demonstrations that
 # choice is noisy, which is why it is not the default.
 
 # %%
 groups = (train.success_ids, train.near_miss_ids)
-mon_goal = cj.fit_monitor(model, train.success, train.near_miss, groups=groups, key=key)  # "goal_dims"
+mon_goal = cj.fit_monitor(model, train.success, train.near_miss, groups=groups, key=key)  # "contrast"
 f1_goal = cj.metrics.macro_f1(y_true, np.asarray(mon_goal.predict(test_batch)))
 mon_auto = cj.fit_monitor(model, train.success, train.near_miss, groups=groups, key=key, feature_set="auto")
 f1_auto = cj.metrics.macro_f1(y_true, np.asarray(mon_auto.predict(test_batch)))
@@ -256,10 +260,14 @@ print(f"test macro-F1: default {mon_goal.feature_set!r} {f1_goal:.3f}; auto chos
 # prefix** x₁..x_t, as if the execution ended at t: `decision` (≥ 0 = success), `first_alarm` (the first
 # keyframe judged a failure, −1 if none) and `final_success` (the verdict on the whole execution, equal
 # to `monitor.predict`). Because the terminal probability is low until the model reaches an end state,
-# *every* execution raises alarms early on; what matters is whether the alarm clears by the end.
+# *every* prefix is judged a failure early on; what matters is whether that clears by the end. Two
+# columns are meant to be acted on while the robot moves: `probability`, the calibrated p(success) of
+# each prefix, and `alarm`, raised at the keyframe where a running feature (here the likelihood
+# ratio's running sum) falls below anything the out-of-fold training successes reached
+# (`deviation_alarm`: the first such keyframe, −1 if none).
 
 # %%
-mon = mon_goal  # the default monitor of the C-FlowHMM: cross-fitted, the goal by coordinate
+mon = mon_goal  # the default monitor of the C-FlowHMM: cross-fitted, "contrast"
 accepted = np.flatnonzero(np.asarray(mon.predict(test.success)))
 print(f"the monitor accepts {len(accepted)} of {len(test.success)} held-out successes; we follow the first of them")
 pair = test.success[[accepted[0]]].concatenate(test.near_miss[[0]])
@@ -273,13 +281,21 @@ online_fig = fig
 plt.show()
 print("first alarm (0-based keyframe):", np.asarray(online.first_alarm), "| settled alarm:", np.asarray(online.settled_alarm),
       "| final verdict:", np.asarray(online.final_success))
+for label, r in (("success  ", 0), ("near-miss", 1)):
+    n = int(pair.lengths[r])
+    print(f"{label} p_success per keyframe", np.round(np.asarray(online.probability[r, :n], dtype=float), 2).tolist(),
+          "| deviation alarm at", int(online.deviation_alarm[r]))
 
 # %% [markdown]
-# The successful execution (the monitor rejects a held-out success or two, as the count above
-# says; we follow one it accepts) is judged a failure while it is on its way (its prefixes have not reached the end state),
+# The successful execution (should the monitor reject a held-out success, the count above says so;
+# we follow one it accepts) is judged a failure while it is on its way (its prefixes have not reached the end state),
 # and the alarm clears when it arrives at the goal. The near-miss never reaches the end
 # state, so its decision stays negative and the final verdict is *failure*. Online, an alarm that
-# persists while the robot believes it has finished is the signal to act on.
+# persists while the robot believes it has finished is the signal to act on. The calibrated
+# probability says the same in numbers: low on the way, high once the success has arrived, low where
+# the near-miss stops. `alarm` stays off on both: it watches the way an execution goes (it fires
+# on near-misses that leave the path, e.g. detours), and this near-miss, the start of a successful
+# motion, never leaves it: only its end gives it away, which the final verdict judges.
 #
 # The image in the README: the feature scatter with the decision boundaries (black: the cross-fitted
 # monitor on the thesis' two features) and the online plot of the default monitor.

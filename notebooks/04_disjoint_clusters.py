@@ -179,8 +179,9 @@ print(f"mixture base: gap {mix['gap_fraction_middle']:.2%} of middle-state sampl
 # clusters (in the gap box, or beside it: see its off-cluster fraction). Adding a state or filtering samples by likelihood removes them, but either changes the
 # model's structure or distorts the samples. The mixture base keeps 3 states, leaves the gap
 # essentially empty and has a *higher* held-out log-likelihood than the unimodal 3-state model,
-# because its density no longer wastes mass on the gap. The 4-state model scores a little higher
-# still: its extra state is an exact description of this toy data.
+# because its density no longer wastes mass on the gap. The 4-state model scores about as high
+# (within a hundredth of a nat per keyframe in this run): its extra state is
+# an exact description of this toy data.
 #
 # **Using it.** `cj.CFlowHMMConfig(num_states=K, base_components=M)` (M = 1, the default, is the
 # unimodal base, unchanged); in the experiment runners the model kind is `"cflow-mix"`. The numbers

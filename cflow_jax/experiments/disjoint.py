@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +35,7 @@ import numpy as np
 
 from cflow_jax.data.demos import Demos
 from cflow_jax.data.toy import TOY_GAP_REGION, TOY_LEFT, TOY_MIDDLE_BOTTOM, TOY_MIDDLE_TOP, TOY_RIGHT, TOY_STD, gap_fraction, toy_clusters
+from cflow_jax.data.validation import MoreStatesThanKeyframesWarning
 from cflow_jax.emissions.flow import CFlowHMMConfig
 
 __all__ = ["run_disjoint", "variant_configs", "marginal_log_density", "sample_metrics", "summary_rows", "to_json"]
@@ -141,7 +143,11 @@ def run_disjoint(
     results, models, samples = {}, {}, {}
     for name, cfg in configs.items():
         t = time.perf_counter()
-        fits = [cj.fit(cfg, train, key=jax.random.fold_in(k_fit, r)) for r in range(max(1, restarts))]
+        with warnings.catch_warnings():
+            # The K=4 variant has more states than the 3 keyframes on purpose (the thesis' row that
+            # shows what one more state does); its demonstrations pass different states.
+            warnings.simplefilter("ignore", MoreStatesThanKeyframesWarning)
+            fits = [cj.fit(cfg, train, key=jax.random.fold_in(k_fit, r)) for r in range(max(1, restarts))]
         final = [float(np.asarray(m.info.trace)[int(m.info.iterations) - 1]) for m in fits]
         model = fits[int(np.nanargmax(final))]
         fit_s = time.perf_counter() - t
