@@ -8,6 +8,7 @@ import pytest
 import cflow_jax as cj
 from cflow_jax import inference
 from cflow_jax.monitor import features as mf
+from cflow_jax.model.hmm import emission_log_likes
 from cflow_jax.monitor.features import FEATURE_SETS, PRIOR_COUNT
 from test_monitor import CONFIG, skill, skill_sets
 
@@ -27,7 +28,7 @@ def _forward_numpy(model, demos):
     """Per-sequence log forward passes, one sequence at a time (no padding involved)."""
     out = []
     for seq in demos.to_sequences():
-        ll = np.asarray(cj.hmm.emission_log_likes(model, np.asarray(seq, np.float32)))
+        ll = np.asarray(emission_log_likes(model, np.asarray(seq, np.float32)))
         fwd = _LOG_FORWARD(model.log_initial, model.log_transition, ll, len(seq))
         out.append((np.asarray(fwd.log_normalizers, np.float64), np.exp(np.asarray(fwd.log_predicted, np.float64))))
     return out

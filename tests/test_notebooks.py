@@ -29,8 +29,9 @@ CELL_TIMEOUT_S = 300
 RTOL, ATOL = 0.05, 0.02  # printed numbers: relative and absolute tolerance
 
 # A timing ("12.3 s", "0.5 ms") or a version ("0.10.2") is not a result: masked before comparing.
-_IGNORED = re.compile(r"\d+(?:\.\d+)?\s*m?s\b|\d+\.\d+\.\d+\S*")
-_NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?|nan|inf")
+# Its padding goes too: a format such as {:5.1f} pads 7.3 and 39.6 differently.
+_IGNORED = re.compile(r" *\d+(?:\.\d+)?\s*m?s\b|\d+\.\d+\.\d+\S*")
+_NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?|\bnan\b|\binf\b")
 
 
 def execute(nb, path: Path) -> float:
@@ -70,12 +71,25 @@ def output_summary(output) -> tuple[str, str, list[str]]:
     return kind, _NUMBER.sub("<n>", text), _NUMBER.findall(text)
 
 
+def merged_streams(outputs) -> list:
+    """The outputs with consecutive writes to one stream joined: how a kernel splits a cell's prints
+    into stream messages depends on timing, not on what was printed."""
+    merged = []
+    for o in outputs:
+        if o["output_type"] == "stream" and merged and merged[-1]["output_type"] == "stream" and merged[-1]["name"] == o["name"]:
+            merged[-1] = {**merged[-1], "text": merged[-1]["text"] + o["text"]}
+        else:
+            merged.append(o)
+    return merged
+
+
 def differences(committed, fresh) -> list[str]:
     """What differs in substance between two executions of one notebook (empty when they match)."""
     problems = []
     code = [(i, a, b) for i, (a, b) in enumerate(zip(committed.cells, fresh.cells)) if a.cell_type == "code"]
     for i, a, b in code:
-        old, new = [output_summary(o) for o in a.outputs], [output_summary(o) for o in b.outputs]
+        old = [output_summary(o) for o in merged_streams(a.outputs)]
+        new = [output_summary(o) for o in merged_streams(b.outputs)]
         if [k for k, _, _ in old] != [k for k, _, _ in new]:
             problems.append(f"cell {i}: outputs {[k for k, _, _ in old]} committed, {[k for k, _, _ in new]} now")
             continue
@@ -149,6 +163,12 @@ def test_a_changed_number_or_a_lost_figure_is_a_difference():
     assert differences(base, notebook("macro-F1 0.747, fitted in 12.3 s with jax 0.10.2\n"))
     assert differences(base, notebook("macro-F1 0.847 0.1, fitted in 12.3 s with jax 0.10.2\n"))
     assert differences(base, notebook("macro-F1 0.847, fitted in 12.3 s with jax 0.10.2\n", figure=False))
+    # Padding around a timing, and one print split into two stream messages, are no difference.
+    assert differences(base, notebook("macro-F1 0.847, fitted in  2.3 s with jax 0.10.2\n")) == []
+    split = notebook("macro-F1 0.847, fitted in ")
+    split.cells[0].outputs.insert(1, nbformat.v4.new_output("stream", name="stdout", text="12.3 s with jax 0.10.2\n"))
+    assert differences(base, split) == []
+    assert differences(base, notebook("macro-F1 0.847, fitted in 12.3 s with jax 0.10.2\ninference\n"))
 
 
 def _cells(notebook) -> list[tuple[str, str]]:
