@@ -12,7 +12,7 @@ import cflow_jax as cj
 from cflow_jax.cli.stream import run_stream
 from cflow_jax.monitor import features as mf
 from cflow_jax.monitor.alarm import MIN_ALARM_SPREAD, alarm_columns, fit_alarm_levels
-from cflow_jax.monitor.classifier import fit_platt, platt_targets
+from cflow_jax.monitor.classifier import MIN_SLOPE, fit_platt, platt_targets
 from test_monitor import CONFIG, skill_sets
 
 
@@ -130,7 +130,13 @@ def test_platt_scaling():
     assert b == 0.0 and a == pytest.approx(0.5, rel=0.1)
     a2, b2 = fit_platt(d + 1.0, y, intercept=True)
     assert a2 == pytest.approx(0.5, rel=0.1) and b2 == pytest.approx(-0.5, abs=0.15)
-    assert fit_platt(-d, y)[0] == 0.0  # decisions ranking the wrong way: no confidence
+    # Decisions ranking the wrong way: no confidence, but the rule's verdict (a slope of 0 would
+    # call every execution a success).
+    a_wrong, _ = fit_platt(-d, y)
+    assert a_wrong == MIN_SLOPE
+    p_wrong = 1 / (1 + np.exp(-a_wrong * -d))
+    np.testing.assert_allclose(p_wrong, 0.5, atol=0.01)
+    np.testing.assert_array_equal(p_wrong >= 0.5, -d >= 0)
     sep = np.array([-2.0, -1.0, 1.0, 2.0])
     a3, _ = fit_platt(sep, sep > 0)  # separable: Platt's targets keep the slope finite
     assert 0 < a3 < 10

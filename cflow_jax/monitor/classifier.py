@@ -173,12 +173,20 @@ def platt_targets(labels: np.ndarray) -> np.ndarray:
     return np.where(labels, (num_pos + 1.0) / (num_pos + 2.0), 1.0 / (num_neg + 2.0))
 
 
+# The smallest calibration slope: positive, so that p >= 1/2 keeps the sign of the rule's decision,
+# in float32 too for |decision| > 1e-4 (decisions are clipped to the training range, a few tens at
+# most: p stays within about 0.01 of 1/2).
+MIN_SLOPE = 1e-3
+
+
 def fit_platt(decisions: np.ndarray, labels: np.ndarray, intercept: bool = False) -> tuple[float, float]:
     """(a, b) of p = sigmoid(a d + b) minimising the class-balanced cross-entropy against Platt's
     targets (each class weighs the same, as in the rule's own fit), by Newton steps in float64.
 
     intercept False fixes b = 0 (a temperature: the decision's sign, hence the verdict, is kept).
-    a >= 0: decisions that rank the wrong way get a = 0 (p = 1/2 everywhere, no confidence)."""
+    a >= MIN_SLOPE: held-out decisions that rank the wrong way get the floor, p = 1/2 to within
+    about 0.01 (no confidence) while p >= 1/2 stays the rule's own verdict; a slope of 0 would
+    turn every verdict into "success"."""
     d = np.asarray(decisions, np.float64)
     y = np.asarray(labels, bool)
     if d.size == 0 or y.all() or not y.any():
@@ -203,5 +211,5 @@ def fit_platt(decisions: np.ndarray, labels: np.ndarray, intercept: bool = False
         theta = theta - scale * step
         if np.max(np.abs(scale * step)) < 1e-10:
             break
-    a = max(float(theta[0]), 0.0)
+    a = max(float(theta[0]), MIN_SLOPE)
     return a, float(theta[1]) if intercept else 0.0
