@@ -105,6 +105,20 @@ class LogForwardResult(NamedTuple):
     log_normalizers: Array
 
 
+def log_filter_step(log_predicted: Array, log_like: Array) -> tuple[Array, Array]:
+    """One log-space filter update. (K,) log p(s_t | x_{1:t-1}), (K,) log p(x_t | s_t) ->
+    ((K,) log p(s_t | x_{1:t}), () log p(x_t | x_{1:t-1})); an impossible keyframe (normaliser
+    -inf) leaves the vector unnormalised instead of NaN."""
+    v = log_predicted + log_like
+    c = jax.nn.logsumexp(v)
+    return v - jnp.where(jnp.isfinite(c), c, 0.0), c
+
+
+def log_predict_step(log_filtered: Array, log_transition: Array) -> Array:
+    """(K,) log p(s_t | x_{1:t}), (K, K) log transition -> (K,) log p(s_{t+1} | x_{1:t})."""
+    return jax.nn.logsumexp(log_filtered[:, None] + log_transition, axis=0)
+
+
 def log_forward(log_initial: Array, log_transition: Array, log_likes: Array, length: Array) -> LogForwardResult:
     """Forward filter in log space. Shapes: (K,), (K, K), (T, K), () -> LogForwardResult.
 
@@ -117,18 +131,13 @@ def log_forward(log_initial: Array, log_transition: Array, log_likes: Array, len
     num_steps = log_likes.shape[0]
     valid = _step_mask(length, num_steps)
 
-    def normalize(log_predicted, log_like_t):
-        v = log_predicted + log_like_t
-        c = jax.nn.logsumexp(v)
-        return v - jnp.where(jnp.isfinite(c), c, 0.0), c
-
-    first, c0 = normalize(log_initial, log_likes[0])
+    first, c0 = log_filter_step(log_initial, log_likes[0])
 
     def step(carry, inputs):
         log_pred_prev, log_filtered_prev = carry
         log_like_t, valid_t = inputs
-        log_pred = jax.nn.logsumexp(log_filtered_prev[:, None] + log_transition, axis=0)
-        log_filtered_t, c_t = normalize(log_pred, log_like_t)
+        log_pred = log_predict_step(log_filtered_prev, log_transition)
+        log_filtered_t, c_t = log_filter_step(log_pred, log_like_t)
         log_pred = jnp.where(valid_t, log_pred, log_pred_prev)
         log_filtered_t = jnp.where(valid_t, log_filtered_t, log_filtered_prev)
         c_t = jnp.where(valid_t, c_t, 0.0)

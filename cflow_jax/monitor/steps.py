@@ -9,7 +9,7 @@ whole demos (emissions evaluated for all keyframes at once); a stream
 (``cflow_jax.monitor.stream``) calls it once per keyframe as the robot moves. Both run the
 same arithmetic, so a streamed execution's features equal the offline ones.
 
-The forward step is the one of ``inference.log_forward`` (a log-sum-exp over the previous
+The forward step is the one of ``inference.log_forward`` (``log_filter_step``, ``log_predict_step``) (a log-sum-exp over the previous
 state, so the log terminal probability stays exact in float32 down to any magnitude).
 
 Columns (names of ``monitor.features.FEATURE_SETS``), with c_t = log p(x_t | x_{1:t-1})
@@ -43,6 +43,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from flax import struct
+
+from cflow_jax.inference.sequential import log_filter_step, log_predict_step
 
 Array = jax.Array
 
@@ -81,17 +83,6 @@ class FeatureCarry:
     negative: Any = None
 
 
-def _normalize(log_predicted: Array, log_like: Array) -> tuple[Array, Array]:
-    """(log filtered (K,), log normaliser ()) of one forward step, as ``inference.log_forward``."""
-    v = log_predicted + log_like
-    c = jax.nn.logsumexp(v)
-    return v - jnp.where(jnp.isfinite(c), c, 0.0), c
-
-
-def _predict(log_filtered: Array, log_transition: Array) -> Array:
-    return jax.nn.logsumexp(log_filtered[:, None] + log_transition, axis=0)
-
-
 def init_carry(model, reference) -> FeatureCarry:
     """The state before the first keyframe, for the goal model ``model`` and its Reference (or None)."""
     dtype = model.log_initial.dtype
@@ -111,7 +102,7 @@ def step_columns(model, reference, carry: FeatureCarry, x: Array, log_like: Arra
     Returns (the next carry, {column name: value} for every column this reference allows,
     (K,) the filtered belief log p(s_t | x_{1:t})). Goal columns are left to the caller (they
     need only x)."""
-    log_filtered, c = _normalize(carry.log_predicted, log_like)
+    log_filtered, c = log_filter_step(carry.log_predicted, log_like)
     count = carry.count + 1
     columns = {
         "log_likelihood_per_keyframe": (carry.sum_c + c) / count,
@@ -130,11 +121,11 @@ def step_columns(model, reference, carry: FeatureCarry, x: Array, log_like: Arra
         columns["worst_stretch_deviation"] = min_stretch
     negative = carry.negative
     if negative is not None:
-        neg_filtered, c_neg = _normalize(negative.log_predicted, negative_log_like)
+        neg_filtered, c_neg = log_filter_step(negative.log_predicted, negative_log_like)
         ratio = c - c_neg
         cusum = jnp.maximum(0.0, negative.cusum - ratio)
         negative = NegativeCarry(
-            log_predicted=_predict(neg_filtered, reference.negative.log_transition),
+            log_predicted=log_predict_step(neg_filtered, reference.negative.log_transition),
             sum_ratio=negative.sum_ratio + ratio,
             min_ratio=jnp.minimum(negative.min_ratio, ratio),
             cusum=cusum,
@@ -144,7 +135,7 @@ def step_columns(model, reference, carry: FeatureCarry, x: Array, log_like: Arra
         columns["min_log_likelihood_ratio"] = negative.min_ratio
         columns["log_likelihood_ratio_cusum"] = -negative.max_cusum
     new = FeatureCarry(
-        log_predicted=_predict(log_filtered, model.log_transition), count=count, sum_c=carry.sum_c + c,
+        log_predicted=log_predict_step(log_filtered, model.log_transition), count=count, sum_c=carry.sum_c + c,
         min_c=columns["min_predictive_log_likelihood"], min_z=min_z, last_z=last_z, min_stretch=min_stretch, negative=negative,
     )
     return new, columns, log_filtered

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cflow_jax.inference.sequential import log_filter_step, log_predict_step
 from cflow_jax.model.hmm import emission_log_likes, scoring_model
 from cflow_jax.monitor.alarm import alarm_flags
 from cflow_jax.monitor.classifier import linear_decision
@@ -96,9 +97,8 @@ def _step(params, carries, x, *, feature_set: str, mean_of_folds: bool, position
     if rule["calibration"] is not None:
         features = features - rule["calibration"]
     if mean_of_folds:  # the belief of the monitor's own model, filtered alongside the fold models
-        log_filtered = carries["main"] + emission_log_likes(main, x)
-        log_filtered = log_filtered - jax.nn.logsumexp(log_filtered)
-        main_next = jax.nn.logsumexp(log_filtered[:, None] + main.log_transition, axis=0)
+        log_filtered, _ = log_filter_step(carries["main"], emission_log_likes(main, x))
+        main_next = log_predict_step(log_filtered, main.log_transition)
     else:
         log_filtered, main_next = beliefs[0], carries["main"]
     decision = linear_decision(features, rule["weights"], rule["bias"], rule["mean"], rule["scale"], rule["low"], rule["high"])
