@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cflow_jax.data.demos import Demos, default_float_dtype
+from cflow_jax.data.validation import key_data
 
 __all__ = ["ring_banana", "ring_banana_log_likelihood"]
 
@@ -70,7 +71,7 @@ def ring_banana(key, num_sequences: int, ring_radius: float = 3.0, ring_std: flo
         raise ValueError(f"num_sequences must be an integer >= 1; got {num_sequences!r}")
     if not (ring_radius > 0 and ring_std > 0 and noise > 0):
         raise ValueError("ring_radius, ring_std and noise must be > 0")
-    rng = np.random.default_rng(np.asarray(jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key).tolist())
+    rng = np.random.default_rng(np.asarray(key_data(key)).tolist())
     durations = rng.integers(2, 4, size=(num_sequences, 3))
     t_max = 9
     x = np.zeros((num_sequences, t_max, 2))

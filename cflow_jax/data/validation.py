@@ -23,6 +23,14 @@ def check_int(value, name: str, minimum: int | None = None) -> int:
     return value
 
 
+def key_data(key):
+    """A PRNGKey, raw (uint32 array) or typed, as its raw key data (a jax array)."""
+    import jax
+    import jax.numpy as jnp
+
+    return jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else jnp.asarray(key)
+
+
 def as_key(key, name: str = "key"):
     """A PRNGKey from an int seed (PRNGKey(seed)), a PRNGKey / typed key array, or None (PRNGKey(0))."""
     import jax

@@ -45,6 +45,7 @@ from cflow_jax import inference
 from cflow_jax._utils.fit_compile import fit_jit
 from cflow_jax._utils.side_by_side import map_side_by_side
 from cflow_jax.data.demos import Demos, length_mask
+from cflow_jax.data.validation import key_data
 from cflow_jax.em.loop import em_continue, em_init, em_result, fit_standardizer, initial_model, standardized
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.emissions.flow_capacity import LEVEL_FIELDS, capacity_from_level, level_config
@@ -109,8 +110,7 @@ def data_fingerprint(demos: Demos, *extra) -> str:
 
 def fold_fit_key(config: HMMConfig, demos: Demos, key) -> str:
     """What makes ``cj.fit(config, demos, key)`` the fit it is: the config, the data and the key."""
-    key_data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
-    return data_fingerprint(demos, repr(config), np.asarray(key_data).tolist())
+    return data_fingerprint(demos, repr(config), np.asarray(key_data(key)).tolist())
 
 
 def without_fold_fits(model: HMM) -> HMM:

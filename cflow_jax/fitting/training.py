@@ -24,6 +24,7 @@ from cflow_jax.data.validation import (
     check_num_states,
     demo_groups,
     is_integer,
+    key_data,
     warn_few_demos,
     warn_states_beyond_keyframes,
 )
@@ -103,7 +104,7 @@ def fit(
             if checkpoint_path is None and not freeze and not progress:
                 return _with_key(check_fit_trace(chosen), key)
             config, selection = chosen.config, chosen.info.capacity
-    fit_key = _key_data(key)
+    fit_key = key_data(key)
     if checkpoint_path is None:
         fitted = em.fit_checked(config, demos, key, init_model, freeze, progress)
     else:
@@ -111,14 +112,9 @@ def fit(
     return _with_key(fitted if selection is None else fitted.replace(info=fitted.info.replace(capacity=selection)), fit_key)
 
 
-def _key_data(key):
-    """A PRNGKey (raw or typed) as raw key data."""
-    return jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else jnp.asarray(key)
-
-
 def _with_key(model: HMM, key) -> HMM:
     """The model with the fit's key in its FitInfo, as raw PRNGKey data."""
-    return model.replace(info=model.info.replace(key=_key_data(key)))
+    return model.replace(info=model.info.replace(key=key_data(key)))
 
 
 def fold_fitter(model: HMM, config: HMMConfig, key):
@@ -144,7 +140,7 @@ def _checkpointed_fit(config: HMMConfig, demos: Demos, key, init_model, freeze: 
     Returns (the fitted model, the key data the fit started from: a resumed fit's saved one)."""
     fingerprint = data_fingerprint(demos, freeze)
     state = checkpoint_io.load_fit_state(path, config, fingerprint) if resume and checkpoint_io.exists(path) else None
-    fit_key = _key_data(key)
+    fit_key = key_data(key)
     if state is None:
         model, z = em.starting_model(config, demos, key, init_model)
         state = em._em_init_jit(model, z, jax.random.split(key)[1])
