@@ -161,6 +161,16 @@ def _load_model(path):
         raise SystemExit(f"error: {e}") from None
 
 
+def _load_monitor(path):
+    """The Monitor saved at path (a SystemExit that says what to pass for anything else)."""
+    from cflow_jax.monitor.fitted import Monitor
+
+    monitor = _load_model(path)
+    if not isinstance(monitor, Monitor):
+        raise SystemExit(f"error: {path} holds a {type(monitor).__name__}, not a monitor saved by cflow-jax monitor --save")
+    return monitor
+
+
 def _score(args) -> int:
     from cflow_jax.cli.files import check_checkpoint, read_table
 
@@ -170,11 +180,7 @@ def _score(args) -> int:
     check_checkpoint(args.model or args.monitor, "--model" if args.model else "--monitor")
     monitor = None
     if args.monitor:
-        from cflow_jax.monitor.fitted import Monitor
-
-        monitor = _load_model(args.monitor)
-        if not isinstance(monitor, Monitor):
-            raise SystemExit(f"error: {args.monitor} holds a {type(monitor).__name__}, not a monitor saved by cflow-jax monitor --save")
+        monitor = _load_monitor(args.monitor)
         model = monitor.model
     else:
         model = _load_model(args.model)
@@ -186,22 +192,17 @@ def _score(args) -> int:
 
 
 def _monitor(args) -> int:
+    from cflow_jax.cli.files import check_checkpoint
+
     if args.stream:
         if args.monitor is None:
             raise SystemExit("error: --stream needs --monitor DIR, a monitor saved by cflow-jax monitor --save")
-        from cflow_jax.cli.files import check_checkpoint
-
         check_checkpoint(args.monitor)
         from cflow_jax.cli.stream import run_stream
-        from cflow_jax.monitor.fitted import Monitor
 
-        monitor = _load_model(args.monitor)
-        if not isinstance(monitor, Monitor):
-            raise SystemExit(f"error: {args.monitor} holds a {type(monitor).__name__}, not a monitor saved by cflow-jax monitor --save")
-        return run_stream(monitor)
+        return run_stream(_load_monitor(args.monitor))
     if args.model is None or args.test is None:
         raise SystemExit("error: monitor needs --model MODEL_DIR and --test FILE (or --monitor DIR --stream)")
-    from cflow_jax.cli.files import check_checkpoint
     from cflow_jax.cli.monitor import run_monitor
 
     check_checkpoint(args.model)
