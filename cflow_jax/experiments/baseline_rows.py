@@ -30,6 +30,7 @@ import time
 
 import numpy as np
 
+from cflow_jax.data.validation import as_key
 from cflow_jax.experiments.knn_dtw import fit_knn_dtw
 from cflow_jax.experiments.models import fit_hmmlearn
 from cflow_jax.experiments.monitor_eval import DEFAULT_VARIANT, K_FREE, KNN_VARIANT, Decisions, record_scores, score
@@ -71,13 +72,19 @@ def _fold_fitter(kind: str, model, k: int, folds: list, seed: int):
     """``fit_monitor``'s fold_fitter that hands back the unit's fold models: folds is a list of
     (training positives of the fold, FittedOverK of the fold)."""
 
+    # Without a fold_fitter cj.fit_monitor refits through training.fold_fitter (a capacity
+    # search's fold fits where they match, else cj.fit): the same here.
+    default = None if kind == "hmmlearn" else training.fold_fitter(model, model.config, as_key(seed))
+
     def fit_fold(fold, positives):
         if fold < len(folds) and _same_demos(folds[fold][0], positives):
             refit = folds[fold][1].models[k]
         elif kind == "hmmlearn":
             refit = fit_hmmlearn(positives, k, seed)
+        elif default is not None:
+            refit = default(fold, positives)
         else:
-            refit = training.fit(model.config, positives, key=seed)  # as cj.fit_monitor refits without a fold_fitter
+            refit = training.fit(model.config, positives, key=seed)
         if refit is None:
             raise ValueError(f"the {kind} model of fold {fold} failed to fit")
         return refit
