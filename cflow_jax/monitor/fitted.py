@@ -113,6 +113,15 @@ class Monitor:
         return linear_decision(jnp.asarray(features), self.weights, self.bias, self.feature_mean, self.feature_scale,
                                self.feature_low, self.feature_high)
 
+    def rule_only(self) -> "Monitor":
+        """The monitor's linear rule, probability scaling and alarm levels alone (no models, no
+        info): what a jitted function takes as an argument (info carries static floats, and NaN !=
+        NaN would defeat jit's cache)."""
+        return Monitor(kind=self.kind, weights=self.weights, bias=self.bias, feature_mean=self.feature_mean,
+                       feature_scale=self.feature_scale, feature_low=self.feature_low, feature_high=self.feature_high,
+                       feature_set=self.feature_set, alarm_level=self.alarm_level, alarm_columns=self.alarm_columns,
+                       proba_slope=self.proba_slope, proba_intercept=self.proba_intercept)
+
     def _model_and_demos(self, args):
         if len(args) == 1:
             model, demos = None, args[0]
@@ -158,11 +167,16 @@ class Monitor:
         """Signed score of each demo: (demos) or (model, demos) -> (R,); >= 0 means success."""
         return self.decide(self.scoring_features(*args))
 
-    def probability(self, decisions) -> Array:
-        """p(success) of decision values: sigmoid(proba_slope * d + proba_intercept). (...) -> (...)."""
+    def log_odds(self, decisions) -> Array:
+        """Calibrated log-odds of success of decision values: proba_slope * d + proba_intercept
+        (slope 1 and intercept 0 where none was fitted). (...) -> (...)."""
         slope = 1.0 if self.proba_slope is None else self.proba_slope
         intercept = 0.0 if self.proba_intercept is None else self.proba_intercept
-        return jax.nn.sigmoid(slope * jnp.asarray(decisions) + intercept)
+        return slope * jnp.asarray(decisions) + intercept
+
+    def probability(self, decisions) -> Array:
+        """p(success) of decision values: sigmoid(proba_slope * d + proba_intercept). (...) -> (...)."""
+        return jax.nn.sigmoid(self.log_odds(decisions))
 
     def predict_proba(self, *args) -> Array:
         """Calibrated p(success) of each demo: (demos) or (model, demos) -> (R,).

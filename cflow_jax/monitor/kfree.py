@@ -93,12 +93,7 @@ class KFreeMonitor:
     def member_decisions(self, demos) -> Array:
         """Each member's calibrated log-odds of success, proba_slope * decision + proba_intercept
         (``Monitor.probability``'s argument: one scale for every K). -> (len(num_states), R)."""
-        logits = []
-        for m in self.members:
-            slope = 1.0 if m.proba_slope is None else m.proba_slope
-            intercept = 0.0 if m.proba_intercept is None else m.proba_intercept
-            logits.append(slope * m.decision_function(demos) + intercept)
-        return jnp.stack(logits)
+        return jnp.stack([m.log_odds(m.decision_function(demos)) for m in self.members])
 
     def decision_function(self, demos) -> Array:
         """-> (R,); >= 0 means success. "ensemble": the mean of the members' log-odds; "select":

@@ -130,14 +130,7 @@ def monitor_online(*args) -> OnlineResult:
     else:
         monitor_used = monitor
     features = prefix_scoring_features(monitor_used, demos).astype(monitor.weights.dtype)
-    # Only the linear rule enters the jitted part: info carries static floats (NaN != NaN
-    # would defeat jit's cache) and the models are not needed there.
-    rule = Monitor(kind=monitor.kind, weights=monitor.weights, bias=monitor.bias,
-                   feature_mean=monitor.feature_mean, feature_scale=monitor.feature_scale,
-                   feature_low=monitor.feature_low, feature_high=monitor.feature_high, feature_set=monitor.feature_set,
-                   alarm_level=monitor.alarm_level, alarm_columns=monitor.alarm_columns,
-                   proba_slope=monitor.proba_slope, proba_intercept=monitor.proba_intercept)
-    result = _online(rule, features, demos.lengths, model.num_features)
+    result = _online(monitor.rule_only(), features, demos.lengths, model.num_features)
     if single:
         result = OnlineResult(*(a[0] for a in result))
     return result

@@ -29,8 +29,6 @@ import numpy as np
 
 from cflow_jax.inference.sequential import log_filter_step, log_predict_step
 from cflow_jax.model.hmm import emission_log_likes, scoring_model
-from cflow_jax.monitor.alarm import alarm_flags
-from cflow_jax.monitor.classifier import linear_decision
 from cflow_jax.monitor.features import negative_log_likes, step_function
 from cflow_jax.monitor.steps import init_carry
 
@@ -82,11 +80,11 @@ def _one_scorer(feature_set: str, model, reference, carry, x):
     return step(carry, x, emission_log_likes(model, x), negative_log_likes(reference, x))
 
 
-@partial(jax.jit, static_argnames=("feature_set", "mean_of_folds", "positions", "stacked"))
-def _step(params, carries, x, *, feature_set: str, mean_of_folds: bool, positions: tuple, stacked: bool):
+@partial(jax.jit, static_argnames=("feature_set", "mean_of_folds", "num_features", "stacked"))
+def _step(params, carries, x, *, feature_set: str, mean_of_folds: bool, num_features: int, stacked: bool):
     """One keyframe for every scoring model: -> (carries, (2 + K + F,) [p, alarm, belief, features])
     (one array: one transfer to the host per keyframe)."""
-    models, references, main, rule = params
+    models, references, main, rule, calibration = params
     one = partial(_one_scorer, feature_set)
     if stacked:  # the fold models stacked: one vmapped step
         scorers, rows, beliefs = jax.vmap(one, in_axes=(0, 0, 0, None))(models, references, carries["scorers"], x)
@@ -94,16 +92,15 @@ def _step(params, carries, x, *, feature_set: str, mean_of_folds: bool, position
         outs = [one(m, r, c, x) for m, r, c in zip(models, references, carries["scorers"])]
         scorers, rows, beliefs = [o[0] for o in outs], jnp.stack([o[1] for o in outs]), jnp.stack([o[2] for o in outs])
     features = jnp.mean(rows, axis=0) if mean_of_folds else rows[0]
-    if rule["calibration"] is not None:
-        features = features - rule["calibration"]
+    if calibration is not None:
+        features = features - calibration
     if mean_of_folds:  # the belief of the monitor's own model, filtered alongside the fold models
         log_filtered, _ = log_filter_step(carries["main"], emission_log_likes(main, x))
         main_next = log_predict_step(log_filtered, main.log_transition)
     else:
         log_filtered, main_next = beliefs[0], carries["main"]
-    decision = linear_decision(features, rule["weights"], rule["bias"], rule["mean"], rule["scale"], rule["low"], rule["high"])
-    p = jax.nn.sigmoid(rule["slope"] * decision + rule["intercept"])
-    alarm = alarm_flags(features, positions, rule["alarm_level"])
+    p = rule.probability(rule.decide(features))
+    alarm = rule.alarm(features, num_features)
     out = jnp.concatenate([jnp.stack([p, alarm.astype(p.dtype)]), jnp.exp(log_filtered).astype(p.dtype), features.astype(p.dtype)])
     return {"scorers": scorers, "main": main_next}, out
 
@@ -118,22 +115,15 @@ class MonitorStream:
         self.num_features = monitor.model.num_features
         self.num_states = monitor.model.num_states
         models, references = _scorers(monitor)
-        dtype = monitor.weights.dtype
-        slope = 1.0 if monitor.proba_slope is None else monitor.proba_slope
-        intercept = 0.0 if monitor.proba_intercept is None else monitor.proba_intercept
-        rule = {"weights": monitor.weights, "bias": monitor.bias, "mean": monitor.feature_mean, "scale": monitor.feature_scale,
-                "low": monitor.feature_low, "high": monitor.feature_high, "calibration": monitor.calibration,
-                "slope": jnp.asarray(slope, dtype), "intercept": jnp.asarray(intercept, dtype),
-                "alarm_level": jnp.zeros(0, dtype) if monitor.alarm_level is None else jnp.asarray(monitor.alarm_level, dtype)}
         starts = [init_carry(m, r) for m, r in zip(models, references)]
         stacked = [_stack(models), _stack(references), _stack(starts)]
         if len(models) > 1 and all(t is not None for t in stacked):
             models, references, starts = stacked
         else:
             stacked = None
-        self._params = (models, references, scoring_model(monitor.model), rule)
+        self._params = (models, references, scoring_model(monitor.model), monitor.rule_only(), monitor.calibration)
         self._static = dict(feature_set=monitor.feature_set, mean_of_folds=monitor.predict_with == "folds",
-                            positions=monitor.alarm_positions(self.num_features), stacked=stacked is not None)
+                            num_features=self.num_features, stacked=stacked is not None)
         self._fingerprint = monitor_fingerprint(monitor)
         self._start = {"scorers": starts, "main": monitor.model.log_initial}
         self.reset()
