@@ -248,12 +248,15 @@ def _held_out_curve(base: HMMConfig, key, state_mask, host: Demos, folds: np.nda
     return scores, fitted, refits
 
 
-def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, strategy: str | None = None, shared: dict | None = None):
+def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, strategy: str | None = None, shared: dict | None = None,
+           keep_fold_fits: bool = True):
     """Held-out scores of the levels (in order, until ``capacity_patience`` levels in a row do
     not improve), then the all-demos fit of the best.
 
     config: a flow config (capacity="auto"); demos: the training Demos; state_mask: (K,) bool;
-    folds: (R,) ``demo_folds``; shared: ``shared_data(demos)`` if already built. Returns (model
+    folds: (R,) ``demo_folds``; shared: ``shared_data(demos)`` if already built; keep_fold_fits:
+    keep the chosen level's fold models in info.capacity.fold_fits (False: a caller that drops
+    them anyway, e.g. a sweep member, skips their keys). Returns (model
     with capacity="fixed" at the chosen level and info.capacity set, its per-sequence training
     log-likelihoods (R,) in data units).
     """
@@ -287,7 +290,7 @@ def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, 
     else:
         model, train_ll = _member_jit(base, key, state_mask, *_fold_member(host, np.ones(len(folds), bool), levels[chosen], dtype), shared)
     fold_fits = None
-    if fold_models is not None and fold_members_are_fits(config):
+    if keep_fold_fits and fold_models is not None and fold_members_are_fits(config):
         trains = [host[np.flatnonzero(folds != f)] for f in range(num_folds)]
         fold_fits = FoldFits(
             models=tuple(m.replace(config=chosen_config) for m in fold_models),

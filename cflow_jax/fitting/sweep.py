@@ -232,8 +232,8 @@ def _auto_capacity_sweep(config: HMMConfig, demos: Demos, num_states, seeds, hel
     def members_of(k):
         out = []
         for seed in seeds:
-            model, train_ll = capacity.search(config.replace(num_states=k), demos, jax.random.PRNGKey(int(seed)), np.ones(k, bool), folds, shared=shared)
-            model = capacity.without_fold_fits(model)
+            model, train_ll = capacity.search(config.replace(num_states=k), demos, jax.random.PRNGKey(int(seed)), np.ones(k, bool), folds,
+                                              shared=shared, keep_fold_fits=False)  # members keep no fold fits
             held = None if held_out is None else mean_log_likelihood_jit(model, held_x, held_out.lengths)
             out.append(jax.device_get((pad_states(model, config.num_states).replace(config=config), jnp.mean(train_ll), held)))
             if bar is not None:
