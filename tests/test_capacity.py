@@ -217,3 +217,35 @@ def test_a_monitor_of_the_searched_folds_uses_the_fold_fits_and_equals_refitting
     # Another key refits every fold.
     cj.fit_monitor(model, pos, neg, **{**kwargs, "key": jax.random.PRNGKey(2)})
     assert len(fits) == 4
+
+
+@pytest.mark.filterwarnings("ignore::cflow_jax.FewDemonstrationsWarning")  # a fold's negatives are one sequence
+def test_a_contrast_monitors_near_miss_models_are_fits_run_on_the_searchs_program(x64, rng, monkeypatch):
+    """The near-miss models of the chosen level (all negatives, and each fold's) are members of the
+    search's compiled program (fewer, shorter negatives padded to the positives' batch: no
+    compilation) and equal ``cj.fit`` of that level on those negatives."""
+    from cflow_jax.fitting import subset_fits
+    from cflow_jax.model.hmm import scoring_model
+
+    pos = cj.Demos.from_sequences(shapes_hmm(rng, 4))
+    # fewer and shorter negatives than positives: padded into the positives' batch shape
+    neg = cj.Demos.from_sequences([s[:0:-1] + rng.normal(scale=0.5, size=(len(s) - 1, 2)) for s in pos.to_sequences()[:3]])
+    assert len(neg) < len(pos) and neg.x.shape[1] < pos.x.shape[1]
+    pos_ids, neg_ids = np.array([0, 0, 1, 1]), np.array([0, 1, 0])
+    model = cj.fit(cj.CFlowHMMConfig(num_states=3, capacity_levels=LEVELS, **AUTO), pos, key=jax.random.PRNGKey(1), groups=pos_ids)
+    assert subset_fits.runs_as_members(model.config)
+    compiled = capacity._member_jit._cache_size()
+    fits = []
+    real_fit = training.fit
+    monkeypatch.setattr(training, "fit", lambda *a, **k: fits.append(a) or real_fit(*a, **k))
+    mon = cj.fit_monitor(model, pos, neg, groups=(pos_ids, neg_ids), key=jax.random.PRNGKey(1), feature_set="contrast")
+    assert not fits and capacity._member_jit._cache_size() == compiled  # no cj.fit, no new program
+    monkeypatch.undo()
+    negatives = [mon.reference.negative] + [r.negative for r in mon.fold_reference]
+    subsets = [np.ones(3, bool), neg_ids != 0, neg_ids != 1]
+    for got, subset in zip(negatives, subsets):
+        want = scoring_model(cj.fit(model.config, neg[np.flatnonzero(subset)], key=jax.random.PRNGKey(1)))
+        assert got.config == want.config
+        np.testing.assert_allclose(np.asarray(cj.log_likelihood(got, neg)), np.asarray(cj.log_likelihood(want, neg)), rtol=1e-7)
+    with pytest.raises(ValueError, match="non-empty"):
+        subset_fits.fit_subsets(model.config, neg, [np.zeros(3, bool)], 0)

@@ -32,6 +32,7 @@ warning says so.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import warnings
@@ -54,8 +55,8 @@ from cflow_jax.model.hmm import HMM, emission_log_likes
 Array = jax.Array
 
 __all__ = [
-    "CapacitySelection", "FoldFits", "data_fingerprint", "demo_folds", "fit_auto_capacity", "fold_fit_key", "fold_members_are_fits",
-    "search", "without_fold_fits",
+    "CapacitySelection", "FoldFits", "data_fingerprint", "demo_folds", "fit_auto_capacity", "fit_members", "fold_fit_key",
+    "fold_member", "fold_members_are_fits", "member_config", "search", "without_fold_fits",
 ]
 
 
@@ -173,6 +174,14 @@ def _member(config: HMMConfig, key, state_mask, weights, level, shift, scale, sh
 _member_jit = fit_jit(_member, static_argnums=0)
 
 
+def member_config(config: HMMConfig) -> HMMConfig:
+    """The member program's static config: ``config`` with capacity="fixed" and the level fields at
+    their defaults. The level is a traced argument, so every level of a config (the search's, and
+    a chosen level's later fits, ``fit_subsets``) runs one compiled program."""
+    defaults = {f.name: f.default for f in dataclasses.fields(config) if f.name in LEVEL_FIELDS}
+    return config.replace(capacity="fixed", **defaults)
+
+
 @functools.lru_cache(maxsize=None)
 def _vmapped(config: HMMConfig):
     """jit(vmap(_member)) over (weights, level, shift, scale) members, one compiled program per config."""
@@ -193,10 +202,10 @@ def default_strategy() -> str:
 
 def shared_data(demos: Demos) -> dict:
     """The raw padded batch every member shares (each standardises it with its own shift and scale)."""
-    return {"x": jnp.asarray(demos.x), "lengths": demos.lengths}
+    return {"x": jnp.asarray(demos.x), "lengths": jnp.asarray(demos.lengths)}
 
 
-def _fit_members(base: HMMConfig, key, state_mask, members: list, shared: dict, strategy: str, compiled: bool) -> list:
+def fit_members(base: HMMConfig, key, state_mask, members: list, shared: dict, strategy: str, compiled: bool) -> list:
     """[(model, (R,) log p(x))] of members [(weights, level, shift, scale)]; compiled: the
     member program has run before (so no call needs to run alone to compile it)."""
     if strategy == "vmap":
@@ -207,7 +216,7 @@ def _fit_members(base: HMMConfig, key, state_mask, members: list, shared: dict, 
     return map_side_by_side(lambda m: jax.block_until_ready(_member_jit(base, key, state_mask, *m, shared)), members, first_alone=not compiled)
 
 
-def _fold_member(host: Demos, train: np.ndarray, level, dtype) -> tuple:
+def fold_member(host: Demos, train: np.ndarray, level, dtype) -> tuple:
     """(weights, level, shift, scale) of the member fitted on the sequences ``train`` (R,) bool;
     host: the demos as numpy arrays (no device op per fold)."""
     shift, scale = fit_standardizer(host[np.flatnonzero(train)])
@@ -230,12 +239,12 @@ def _held_out_curve(base: HMMConfig, key, state_mask, host: Demos, folds: np.nda
     fitted, refits = {}, {}
     best, stale = -np.inf, 0
     for i, level in enumerate(levels):
-        members = [_fold_member(host, folds != f, level, dtype) for f in range(num_folds)]
+        members = [fold_member(host, folds != f, level, dtype) for f in range(num_folds)]
         leader = int(np.nanargmax(scores)) if np.isfinite(best) else None
         spare = leader is not None and leader not in refits
         if spare:
-            members.append(_fold_member(host, np.ones(len(folds), bool), levels[leader], dtype))
-        out = _fit_members(base, key, state_mask, members, shared, strategy, compiled=i > 0)
+            members.append(fold_member(host, np.ones(len(folds), bool), levels[leader], dtype))
+        out = fit_members(base, key, state_mask, members, shared, strategy, compiled=i > 0)
         if spare:
             refits[leader] = out.pop()
         fitted[i] = out
@@ -265,7 +274,7 @@ def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, 
         raise ValueError(f"strategy must be 'vmap' or 'loop'; got {strategy!r}")
     shared = shared_data(demos) if shared is None else shared
     host = Demos(x=np.asarray(demos.x), lengths=np.asarray(demos.lengths))
-    base = config.replace(capacity="fixed")
+    base = member_config(config)
     dtype = shared["x"].dtype
     num_folds = int(folds.max()) + 1
     state_mask = jnp.asarray(state_mask)
@@ -284,11 +293,11 @@ def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, 
         scores, fitted, refits = _held_out_curve(base, key, state_mask, host, folds, levels, shared, strategy, config.capacity_patience)
         chosen = int(np.argmax(np.where(np.isnan(scores), -np.inf, scores)))
         fold_models = [m for m, _ in fitted[chosen]]
-    chosen_config = base.replace(**level_config(base, levels[chosen]))
+    chosen_config = config.replace(capacity="fixed", **level_config(config, levels[chosen]))
     if chosen in refits:
         model, train_ll = refits[chosen]
     else:
-        model, train_ll = _member_jit(base, key, state_mask, *_fold_member(host, np.ones(len(folds), bool), levels[chosen], dtype), shared)
+        model, train_ll = _member_jit(base, key, state_mask, *fold_member(host, np.ones(len(folds), bool), levels[chosen], dtype), shared)
     fold_fits = None
     if keep_fold_fits and fold_models is not None and fold_members_are_fits(config):
         trains = [host[np.flatnonzero(folds != f)] for f in range(num_folds)]
@@ -315,3 +324,4 @@ def fit_auto_capacity(config: HMMConfig, demos: Demos, key, groups=None, strateg
     folds = demo_folds(len(demos), groups, config.capacity_folds)
     model, _ = search(config, demos, key, np.ones(config.num_states, bool), folds, strategy)
     return model
+

@@ -14,10 +14,10 @@ from typing import NamedTuple
 import numpy as np
 
 from cflow_jax.data.validation import as_demos
-from cflow_jax.fitting import training
+from cflow_jax.fitting import subset_fits, training
 from cflow_jax.monitor.features import fit_reference, needs_negative, numpy_features
 
-__all__ = ["CrossFit", "assign_folds", "check_ids", "cross_fit", "fit_negative_model", "fold_assignment", "groups_from_ids",
+__all__ = ["CrossFit", "assign_folds", "check_ids", "cross_fit", "fit_negative_models", "fold_assignment", "groups_from_ids",
            "resolve_groups"]
 
 
@@ -127,20 +127,40 @@ def assign_folds(pos_ids: np.ndarray, neg_ids: np.ndarray, num_folds: int | None
     return pos_fold, neg_fold
 
 
-def fit_negative_model(config, negatives, key):
-    """The negative model of a "contrast" monitor: a model of ``config`` fitted on the negatives
-    (``cj.fit``; a flow's config is the capacity level its goal model chose)."""
+def fit_negative_models(config, negatives, neg_fold: np.ndarray | None, num_folds: int, key, pad_to: tuple | None = None):
+    """The negative models of a "contrast" monitor: models of ``config`` fitted on the negatives
+    (``cj.fit``; a flow's config is the capacity level its goal model chose). neg_fold: (R_neg,)
+    every negative's fold (``assign_folds`` with fold_unmatched=True), or None (no cross-fitting);
+    num_folds: the number of folds (of the positives: a fold may hold out no negative).
+    Returns (the model of every negative, (F,) tuple of the models of the negatives outside each
+    fold, or None). A fixed config's models are fitted together (``fitting.subset_fits``, the
+    negatives padded to ``pad_to``, the positives' batch shape, where they fit in it); a
+    config that chooses its capacity is left to the folds (``cross_fit`` fits each fold's with
+    the level its fold model chose)."""
+    subsets = [np.ones(len(negatives), bool)]
+    if neg_fold is not None and not config.chooses_capacity:
+        subsets += [neg_fold != f for f in range(num_folds)]
+    for f, s in enumerate(subsets[1:]):
+        if not s.any():
+            raise ValueError(f"cross-fitting: refitting without fold {f} failed: {_NO_NEGATIVES}")
     if len(negatives) == 0:
-        raise ValueError("the negative model needs training negatives: every negative is held out by this fold "
-                         "(give negatives from two or more demonstrations)")
-    return training.fit(config, negatives, key)
+        raise ValueError(_NO_NEGATIVES)
+    models = subset_fits.fit_subsets(config, negatives, subsets, key, pad_to=pad_to)
+    return models[0], (tuple(models[1:]) if len(models) > 1 else None)
 
 
-def cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, feature_set: str, fit_fold=None) -> CrossFit:
+_NO_NEGATIVES = ("the negative model needs training negatives: every negative is held out by this fold "
+                 "(give negatives from two or more demonstrations)")
+
+
+def cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, feature_set: str, fit_fold=None,
+              negative_models=None) -> CrossFit:
     """Refits one model per fold and scores the held-out sequences with it.
 
     fit_fold: optional (fold index, training positives) -> model, in place of
     ``training.fit(config, train, key)`` (``cj.fit``) (e.g. one member of a sweep over the fold's positives).
+    negative_models: a "contrast" set's per-fold negative models (``fit_negative_models``), or
+    None to fit each fold's with its fold model's config.
     """
     contrast = needs_negative(feature_set)
     pos_fold, neg_fold = assign_folds(pos_ids, neg_ids, num_folds, fold_unmatched=contrast)
@@ -154,7 +174,9 @@ def cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, fe
         train = positives[np.flatnonzero(in_train)]
         try:
             refit = training.fit(config, train, key) if fit_fold is None else fit_fold(fold, train)
-            negative = fit_negative_model(refit.config, negatives[np.flatnonzero(neg_fold != fold)], key) if contrast else None
+            negative = None
+            if contrast:
+                negative = negative_models[fold] if negative_models is not None else _fold_negative(refit.config, negatives, neg_fold != fold, key)
         except ValueError as e:
             raise ValueError(f"cross-fitting: refitting without fold {fold} failed: {e}") from e
         reference = fit_reference(refit, train, feature_set, negative_model=negative)
@@ -169,6 +191,12 @@ def cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, fe
         references.append(reference)
         train_folds.append(in_train)
     return CrossFit(pos_f, neg_f, pos_fold, neg_fold, tuple(models), tuple(references), tuple(train_folds))
+
+
+def _fold_negative(config, negatives, subset: np.ndarray, key):
+    if not subset.any():
+        raise ValueError(_NO_NEGATIVES)
+    return training.fit(config, negatives[np.flatnonzero(subset)], key)
 
 
 def calibration_shift(model, reference, positives, cf: CrossFit, feature_set: str) -> np.ndarray:

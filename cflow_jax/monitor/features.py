@@ -243,7 +243,7 @@ def fit_reference(model: HMM, positives, feature_set: str, negative_model: HMM |
     """The Reference a feature set needs, fitted on positives (None for "thesis").
 
     negative_model: the set's negative model (required by "contrast"; fitted by the caller on
-    the negatives, ``cflow_jax.monitor.crossfit.fit_negative_model``)."""
+    the negatives, ``cflow_jax.monitor.crossfit.fit_negative_models``)."""
     if not needs_reference(check_feature_set(feature_set)):
         return None
     if needs_negative(feature_set):
