@@ -1,15 +1,51 @@
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # cflow_jax turns on jax's persistent compilation cache (default ~/.cache/cflow_jax/xla). The
-# suite turns it off unless CFLOW_JAX_CACHE_DIR is set: nothing is written to the user's cache
-# and a run on a clean machine is what CI sees. The cache's own tests (test_compile_cache.py)
-# run it in subprocesses with their own directories.
-os.environ.setdefault("CFLOW_JAX_CACHE_DIR", "off")
+# suite gives it a fresh, empty directory of its own unless CFLOW_JAX_CACHE_DIR is set: the
+# controller makes it, the xdist workers and every subprocess they start (command line,
+# notebooks) inherit it, and it is removed at the end. So a run starts cold, as on a clean
+# machine, nothing is written to the user's cache, and a program compiled by one process is
+# not compiled again by another. The cache's own tests (test_compile_cache.py) run it in
+# subprocesses with their own directories.
+_SUITE_CACHE = None
+if "CFLOW_JAX_CACHE_DIR" not in os.environ:
+    _SUITE_CACHE = os.environ["CFLOW_JAX_CACHE_DIR"] = tempfile.mkdtemp(prefix="cflow_jax_suite_xla_")
+# The tests in this process are bound by compilation (hundreds of small programs, most run a
+# few times): XLA's CPU backend compiles them without LLVM's optimisation passes (measured:
+# about a fifth less CPU time). Results can differ from XLA's defaults in the last bits (LLVM
+# may contract and reorder floating-point operations), so a test compares what it computes in
+# one setting; every test also passes with XLA's defaults (CFLOW_JAX_TEST_XLA_DEFAULTS=1 make
+# test). The end-to-end runs in subprocesses (the README's examples, the notebooks, which are
+# compared with outputs committed from a user's run) run as a user runs them, with the user's
+# XLA_FLAGS (``users_env``): they run long flow fits, which unoptimised code makes up to twice
+# as slow.
+_USER_FLAGS_VAR = "_CFLOW_JAX_TEST_USER_XLA_FLAGS"
+if _USER_FLAGS_VAR not in os.environ:  # the controller; its xdist workers inherit it
+    os.environ[_USER_FLAGS_VAR] = os.environ.get("XLA_FLAGS", "")
+    if os.environ.get("CFLOW_JAX_TEST_XLA_DEFAULTS", "") not in ("1", "true", "yes"):
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_backend_optimization_level" not in flags:
+            os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
 
 import jax
 import numpy as np
 import pytest
+
+
+def users_env(**extra) -> dict:
+    """This process' environment with the user's XLA_FLAGS (and ``extra``), for a subprocess that
+    runs as a user runs it."""
+    env = {**os.environ, **extra}
+    env["XLA_FLAGS"] = os.environ[_USER_FLAGS_VAR]
+    return env
+
+
+def pytest_unconfigure(config):
+    if _SUITE_CACHE is not None and not hasattr(config, "workerinput"):  # the controller (or a run without xdist)
+        shutil.rmtree(_SUITE_CACHE, ignore_errors=True)
 
 
 @pytest.fixture

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from cflow_jax.monitor.one_model import DEFAULT_CROSS_FIT_SET
 from cflow_jax.experiments import transfer
 from cflow_jax.cli import main
 from cflow_jax.monitor.defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET

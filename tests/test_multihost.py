@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 
 WORKER = textwrap.dedent(
@@ -29,20 +30,35 @@ WORKER = textwrap.dedent(
                                    m_step_steps=5, capacity="fixed"),
     }
 
-    def diff(a, b):
-        a, b = np.asarray(a, float), np.asarray(b, float)
-        assert a.shape == b.shape and np.array_equal(np.isnan(a), np.isnan(b))
-        return 0.0 if np.all(np.isnan(a)) else float(np.nanmax(np.abs(a - b)))
-
-    out = {"process": jax.process_index()}
+    process = jax.process_index()
     for name, cfg in configs.items():
         kw = dict(num_states=[2, 3], seeds=[0, 1, 2])  # 6 members over 4 devices: padded to 8
         hosts = cj.sweep(cfg, seqs, devices=jax.devices(), **kw)
-        alone = cj.sweep(cfg, seqs, **kw)
-        out[name] = max(diff(a, b) for a, b in zip(jax.tree_util.tree_leaves(alone), jax.tree_util.tree_leaves(hosts)))
-    print(json.dumps(out))
+        np.savez(f"{sys.argv[3]}/hosts_{process}_{name}.npz", *map(np.asarray, jax.tree_util.tree_leaves(hosts)))
+        if process == 0:  # the single-process sweep, once
+            alone = cj.sweep(cfg, seqs, **kw)
+            np.savez(f"{sys.argv[3]}/alone_{name}.npz", *map(np.asarray, jax.tree_util.tree_leaves(alone)))
+    print(json.dumps({"process": process}))
     """
 )
+
+
+def _leaves(path):
+    with np.load(path) as f:
+        return [f[f"arr_{i}"] for i in range(len(f.files))]
+
+
+def _max_diff(alone, hosts) -> float:
+    assert len(alone) == len(hosts)
+    worst = 0.0
+    for a, b in zip(alone, hosts):
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        assert a.shape == b.shape and np.array_equal(np.isnan(a), np.isnan(b))
+        finite = np.isfinite(a)  # NaN in the same places (padded state slots), -inf the same
+        np.testing.assert_array_equal(a[~finite], b[~finite])
+        if finite.any():
+            worst = max(worst, float(np.max(np.abs(a[finite] - b[finite]))))
+    return worst
 
 
 def _free_port() -> int:
@@ -52,11 +68,11 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
-def test_two_processes_get_the_single_process_sweep():
+def test_two_processes_get_the_single_process_sweep(tmp_path):
     port = _free_port()
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip(), JAX_PLATFORMS="cpu")
     procs = [
-        subprocess.Popen([sys.executable, "-c", WORKER, str(i), str(port)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        subprocess.Popen([sys.executable, "-c", WORKER, str(i), str(port), str(tmp_path)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         for i in range(2)
     ]
     results = []
@@ -65,5 +81,7 @@ def test_two_processes_get_the_single_process_sweep():
         assert p.returncode == 0, err[-3000:]
         results.append(json.loads(out.strip().splitlines()[-1]))
     assert sorted(r["process"] for r in results) == [0, 1]
-    for r in results:
-        assert r["gaussian"] < 1e-9 and r["cflow"] < 1e-9, r
+    for name in ("gaussian", "cflow"):
+        alone = _leaves(tmp_path / f"alone_{name}.npz")
+        for process in (0, 1):
+            assert _max_diff(alone, _leaves(tmp_path / f"hosts_{process}_{name}.npz")) < 1e-9, (name, process)

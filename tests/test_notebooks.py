@@ -114,6 +114,9 @@ def test_notebook_reproduces_its_committed_outputs(path: Path, record_property, 
     # not rewrite their images (only the writer below does, when asked).
     monkeypatch.setenv("JAX_PLATFORMS", os.environ.get("JAX_PLATFORMS", "cpu"))
     monkeypatch.delenv("CFLOW_JAX_WRITE_IMAGES", raising=False)
+    from conftest import users_env  # here: running this file as a script must not import conftest
+
+    monkeypatch.setenv("XLA_FLAGS", users_env()["XLA_FLAGS"])  # a notebook runs as a user runs it
     for name in ("JUPYTER_PREFER_ENV_PATH", "PYTHONPATH"):  # execute() sets them for the kernel
         monkeypatch.setenv(name, os.environ.get(name, ""))
     committed = nbformat.read(path, as_version=4)

@@ -1,7 +1,6 @@
 """The README is a short guide whose own-data example runs as written, and the API tour of the
 docs runs as written; both twice in a fresh directory, with the same output each time."""
 
-import os
 import re
 import subprocess
 import sys
@@ -9,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import users_env
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -31,7 +31,7 @@ def _run_twice(script: str, tmp_path: Path) -> list[str]:
     path = tmp_path / "example.py"
     path.write_text(script)
     # The compilation cache on, as a user has it by default (own directory): the second run loads its programs.
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "CFLOW_JAX_CACHE_DIR": str(tmp_path / "xla")}
+    env = users_env(PYTHONPATH=str(ROOT), CFLOW_JAX_CACHE_DIR=str(tmp_path / "xla"))
     printed = []
     for _ in range(2):
         proc = subprocess.run([sys.executable, str(path)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)

@@ -216,7 +216,7 @@ def test_sharded_sweep_equals_single_device():
     # A subprocess, not chex.set_n_cpu_devices: that flag must be set before jax initialises its
     # backends, which the first test of this worker has long done; forcing 4 devices for the whole
     # suite would change every other test's default device layout.
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4".strip(), JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
