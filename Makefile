@@ -21,7 +21,7 @@ demo: $(STAMP)
 	$(BIN)/python -m cflow_jax.cli experiment monitoring --out results/monitoring --resume
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 -q
+	$(BIN)/python -m pytest -n 2 --dist worksteal -q --durations=15
 
 # The documentation site, built strictly (a warning fails it): docs/_build/html/index.html.
 DOCS_STAMP := $(VENV)/.installed-docs

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
+from conftest import in_users_process
 from cflow_jax.experiments import transfer
 from cflow_jax.cli import main
 from cflow_jax.monitor.defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
@@ -461,6 +462,8 @@ def _target_only_f1(train_s, train_nm, test_f1, feature_set):
     return test_f1(mon)
 
 
+@pytest.mark.slow
+@in_users_process  # every flow row of the transfer table: long fits
 def test_experiment_transfer_tiny(tmp_path, capsys):
     out = tmp_path / "tr"
     args = ["experiment", "transfer", "--pairs", "JShape:JShape_2", "--num-states", "3", "--repeats", "1", "--target-demos", "1", "--out", str(out)]
