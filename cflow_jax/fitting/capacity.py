@@ -324,4 +324,3 @@ def fit_auto_capacity(config: HMMConfig, demos: Demos, key, groups=None, strateg
     folds = demo_folds(len(demos), groups, config.capacity_folds)
     model, _ = search(config, demos, key, np.ones(config.num_states, bool), folds, strategy)
     return model
-
