@@ -127,11 +127,12 @@ def assign_folds(pos_ids: np.ndarray, neg_ids: np.ndarray, num_folds: int | None
     return pos_fold, neg_fold
 
 
-def fit_negative_models(config, negatives, neg_fold: np.ndarray | None, num_folds: int, key, pad_to: tuple | None = None):
+def fit_negative_models(config, negatives, pos_fold: np.ndarray | None, neg_fold: np.ndarray | None, key,
+                        pad_to: tuple | None = None):
     """The negative models of a "contrast" monitor: models of ``config`` fitted on the negatives
-    (``cj.fit``; a flow's config is the capacity level its goal model chose). neg_fold: (R_neg,)
-    every negative's fold (``assign_folds`` with fold_unmatched=True), or None (no cross-fitting);
-    num_folds: the number of folds (of the positives: a fold may hold out no negative).
+    (``cj.fit``; a flow's config is the capacity level its goal model chose). pos_fold, neg_fold:
+    (R_pos,), (R_neg,) every sequence's fold (``assign_folds`` with fold_unmatched=True; the
+    positives' folds are the folds, some may hold out no negative), or None (no cross-fitting).
     Returns (the model of every negative, (F,) tuple of the models of the negatives outside each
     fold, or None). A fixed config's models are fitted together (``fitting.subset_fits``, the
     negatives padded to ``pad_to``, the positives' batch shape, where they fit in it); a
@@ -139,7 +140,7 @@ def fit_negative_models(config, negatives, neg_fold: np.ndarray | None, num_fold
     the level its fold model chose)."""
     subsets = [np.ones(len(negatives), bool)]
     if neg_fold is not None and not config.chooses_capacity:
-        subsets += [neg_fold != f for f in range(num_folds)]
+        subsets += [neg_fold != f for f in range(int(pos_fold.max()) + 1)]
     for f, s in enumerate(subsets[1:]):
         if not s.any():
             raise ValueError(f"cross-fitting: refitting without fold {f} failed: {_NO_NEGATIVES}")
@@ -153,17 +154,18 @@ _NO_NEGATIVES = ("the negative model needs training negatives: every negative is
                  "(give negatives from two or more demonstrations)")
 
 
-def cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, feature_set: str, fit_fold=None,
+def cross_fit(positives, negatives, pos_fold: np.ndarray, neg_fold: np.ndarray, key, config, feature_set: str, fit_fold=None,
               negative_models=None) -> CrossFit:
     """Refits one model per fold and scores the held-out sequences with it.
 
+    pos_fold, neg_fold: (R_pos,), (R_neg,) every sequence's fold (``assign_folds``; with a
+    "contrast" set fold_unmatched=True, so that every negative is scored out of fold).
     fit_fold: optional (fold index, training positives) -> model, in place of
     ``training.fit(config, train, key)`` (``cj.fit``) (e.g. one member of a sweep over the fold's positives).
     negative_models: a "contrast" set's per-fold negative models (``fit_negative_models``), or
     None to fit each fold's with its fold model's config.
     """
     contrast = needs_negative(feature_set)
-    pos_fold, neg_fold = assign_folds(pos_ids, neg_ids, num_folds, fold_unmatched=contrast)
     num_folds = int(pos_fold.max()) + 1
     pos_f = neg_f = None
     models, references, train_folds = [], [], []

@@ -179,14 +179,14 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
     config = model.config if refit_config is None else refit_config
     if not cross_fit and num_folds is not None:
         raise ValueError("num_folds is only used with cross_fit=True")
+    pos_fold = neg_fold = None
+    if cross_fit:  # a negative model is trained on negatives: every one is held out by a fold
+        pos_ids, neg_ids = crossfit.resolve_groups(groups, len(positives), len(negatives), reversed_mode)
+        pos_fold, neg_fold = crossfit.assign_folds(pos_ids, neg_ids, num_folds, fold_unmatched=needs_negative(computed))
     negative_model = fold_negatives = None
     if needs_negative(computed):
-        pos_fold = neg_fold = None
-        if cross_fit:
-            pos_ids, neg_ids = crossfit.resolve_groups(groups, len(positives), len(negatives), reversed_mode)
-            pos_fold, neg_fold = crossfit.assign_folds(pos_ids, neg_ids, num_folds, fold_unmatched=True)
-        negative_model, fold_negatives = crossfit.fit_negative_models(
-            config, negatives, neg_fold, 0 if pos_fold is None else int(pos_fold.max()) + 1, key, pad_to=positives.x.shape[:2])
+        negative_model, fold_negatives = crossfit.fit_negative_models(config, negatives, pos_fold, neg_fold, key,
+                                                                      pad_to=positives.x.shape[:2])
     reference = fit_reference(model, positives, computed, negative_model=negative_model)
     extra = {}
     if not cross_fit:
@@ -195,10 +195,9 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         folds = np.full(len(positives) + len(negatives), -1)
         num_refits = 0
     else:
-        pos_ids, neg_ids = crossfit.resolve_groups(groups, len(positives), len(negatives), reversed_mode)
         if fold_fitter is None:  # a capacity search's fold models of the same folds, config and key
             fold_fitter = training.fold_fitter(model, config, key)
-        cf = crossfit.cross_fit(positives, negatives, pos_ids, neg_ids, num_folds, key, config, computed, fold_fitter, fold_negatives)
+        cf = crossfit.cross_fit(positives, negatives, pos_fold, neg_fold, key, config, computed, fold_fitter, fold_negatives)
         pos_f, neg_f = cf.pos_features, cf.neg_features
         extra = dict(predict_with=predict_with, fold_models=cf.models, fold_reference=cf.reference)
         shift = None
