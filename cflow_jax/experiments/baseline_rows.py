@@ -72,19 +72,16 @@ def _fold_fitter(kind: str, model, k: int, folds: list, seed: int):
     """``fit_monitor``'s fold_fitter that hands back the unit's fold models: folds is a list of
     (training positives of the fold, FittedOverK of the fold)."""
 
-    # Without a fold_fitter cj.fit_monitor refits through training.fold_fitter (a capacity
-    # search's fold fits where they match, else cj.fit): the same here.
-    default = None if kind == "hmmlearn" else training.fold_fitter(model, model.config, as_key(seed))
+    if kind == "hmmlearn":
+        refit_fold = lambda fold, positives: fit_hmmlearn(positives, k, seed)
+    else:  # as cj.fit_monitor refits without a fold_fitter: a capacity search's fold fits where they match, else cj.fit
+        refit_fold = training.fold_fitter(model, model.config, as_key(seed)) or (lambda fold, positives: training.fit(model.config, positives, key=seed))
 
     def fit_fold(fold, positives):
         if fold < len(folds) and _same_demos(folds[fold][0], positives):
             refit = folds[fold][1].models[k]
-        elif kind == "hmmlearn":
-            refit = fit_hmmlearn(positives, k, seed)
-        elif default is not None:
-            refit = default(fold, positives)
         else:
-            refit = training.fit(model.config, positives, key=seed)
+            refit = refit_fold(fold, positives)
         if refit is None:
             raise ValueError(f"the {kind} model of fold {fold} failed to fit")
         return refit

@@ -9,8 +9,9 @@ whole demos (emissions evaluated for all keyframes at once); a stream
 (``cflow_jax.monitor.stream``) calls it once per keyframe as the robot moves. Both run the
 same arithmetic, so a streamed execution's features equal the offline ones.
 
-The forward step is the one of ``inference.log_forward`` (``log_filter_step``, ``log_predict_step``) (a log-sum-exp over the previous
-state, so the log terminal probability stays exact in float32 down to any magnitude).
+The forward step is the one of ``inference.log_forward`` (``log_filter_step`` and
+``log_predict_step``: a log-sum-exp over the previous state, so the log terminal probability
+stays exact in float32 down to any magnitude).
 
 Columns (names of ``monitor.features.FEATURE_SETS``), with c_t = log p(x_t | x_{1:t-1})
 the predictive log-likelihood under the goal model and c'_t the same under the negative model:
