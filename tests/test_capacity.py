@@ -249,3 +249,38 @@ def test_a_contrast_monitors_near_miss_models_are_fits_run_on_the_searchs_progra
         np.testing.assert_allclose(np.asarray(cj.log_likelihood(got, neg)), np.asarray(cj.log_likelihood(want, neg)), rtol=1e-7)
     with pytest.raises(ValueError, match="non-empty"):
         subset_fits.fit_subsets(model.config, neg, [np.zeros(3, bool)], 0)
+
+
+@pytest.mark.filterwarnings("ignore::cflow_jax.FewDemonstrationsWarning")
+def test_subset_fits_of_a_mixture_run_side_by_side_one_compilation_per_shape_and_equal_cj_fit(rng, monkeypatch):
+    """A config whose start draws over the batch (GenHMM-2) is fitted by ``cj.fit`` per subset,
+    in threads: results in subset order and equal to the fits made one by one; no two fits of
+    one data shape overlap in time (they would compile one program twice)."""
+    import threading
+    import time
+
+    from cflow_jax.fitting import subset_fits
+
+    sequences = shapes_hmm(rng, 5)
+    demos = cj.Demos.from_sequences([s[: min(map(len, sequences))] for s in sequences])  # one length
+    cfg = cj.GenHMMConfig(num_states=2, num_components=2, **{**SMALL_FLOW, "max_iters": 3})
+    assert not subset_fits.runs_as_members(cfg)
+    # two subsets of 4 sequences (one shape), one of 3, one of 5
+    subsets = [np.array(m, bool) for m in ([1, 1, 1, 1, 0], [0, 1, 1, 1, 1], [1, 0, 1, 0, 1], [1, 1, 1, 1, 1])]
+    alone = [cj.fit(cfg, demos[np.flatnonzero(s)], key=jax.random.PRNGKey(3)) for s in subsets]
+    calls, real_fit = [], training.fit
+
+    def recorded(config, part, key):
+        start = time.perf_counter()
+        out = real_fit(config, part, key)
+        calls.append(((len(part), int(np.max(np.asarray(part.lengths)))), start, time.perf_counter(), threading.current_thread().name))
+        return out
+
+    monkeypatch.setattr(training, "fit", recorded)
+    got = subset_fits.fit_subsets(cfg, demos, subsets, jax.random.PRNGKey(3))
+    assert len(calls) == len(subsets)
+    for a, b in zip(got, alone):
+        np.testing.assert_allclose(np.asarray(cj.log_likelihood(a, demos)), np.asarray(cj.log_likelihood(b, demos)), rtol=1e-6)
+    for i, (shape_i, start_i, end_i, _) in enumerate(calls):
+        for shape_j, start_j, end_j, _ in calls[i + 1:]:
+            assert shape_i != shape_j or end_i <= start_j or end_j <= start_i

@@ -9,13 +9,21 @@ program already compiled (``fitting.capacity``: a member is ``cj.fit`` of a leve
 sequences of weight 1, to float rounding); every subset is one member of that program, so the
 subsets cost their run time alone where the batch has the search's shape, and one compilation
 where it has not. Other configs (the Gaussian HMM's closed-form M-step, k-means starts,
-mixtures) are fitted by ``cj.fit`` one by one.
+mixtures: their starts draw over the whole batch, so a padded batch would start elsewhere) are
+fitted by ``cj.fit``, side by side on the CPU's cores (``map_side_by_side``): first one subset
+of every distinct data shape (each compiles its own program, in parallel), then the others
+(they run the programs compiled). Measured on LASA Angle (GenHMM-2, 2 training demos, 3
+near-miss models per monitor, 12 monitors a unit): a unit's near-miss models 82 s one by one,
+38 s side by side; ``make demo`` 842 -> 694 s (docs/baselines.md).
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+
+from cflow_jax._utils.side_by_side import map_side_by_side
 
 from cflow_jax.data.demos import Demos
 from cflow_jax.data.validation import as_demos, as_key, check_fit_trace, check_num_states, key_data
@@ -49,7 +57,7 @@ def fit_subsets(config: HMMConfig, demos, subsets, key, pad_to: tuple | None = N
             raise ValueError(f"every subset is a non-empty (R,) = ({len(demos)},) bool mask; got {s.shape} with {int(s.sum())} set")
         check_num_states(config.num_states, demos[np.flatnonzero(s)])
     if not runs_as_members(config):
-        return [training.fit(config, demos[np.flatnonzero(s)], key) for s in subsets]
+        return _fits_side_by_side(config, [demos[np.flatnonzero(s)] for s in subsets], key)
     host = Demos(x=np.asarray(demos.x), lengths=np.asarray(demos.lengths))
     if pad_to is not None and len(host) <= pad_to[0] and host.x.shape[1] <= pad_to[1]:
         host, subsets = _padded(host, subsets, *pad_to)
@@ -59,6 +67,18 @@ def fit_subsets(config: HMMConfig, demos, subsets, key, pad_to: tuple | None = N
     out = capacity.fit_members(capacity.member_config(config), key, jnp.ones(config.num_states, bool), members, shared,
                                capacity.default_strategy(), compiled=False)
     return [check_fit_trace(model.replace(config=config, info=model.info.replace(key=key_data(key)))) for model, _ in out]
+
+
+def _fits_side_by_side(config: HMMConfig, parts: list, key) -> list:
+    """[cj.fit(config, part, key) for part in parts]: the first part of every distinct shape
+    together (no two threads compile one program), then the rest together."""
+    shapes = [(len(p), int(np.max(np.asarray(p.lengths)))) for p in parts]
+    firsts = [i for i, shape in enumerate(shapes) if shapes.index(shape) == i]
+    rest = [i for i in range(len(parts)) if i not in firsts]
+    fit = lambda i: jax.block_until_ready(training.fit(config, parts[i], key))
+    fitted = dict(zip(firsts, map_side_by_side(fit, firsts, first_alone=False)))
+    fitted.update(zip(rest, map_side_by_side(fit, rest, first_alone=False)))
+    return [fitted[i] for i in range(len(parts))]
 
 
 def _padded(host: Demos, subsets: list, num_sequences: int, num_steps: int) -> tuple:
