@@ -416,6 +416,13 @@ def test_experiment_monitoring_trains_on_the_demos_asked_for(tmp_path, capsys):
         main(args + ["--train-demos", "7"])
     with pytest.raises(SystemExit, match="--target-demos"):
         main(["experiment", "transfer", "--train-demos", "3", "--out", str(tmp_path / "t")])
+    with pytest.raises(SystemExit, match="--one-at-a-time is for monitoring"):
+        main(["experiment", "transfer", "--one-at-a-time", "--out", str(tmp_path / "t")])
+    # one unit at a time (monitoring.run(side_by_side=False)): the same records as the run above
+    assert main(args[:-1] + [str(tmp_path / "alone"), "--train-demos", "3", "--one-at-a-time"]) == 0
+    records = lambda folder: [{k: v for k, v in json.loads(line).items() if k != "fit_seconds"}
+                              for line in (folder / "results.jsonl").read_text().splitlines()]
+    assert records(tmp_path / "alone") == records(out)
 
 
 def test_experiment_models_name_the_rows_of_each_experiment(tmp_path, capsys):

@@ -228,6 +228,8 @@ def _experiment(args) -> int:
             changes["pairs"] = tuple(tuple(p.split(":")) for p in args.pairs)
         if args.train_demos is not None:
             raise SystemExit("error: transfer sets its target's training demos with --target-demos")
+        if args.one_at_a_time:
+            raise SystemExit("error: --one-at-a-time is for monitoring and multi-object (transfer runs one unit at a time)")
         if args.target_demos:
             changes["target_demos"] = tuple(args.target_demos)
         if args.models:
@@ -261,7 +263,7 @@ def _experiment(args) -> int:
             changes["feature_set"] = args.feature_set
         if args.train_demos is not None:
             changes["train_fraction"] = monitoring.train_demos(args.train_demos)
-        run = functools.partial(monitoring.run, name=args.name)
+        run = functools.partial(monitoring.run, name=args.name, side_by_side=not args.one_at_a_time)
     try:
         protocol = dataclasses.replace(protocol, **changes)
     except ValueError as e:
@@ -334,6 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-states", nargs="+", type=_positive_int, help="values of K")
     p.add_argument("--repeats", type=_positive_int)
     p.add_argument("--no-cross-fit", action="store_true", help="skip the cross-fitted monitors")
+    p.add_argument("--one-at-a-time", action="store_true",
+                   help="monitoring: run one unit at a time (default: the model kinds side by side, one per core; same numbers)")
     p.add_argument("--feature-set", choices=FEATURE_SETS + ("auto",),
                    help=f"monitoring and transfer: the features of every monitor of the tables (default: '{IN_SAMPLE_SET}', the "
                    f"thesis' two, so that the tables compare with the thesis; '{DEFAULT_CROSS_FIT_SET}' is the default of a "

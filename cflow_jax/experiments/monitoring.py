@@ -20,12 +20,14 @@ t interval over shapes and repeats), writes ``table.md``, ``results.json`` and p
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
+from cflow_jax._utils.side_by_side import map_side_by_side
 from cflow_jax.data.lasa import LASA_NUM_DEMOS, lasa_keyframes, train_test_split
 from cflow_jax.data.near_miss import NEAR_MISS_FAMILIES, check_family, check_velocity
 from cflow_jax.data.split import num_train_demos
@@ -223,26 +225,45 @@ GROWS = ("shapes", "models", "repeats")
 change would mix units computed under different settings (``ResultStore`` refuses it)."""
 
 
-def run(protocol: MonitoringProtocol, out, resume: bool = False, progress: bool = True, name: str = "monitoring") -> dict:
+def run(protocol: MonitoringProtocol, out, resume: bool = False, progress: bool = True, name: str = "monitoring",
+        side_by_side: bool = True) -> dict:
     """Runs the protocol, writing each finished unit to ``out/results.jsonl``; then the summary
     (``results.json``), a Markdown table (``table.md``) and plots. Returns the summary.
     A resumed run (``resume=True``) must keep every field outside ``GROWS``: else
-    ``ProtocolMismatchError`` (a ValueError)."""
+    ``ProtocolMismatchError`` (a ValueError).
+
+    side_by_side: run the model kinds on one thread per core (``map_side_by_side``), each
+    kind's units in protocol order on one thread. Most of a unit is compilation, which runs on
+    one core; the units' numbers are those of a run one unit at a time (the same programs on
+    the same inputs; tested), and so is the summary (it reads each kind's records in order),
+    but not the records' ``fit_seconds``, which are wall seconds on shared cores.
+    False: one unit at a time, in protocol order (for timings).
+    """
     store = ResultStore(out, resume=resume, protocol=dataclasses.asdict(protocol), grows=GROWS)
     units = [(s, m, r) for s in protocol.shapes for m in protocol.models for r in range(protocol.repeats)]
     rows = (*protocol.num_states, *K_FREE)
     bar = _progress(len(units), progress, name)
+    lock = threading.Lock()  # the store and the bar, shared by the threads
     started = time.perf_counter()
-    for shape, kind, repeat in units:
-        sname = shape_name(shape)
-        unit_key = {"shape": sname, "model": kind, "repeat": repeat}
-        if all(store.done({**unit_key, "K": k}) for k in rows):
-            bar.update(1)
-            continue
-        bar.set_postfix_str(f"{sname} {kind} r{repeat}")
-        for k, rec in run_unit(shape, kind, repeat, protocol).items():
-            store.add({**unit_key, "K": k}, rec)
-        bar.update(1)
+
+    def run_units(todo):
+        for shape, kind, repeat in todo:
+            sname = shape_name(shape)
+            unit_key = {"shape": sname, "model": kind, "repeat": repeat}
+            if not all(store.done({**unit_key, "K": k}) for k in rows):
+                with lock:
+                    bar.set_postfix_str(f"{sname} {kind} r{repeat}")
+                records = run_unit(shape, kind, repeat, protocol)
+                with lock:
+                    for k, rec in records.items():
+                        store.add({**unit_key, "K": k}, rec)
+            with lock:
+                bar.update(1)
+
+    if side_by_side:
+        map_side_by_side(run_units, [[u for u in units if u[1] == kind] for kind in protocol.models], first_alone=False)
+    else:
+        run_units(units)
     bar.close()
     summary = summarize(store.records, protocol)
     summary["seconds"] = time.perf_counter() - started
