@@ -56,7 +56,7 @@ __all__ = [
 class MonitoringProtocol:
     """What to run. shapes: names, or tuples of names pooled as one skill (multi-object).
 
-    The default is ``make demo``'s (about 12 minutes on 2 cores from an empty compilation cache,
+    The default is ``make demo``'s (about 9 minutes on 2 cores from an empty compilation cache,
     docs/baselines.md): two shapes, one of them multi-modal, 2 repeats, K in {3, 5, 7}, every
     model kind of the thesis' comparison but GenHMM-5 (the Gaussian HMM, GenHMM-2, the
     C-FlowHMM, by default choosing its capacity on held-out demos, and the thesis' C-FlowHMM,
