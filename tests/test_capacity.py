@@ -273,7 +273,7 @@ def test_subset_fits_of_a_mixture_run_side_by_side_one_compilation_per_shape_and
     def recorded(config, part, key):
         start = time.perf_counter()
         out = real_fit(config, part, key)
-        calls.append(((len(part), int(np.max(np.asarray(part.lengths)))), start, time.perf_counter(), threading.current_thread().name))
+        calls.append((tuple(part.x.shape), start, time.perf_counter(), threading.current_thread().name))
         return out
 
     monkeypatch.setattr(training, "fit", recorded)

@@ -4,5 +4,6 @@
 ``fit_compile`` the XLA options of a fit's programs, ``memory_maps`` clears jax's caches near
 the kernel's memory-map limit, ``progress`` progress bars from jitted loops, ``side_by_side``
 calls of one compiled program on the CPU's cores, ``atomic_dir`` atomic directory replacement,
-``lazy`` the names of a package that was one module.
+``lazy`` the names of a package that was one module, ``process_state`` the lock held while
+process-wide state (stdout, warning filters) is swapped.
 """

@@ -4,12 +4,19 @@ this jax silenced."""
 
 from __future__ import annotations
 
+import sys
 import warnings
+
+from cflow_jax._utils.process_state import SWAP_LOCK
 
 
 def distrax():
-    """The distrax module."""
-    with warnings.catch_warnings():
+    """The distrax module (its first import under ``SWAP_LOCK``: catch_warnings swaps the
+    process' warning filters)."""
+    module = sys.modules.get("distrax")
+    if module is not None:
+        return module
+    with SWAP_LOCK, warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         import distrax as module
     return module

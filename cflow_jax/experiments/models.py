@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import functools
-import threading
 import warnings
 from typing import Callable
 
 import jax
 import numpy as np
 
+from cflow_jax._utils.process_state import SWAP_LOCK
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.emissions.flow import CFlowHMMConfig
 from cflow_jax.emissions.gaussian import GaussianHMMConfig
@@ -52,9 +52,6 @@ def check_kinds(kinds) -> tuple[str, ...]:
     return kinds
 
 
-_HMMLEARN_LOCK = threading.Lock()
-
-
 def fit_hmmlearn(demos, num_states: int, seed: int, n_iter: int = 100):
     """hmmlearn's GaussianHMM (full covariance, its own defaults) on the same demos, converted
     to a cj Gaussian HMM; end probabilities by our closed form (mean of p(s_T | x)).
@@ -69,7 +66,7 @@ def fit_hmmlearn(demos, num_states: int, seed: int, n_iter: int = 100):
     x = np.concatenate(seqs)
     lengths = [len(s) for s in seqs]
     try:
-        with _HMMLEARN_LOCK, warnings.catch_warnings():  # catch_warnings swaps the process' filters: one thread at a time
+        with SWAP_LOCK, warnings.catch_warnings():  # catch_warnings swaps the process' filters
             warnings.simplefilter("ignore")
             ref = GaussianHMM(n_components=num_states, covariance_type="full", n_iter=n_iter, random_state=seed)
             ref.fit(x, lengths)

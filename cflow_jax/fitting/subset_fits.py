@@ -24,7 +24,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from cflow_jax._utils.side_by_side import map_side_by_side
-
 from cflow_jax.data.demos import Demos
 from cflow_jax.data.validation import as_demos, as_key, check_fit_trace, check_num_states, key_data
 from cflow_jax.emissions.base import HMMConfig
@@ -70,9 +69,10 @@ def fit_subsets(config: HMMConfig, demos, subsets, key, pad_to: tuple | None = N
 
 
 def _fits_side_by_side(config: HMMConfig, parts: list, key) -> list:
-    """[cj.fit(config, part, key) for part in parts]: the first part of every distinct shape
-    together (no two threads compile one program), then the rest together."""
-    shapes = [(len(p), int(np.max(np.asarray(p.lengths)))) for p in parts]
+    """[cj.fit(config, part, key) for part in parts]: the first part of every distinct data shape
+    (R, T_max, D), the key of its compiled program, together (no two threads compile one
+    program), then the rest together."""
+    shapes = [tuple(p.x.shape) for p in parts]
     firsts = [i for i, shape in enumerate(shapes) if shapes.index(shape) == i]
     rest = [i for i in range(len(parts)) if i not in firsts]
     fit = lambda i: jax.block_until_ready(training.fit(config, parts[i], key))
