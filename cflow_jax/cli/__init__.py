@@ -229,7 +229,7 @@ def _experiment(args) -> int:
         if args.train_demos is not None:
             raise SystemExit("error: transfer sets its target's training demos with --target-demos")
         if args.one_at_a_time:
-            raise SystemExit("error: --one-at-a-time is for monitoring and multi-object (transfer runs one unit at a time)")
+            raise SystemExit("error: --one-at-a-time is for monitoring and multi-object")
         if args.target_demos:
             changes["target_demos"] = tuple(args.target_demos)
         if args.models:

@@ -48,6 +48,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from cflow_jax._utils.side_by_side import map_side_by_side
 from cflow_jax.data.lasa import LASA_NUM_DEMOS, LasaKeyframes, lasa_keyframes, train_test_split
 from cflow_jax.data.near_miss import check_family
 from cflow_jax.experiments.models import model_config
@@ -144,11 +145,8 @@ def procedures(name: str, sources: dict, protocol: TransferProtocol, key, source
 
         return pooled
 
-    def target_only(train, ids):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", cj.FewDemonstrationsWarning)
-            warnings.filterwarnings("ignore", message="capacity='auto' needs")
-            return cj.fit(cfg, train, key=key, groups=ids if cfg.chooses_capacity else None)
+    def target_only(train, ids):  # on one demo cj.fit warns: run_unit silences those warnings
+        return cj.fit(cfg, train, key=key, groups=ids if cfg.chooses_capacity else None)
 
     return target_only
 
@@ -184,7 +182,12 @@ def _evaluate(procedure, train: LasaKeyframes, test: LasaKeyframes, feature_set:
 
 
 def run_unit(source: str, target: str, repeat: int, protocol: TransferProtocol) -> dict:
-    """{n: {model: {"cross-fit": {...}, "in-sample": {...}, "states": K'}}} for one (pair, repeat)."""
+    """{n: {model: {"cross-fit": {...}, "in-sample": {...}, "states": K'}}} for one (pair, repeat).
+
+    The (n, model) cells run side by side on the CPU's cores (``map_side_by_side``: each is
+    mostly compilation, which runs on one core); each cell's numbers are those of the cells
+    run one after another (the same programs on the same inputs; tests/test_cli.py recomputes
+    cells through the public API)."""
     import cflow_jax as cj
 
     key = jax.random.PRNGKey(protocol.seed * 100_003 + repeat)
@@ -197,16 +200,25 @@ def run_unit(source: str, target: str, repeat: int, protocol: TransferProtocol) 
     target_data = lasa_keyframes(target, k_tgt, near_miss=protocol.near_miss)
     order = np.asarray(jax.random.permutation(k_order, LASA_NUM_DEMOS))
     test = _subset(target_data, order[LASA_NUM_DEMOS - protocol.test_demos:])
-    out = {}
-    for n in protocol.target_demos:
-        train = _subset(target_data, order[:n])
-        row = {}
-        for name in protocol.models:
-            procedure = procedures(name, sources, protocol, fit_key, (src_train.success, src_train.success_ids))
-            row[name] = _evaluate(procedure, train, test, protocol.feature_set)
-            if name.endswith("state traversal"):  # every "new" traversal event adds one state
-                row[name]["opened"] = row[name]["states"] - int(np.sum(np.asarray(sources[_source_kind(name)].state_mask)))
-        out[n] = row
+
+    def evaluate(job):
+        n, name = job
+        procedure = procedures(name, sources, protocol, fit_key, (src_train.success, src_train.success_ids))
+        result = _evaluate(procedure, _subset(target_data, order[:n]), test, protocol.feature_set)
+        if name.endswith("state traversal"):  # every "new" traversal event adds one state
+            result["opened"] = result["states"] - int(np.sum(np.asarray(sources[_source_kind(name)].state_mask)))
+        return result
+
+    jobs = [(n, name) for n in protocol.target_demos for name in protocol.models]
+    # Fits on one or two target demos warn by design; the filters are set once, in this thread,
+    # around the workers (warnings.catch_warnings swaps the process' filters: not in a worker).
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", cj.FewDemonstrationsWarning)
+        warnings.filterwarnings("ignore", message="capacity='auto' needs")
+        results = map_side_by_side(evaluate, jobs, first_alone=False)
+    out = {n: {} for n in protocol.target_demos}
+    for (n, name), result in zip(jobs, results):
+        out[n][name] = result
     return out
 
 
