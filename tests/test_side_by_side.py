@@ -79,3 +79,27 @@ def test_a_flow_sweep_on_threads_equals_it_one_call_after_another(monkeypatch, r
             a, b = jax.random.key_data(a), jax.random.key_data(b)
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     np.testing.assert_array_equal(np.asarray(threaded.train_log_likelihood), np.asarray(sequential.train_log_likelihood))
+
+
+def test_calls_of_several_programs_compile_each_once_first_then_run_the_rest(monkeypatch):
+    """program_of: the first call of every program runs in the first round (together), the others
+    after it, so no call overlaps its program's first (compiling) call; results in input order."""
+    monkeypatch.setattr(_side_by_side, "worker_count", lambda: 3)
+    spans, lock = [], threading.Lock()
+
+    def fn(item):
+        program, value = item
+        start = time.perf_counter()
+        time.sleep(0.02)
+        with lock:
+            spans.append((program, start, time.perf_counter()))
+        return value
+
+    items = [("a", 0), ("a", 1), ("b", 2), ("a", 3), ("c", 4), ("b", 5)]
+    assert _side_by_side.map_side_by_side(fn, items, program_of=lambda item: item[0]) == [0, 1, 2, 3, 4, 5]
+    assert len(spans) == len(items)
+    first_round_end = max(end for program, _, end in spans[:3])
+    assert sorted(p for p, _, _ in spans[:3]) == ["a", "b", "c"]  # one call of each program first
+    assert all(start >= first_round_end for _, start, _ in spans[3:])
+    for program, start, end in spans[:3]:  # nothing overlaps a program's first (compiling) call
+        assert all(p != program or s >= end for p, s, _ in spans[3:])

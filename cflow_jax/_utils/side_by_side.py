@@ -57,15 +57,29 @@ def _thread_local_settings() -> list:
     return settings
 
 
-def map_side_by_side(fn: Callable, items: Sequence, on_result: Callable | None = None, first_alone: bool = True) -> list:
+def map_side_by_side(fn: Callable, items: Sequence, on_result: Callable | None = None, first_alone: bool = True,
+                     program_of: Callable | None = None) -> list:
     """[fn(item) for item in items], the first call alone and the rest on ``worker_count()`` threads.
 
     fn must block until its result is on the host (e.g. end in np.asarray / jax.device_get),
     so a thread is busy exactly while its program runs. on_result(result) is called once per
     result, in input order (e.g. to advance a progress bar). Exceptions propagate.
     first_alone=False: every call on the threads (the program is compiled already).
+    program_of: item -> a hashable key of the program its call compiles (e.g. its data shape),
+    for calls of several programs: the first call of every program run together (each
+    compiles its own), then the others (no two threads compile one program); results still
+    in input order, on_result in the order the two rounds give them. Implies first_alone=False.
     """
     items = list(items)
+    if program_of is not None:
+        keys = [program_of(item) for item in items]
+        firsts = [i for i, k in enumerate(keys) if keys.index(k) == i]
+        rest = [i for i in range(len(items)) if keys.index(keys[i]) != i]
+        out = {}
+        for round_ in (firsts, rest):
+            done = map_side_by_side(fn, [items[i] for i in round_], on_result, first_alone=False)
+            out.update(zip(round_, done))
+        return [out[i] for i in range(len(items))]
     results = []
 
     def keep(result):

@@ -4,19 +4,19 @@ this jax silenced."""
 
 from __future__ import annotations
 
-import sys
+import contextlib
 import warnings
 
-from cflow_jax._utils.process_state import SWAP_LOCK
+from cflow_jax._utils.process_state import import_quietly
+
+
+@contextlib.contextmanager
+def _no_deprecation_warnings():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        yield
 
 
 def distrax():
-    """The distrax module (its first import under ``SWAP_LOCK``: catch_warnings swaps the
-    process' warning filters)."""
-    module = sys.modules.get("distrax")
-    if module is not None:
-        return module
-    with SWAP_LOCK, warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        import distrax as module
-    return module
+    """The distrax module."""
+    return import_quietly("distrax", _no_deprecation_warnings)

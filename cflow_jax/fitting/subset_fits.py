@@ -54,9 +54,12 @@ def fit_subsets(config: HMMConfig, demos, subsets, key, pad_to: tuple | None = N
     for s in subsets:
         if s.shape != (len(demos),) or not s.any():
             raise ValueError(f"every subset is a non-empty (R,) = ({len(demos)},) bool mask; got {s.shape} with {int(s.sum())} set")
-        check_num_states(config.num_states, demos[np.flatnonzero(s)])
-    if not runs_as_members(config):
-        return _fits_side_by_side(config, [demos[np.flatnonzero(s)] for s in subsets], key)
+    parts = [demos[np.flatnonzero(s)] for s in subsets]
+    for part in parts:
+        check_num_states(config.num_states, part)
+    if not runs_as_members(config):  # one program per data shape (R, T_max, D)
+        return map_side_by_side(lambda part: jax.block_until_ready(training.fit(config, part, key)), parts,
+                                program_of=lambda part: tuple(part.x.shape))
     host = Demos(x=np.asarray(demos.x), lengths=np.asarray(demos.lengths))
     if pad_to is not None and len(host) <= pad_to[0] and host.x.shape[1] <= pad_to[1]:
         host, subsets = _padded(host, subsets, *pad_to)
@@ -66,19 +69,6 @@ def fit_subsets(config: HMMConfig, demos, subsets, key, pad_to: tuple | None = N
     out = capacity.fit_members(capacity.member_config(config), key, jnp.ones(config.num_states, bool), members, shared,
                                capacity.default_strategy(), compiled=False)
     return [check_fit_trace(model.replace(config=config, info=model.info.replace(key=key_data(key)))) for model, _ in out]
-
-
-def _fits_side_by_side(config: HMMConfig, parts: list, key) -> list:
-    """[cj.fit(config, part, key) for part in parts]: the first part of every distinct data shape
-    (R, T_max, D), the key of its compiled program, together (no two threads compile one
-    program), then the rest together."""
-    shapes = [tuple(p.x.shape) for p in parts]
-    firsts = [i for i, shape in enumerate(shapes) if shapes.index(shape) == i]
-    rest = [i for i in range(len(parts)) if i not in firsts]
-    fit = lambda i: jax.block_until_ready(training.fit(config, parts[i], key))
-    fitted = dict(zip(firsts, map_side_by_side(fit, firsts, first_alone=False)))
-    fitted.update(zip(rest, map_side_by_side(fit, rest, first_alone=False)))
-    return [fitted[i] for i in range(len(parts))]
 
 
 def _padded(host: Demos, subsets: list, num_sequences: int, num_steps: int) -> tuple:
