@@ -1,8 +1,5 @@
-import functools
 import os
 import shutil
-import subprocess
-import sys
 import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -44,24 +41,6 @@ def users_env(**extra) -> dict:
     env = {**os.environ, **extra}
     env["XLA_FLAGS"] = os.environ[_USER_FLAGS_VAR]
     return env
-
-
-def in_users_process(test):
-    """Runs the decorated test in a pytest subprocess with the user's XLA_FLAGS: for a test that
-    runs long flow fits in this process (unoptimised code would take about twice as long). The
-    test passes when the subprocess' run of it passes."""
-
-    @functools.wraps(test)
-    def run(*args, **kwargs):
-        if os.environ.get("XLA_FLAGS", "") == os.environ[_USER_FLAGS_VAR]:
-            return test(*args, **kwargs)
-        node = os.environ["PYTEST_CURRENT_TEST"].rsplit(" ", 1)[0]
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", node], cwd=root, env=users_env(),
-                              capture_output=True, text=True, timeout=1800)
-        assert proc.returncode == 0, f"{node} in a subprocess with the user's XLA_FLAGS:\n{proc.stdout[-6000:]}{proc.stderr[-2000:]}"
-
-    return run
 
 
 def pytest_collection_modifyitems(config, items):

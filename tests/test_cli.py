@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import cflow_jax as cj
-from conftest import in_users_process
 from cflow_jax.experiments import transfer
+from cflow_jax.experiments.models import MODEL_KINDS
 from cflow_jax.cli import main
 from cflow_jax.monitor.defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
 
@@ -470,8 +470,12 @@ def _target_only_f1(train_s, train_nm, test_f1, feature_set):
 
 
 @pytest.mark.slow
-@in_users_process  # every flow row of the transfer table: long fits
-def test_experiment_transfer_tiny(tmp_path, capsys):
+def test_experiment_transfer_tiny(tmp_path, capsys, monkeypatch):
+    # Every row of the table, the C-FlowHMM rows with small flows and few EM iterations (still
+    # choosing their capacity): what is checked here is the rows' plumbing, which the Gaussian
+    # HMM rows check number for number below.
+    small_cflow = dict(num_layers=2, hidden_width=16, hidden_layers=1, m_step_steps=10, max_iters=15)
+    monkeypatch.setitem(MODEL_KINDS, "cflow", lambda k: cj.CFlowHMMConfig(num_states=k, **small_cflow))
     out = tmp_path / "tr"
     args = ["experiment", "transfer", "--pairs", "JShape:JShape_2", "--num-states", "3", "--repeats", "1", "--target-demos", "1", "--out", str(out)]
     assert main(args) == 0
