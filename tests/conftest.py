@@ -28,7 +28,12 @@ if _USER_FLAGS_VAR not in os.environ:  # the controller; its xdist workers inher
     if os.environ.get("CFLOW_JAX_TEST_XLA_DEFAULTS", "") not in ("1", "true", "yes"):
         flags = os.environ.get("XLA_FLAGS", "")
         if "xla_backend_optimization_level" not in flags:
-            os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
+            flags = f"{flags} --xla_backend_optimization_level=0"
+        # Each program's machine code in one piece, not split into parts compiled on threads: the
+        # two xdist workers already keep both cores busy, and the splitting costs CPU time.
+        if "xla_cpu_parallel_codegen_split_count" not in flags:
+            flags = f"{flags} --xla_cpu_parallel_codegen_split_count=1"
+        os.environ["XLA_FLAGS"] = flags.strip()
 
 import jax
 import numpy as np

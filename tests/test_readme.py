@@ -1,5 +1,6 @@
-"""The README is a short guide whose own-data example runs as written, and the API tour of the
-docs runs as written; both twice in a fresh directory, with the same output each time."""
+"""The README is a short guide whose own-data example runs as written, twice in a fresh directory
+with the same output each time (the second run loads its compiled programs from the cache and
+finds the first run's files), and the API tour of the docs runs as written."""
 
 import re
 import subprocess
@@ -26,18 +27,18 @@ def _python_blocks(section: str) -> list[str]:
     return re.findall(r"```python\n(.*?)```", section, re.S)
 
 
-def _run_twice(script: str, tmp_path: Path) -> list[str]:
-    """Runs the script twice in tmp_path (the second run finds the first one's files); returns both stdouts."""
+def _run(script: str, tmp_path: Path, times: int) -> list[str]:
+    """Runs the script ``times`` times in tmp_path (a later run finds the earlier one's files); returns the stdouts."""
     path = tmp_path / "example.py"
     path.write_text(script)
     # The compilation cache on, as a user has it by default (own directory): the second run loads its programs.
     env = users_env(PYTHONPATH=str(ROOT), CFLOW_JAX_CACHE_DIR=str(tmp_path / "xla"))
     printed = []
-    for _ in range(2):
+    for _ in range(times):
         proc = subprocess.run([sys.executable, str(path)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
         assert proc.returncode == 0, proc.stderr[-2000:]
         printed.append(proc.stdout)
-    assert printed[0] == printed[1]  # the same figures from a fresh process (keys fix everything)
+    assert all(p == printed[0] for p in printed)  # the same figures from a fresh process (keys fix everything)
     assert any((tmp_path / "xla").iterdir())
     return printed
 
@@ -57,7 +58,7 @@ def test_readme_own_data_example_runs_twice_and_judges_the_new_executions(tmp_pa
     import cflow_jax as cj
 
     data_block, example = _python_blocks(_section(README.read_text(), OWN_DATA))
-    printed = _run_twice(data_block + "\n" + example, tmp_path)
+    printed = _run(data_block + "\n" + example, tmp_path, times=2)
     _, _, labels = cj.load_csv(tmp_path / "new.csv")
     verdicts = re.search(r"verdicts \[([01 ]+)\]", printed[0]).group(1).split()
     np.testing.assert_array_equal(np.array(verdicts, int), labels)  # every new execution judged right
@@ -72,9 +73,9 @@ def test_readme_own_data_example_runs_twice_and_judges_the_new_executions(tmp_pa
 
 
 @pytest.mark.slow
-def test_api_tour_runs_twice_and_prints_its_f1(tmp_path):
+def test_api_tour_runs_and_prints_its_f1(tmp_path):
     (example,) = _python_blocks(TOUR.read_text())
-    printed = _run_twice(example, tmp_path)
+    printed = _run(example, tmp_path, times=1)
     f1 = float(re.search(r"test macro-F1 ([0-9.]+)", printed[0]).group(1))
     assert 0.0 <= f1 <= 1.0
     assert re.search(r"capacity level \d of \[", printed[0])

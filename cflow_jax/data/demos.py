@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cflow_jax._utils.host_index import take
 from cflow_jax.data.checks import check_sequences, is_integer
 from cflow_jax.data.demo_files import per_sequence
 
@@ -98,7 +99,8 @@ class Demos:
         x = np.zeros((len(arrays), int(lengths.max()), num_features), dtype=np.float64)
         for r, a in enumerate(arrays):
             x[r, : a.shape[0]] = a
-        demos = cls(x=jnp.asarray(x, dtype=dtype), lengths=jnp.asarray(lengths), ids=ids)
+        # device_put: jnp.asarray of a host array compiles a copy program per shape.
+        demos = cls(x=jax.device_put(np.asarray(x, dtype=dtype)), lengths=jax.device_put(lengths), ids=ids)
         _remember_finite(demos.x)  # check_sequences checked every value
         return demos
 
@@ -170,7 +172,7 @@ class Demos:
         index = np.asarray(np.arange(len(self))[index]).reshape(-1)
         if index.size == 0:
             raise ValueError("the index selects no demonstration")
-        return Demos(x=self.x[index], lengths=self.lengths[index], ids=None if self.ids is None else self.ids[index])
+        return Demos(x=take(self.x, index), lengths=take(self.lengths, index), ids=None if self.ids is None else self.ids[index])
 
     def reversed(self) -> "Demos":
         """Each sequence time-reversed within its own length (the 'reversed negatives'); ids kept."""

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from cflow_jax._utils.host_index import take_tree
 from cflow_jax import inference
 from cflow_jax._utils.fit_compile import fit_jit
 from cflow_jax._utils.side_by_side import map_side_by_side
@@ -212,7 +213,7 @@ def fit_members(base: HMMConfig, key, state_mask, members: list, shared: dict, s
         stacked = [jnp.stack(column) for column in zip(*members)]
         models, ll = _vmapped(base)(key, state_mask, *stacked, shared)
         ll = np.asarray(ll)
-        return [(jax.tree_util.tree_map(lambda a, i=i: a[i], models), ll[i]) for i in range(len(members))]
+        return [(take_tree(models, i), ll[i]) for i in range(len(members))]
     return map_side_by_side(lambda m: jax.block_until_ready(_member_jit(base, key, state_mask, *m, shared)), members, first_alone=not compiled)
 
 

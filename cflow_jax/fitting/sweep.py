@@ -188,7 +188,7 @@ def sweep(
 
     def grid(leaf):
         leaf = np.asarray(leaf)[:count]
-        return jnp.asarray(leaf.reshape(shape + leaf.shape[1:]))
+        return jax.device_put(leaf.reshape(shape + leaf.shape[1:]))  # no copy program per shape, as jnp.asarray
 
     return SweepResult(
         models=jax.tree_util.tree_map(grid, model),

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from cflow_jax._utils.host_index import take_tree
 from cflow_jax.em.start import initial_model
 from cflow_jax.emissions import family_of
 from cflow_jax.emissions.base import HMMConfig
@@ -67,7 +68,7 @@ class SweepResult:
     def padded_model(self, num_states: int, seed: int) -> HMM:
         """One member as stored: K_max state slots, the first ``num_states`` active."""
         i, j = self._index(num_states, seed)
-        return jax.tree_util.tree_map(lambda leaf: leaf[i, j], self.models)
+        return take_tree(self.models, (i, j))
 
     def model(self, num_states: int, seed: int) -> HMM:
         """One member as an ordinary model with exactly ``num_states`` states (config.num_states = K).

@@ -20,7 +20,7 @@ import json
 import os
 from pathlib import Path
 
-import jax.numpy as jnp
+import jax
 import numpy as np
 
 from cflow_jax.storage import io as checkpoint_io
@@ -85,7 +85,7 @@ def _scores(stored):
 
 def _read(directory: Path, meta: dict) -> Monitor:
     with np.load(directory / "rule.npz") as f:
-        arrays = {k: jnp.asarray(f[k]) for k in f.files}
+        arrays = {k: jax.device_put(f[k]) for k in f.files}
 
     def reference(i):
         progress = goal = None

@@ -94,7 +94,13 @@ def fit_threshold(scores: np.ndarray, labels: np.ndarray) -> float:
     return float(candidates[best[len(best) // 2]])
 
 
-@jax.jit
+def padded_rows(n: int) -> int:
+    """The number of rows ``fit_logistic`` is compiled for when fitting n: 16, then the next power
+    of two. A monitor fits one rule per fold and per nested fold, each with its own number of
+    rows; padded, they share a few programs (about a second of compilation each)."""
+    return max(16, 1 << (int(n) - 1).bit_length())
+
+
 def fit_logistic(z: Array, y: Array, l2: Array) -> Array:
     """Class-balanced, L2-penalised logistic regression by damped Newton steps.
 
@@ -102,12 +108,26 @@ def fit_logistic(z: Array, y: Array, l2: Array) -> Array:
     Loss: sum_i w_i softplus(-y_i' theta.x_i) / sum_i w_i + l2/2 |weights|^2, y' = +-1 and
     w_i = 1 / (number of sequences of i's class). Strictly convex, so the optimum is
     finite even on separable data; each Newton step takes the best of 16 halvings.
+    The rows are padded to ``padded_rows(N)`` with weight 0 (they add exact zeros).
     """
+    z, y = np.asarray(z), np.asarray(y, bool)
+    n, rows = len(z), padded_rows(len(z))
+    z_pad = np.zeros((rows, z.shape[1]), z.dtype)  # padded on the host: no program per shape
+    z_pad[:n] = z
+    y_pad = np.zeros(rows, bool)
+    y_pad[:n] = y
+    return _fit_logistic(z_pad, y_pad, np.arange(rows) < n, l2)
+
+
+@jax.jit
+def _fit_logistic(z: Array, y: Array, valid: Array, l2: Array) -> Array:
+    """fit_logistic on rows padded to (N', F); valid (N',) bool marks the real rows."""
     n, f = z.shape
     x = jnp.concatenate([z, jnp.ones((n, 1), z.dtype)], axis=1)
     sign = jnp.where(y, 1.0, -1.0).astype(z.dtype)
-    count_pos = jnp.sum(y)
-    w = jnp.where(y, 1.0 / count_pos, 1.0 / (n - count_pos)).astype(z.dtype)
+    count_pos = jnp.sum(y & valid)
+    count_neg = jnp.sum(~y & valid)
+    w = jnp.where(valid, jnp.where(y, 1.0 / count_pos, 1.0 / count_neg), 0.0).astype(z.dtype)
     w = w / jnp.sum(w)
     penalty = jnp.concatenate([jnp.ones(f, z.dtype), jnp.zeros(1, z.dtype)]) * l2
 
@@ -140,8 +160,8 @@ def fit_rule(kind: str, features: np.ndarray, labels: np.ndarray, l2: float, dty
         threshold = fit_threshold(features.sum(axis=1), labels)
         return LinearRule(jnp.ones(2, dtype), jnp.asarray(-threshold, dtype), jnp.zeros(2, dtype), jnp.ones(2, dtype))
     mean, scale, low, high = feature_scaling(features)
-    z = jnp.asarray((features - mean) / scale, dtype)
-    theta = fit_logistic(z, jnp.asarray(labels), jnp.asarray(l2, dtype))
+    z = np.asarray((features - mean) / scale, dtype)
+    theta = fit_logistic(z, labels, jnp.asarray(l2, dtype))
     return LinearRule(theta[:num_features], theta[num_features], *(jnp.asarray(a, dtype) for a in (mean, scale, low, high)))
 
 

@@ -23,6 +23,10 @@ Array = jax.Array
 
 __all__ = ["Monitor", "MonitorFitInfo"]
 
+# One program per feature shape, where the eager clip, subtract, divide, matmul and add would
+# compile one each.
+_linear_decision = jax.jit(linear_decision, static_argnames="xp")
+
 
 @struct.dataclass
 class MonitorFitInfo:
@@ -110,8 +114,8 @@ class Monitor:
 
     def decide(self, features) -> Array:
         """Decision values from features. (..., F) -> (...); >= 0 means success."""
-        return linear_decision(jnp.asarray(features), self.weights, self.bias, self.feature_mean, self.feature_scale,
-                               self.feature_low, self.feature_high)
+        return _linear_decision(jnp.asarray(features), self.weights, self.bias, self.feature_mean, self.feature_scale,
+                                self.feature_low, self.feature_high)
 
     def rule_only(self) -> "Monitor":
         """The monitor's linear rule, probability scaling and alarm levels alone (no models, no

@@ -211,7 +211,7 @@ def _load(path) -> tuple[object, dict]:
             want_shape = (len(meta["num_states"]), len(meta["seeds"])) + want_shape
         if "prng_impl" not in entry and a.shape != want_shape:
             raise ValueError(f"the checkpoint at {path} is corrupt: array {entry['path']} has shape {a.shape}, its config needs {want_shape}")
-        leaf = jnp.asarray(a)
+        leaf = jax.device_put(a)  # jnp.asarray would compile a copy program per shape
         if "prng_impl" in entry:
             leaf = jax.random.wrap_key_data(leaf, impl=entry["prng_impl"])
         out.append(leaf)
