@@ -16,6 +16,7 @@ time grows with the padding (up to 1.56x) and they are usually scored in one fix
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -47,4 +48,5 @@ def pad_to_buckets(demos: Demos, steps: bool = True, dtype=None) -> Demos:
     x = np.zeros((rb, tb, d), source.dtype)
     x[:r, :t] = source
     lengths = np.concatenate([np.asarray(demos.lengths, np.int32), np.ones(rb - r, np.int32)])
-    return Demos(x=jnp.asarray(x, dtype), lengths=jnp.asarray(lengths))
+    # device_put: jnp.asarray of a host array compiles a copy program per shape.
+    return Demos(x=jax.device_put(np.asarray(x, dtype)), lengths=jax.device_put(lengths))

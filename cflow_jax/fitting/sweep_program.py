@@ -90,7 +90,7 @@ def compiled(config: HMMConfig, stage: str, mesh: Mesh | None):
 def put(tree, sharding):
     """Places host arrays as global arrays with the given sharding (works on several hosts)."""
     if sharding is None:
-        return jax.tree_util.tree_map(jnp.asarray, tree)
+        return jax.tree_util.tree_map(jax.device_put, tree)  # jnp.asarray: a copy program per shape
 
     def one(a):
         a = np.asarray(a)
