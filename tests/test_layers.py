@@ -112,7 +112,7 @@ def test_no_import_points_up_a_layer_even_inside_functions():
 def test_lower_layers_import_nothing_above_them():
     imports = _imports()
     allowed = {
-        "cflow_jax.data": ("cflow_jax.data", "cflow_jax._utils.process_state", "cflow_jax._utils.host_index"),
+        "cflow_jax.data": ("cflow_jax.data", "cflow_jax._utils.process_state", "cflow_jax._utils.host_arrays"),
         "cflow_jax.inference": ("cflow_jax.inference", "cflow_jax.data", "cflow_jax._utils"),
         "cflow_jax.inference.parallel": ("cflow_jax.inference", "cflow_jax.data"),
         "cflow_jax.emissions": ("cflow_jax.emissions", "cflow_jax.data", "cflow_jax._utils.process_state"),

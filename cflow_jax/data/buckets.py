@@ -16,10 +16,10 @@ time grows with the padding (up to 1.56x) and they are usually scored in one fix
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cflow_jax._utils.host_arrays import to_device
 from cflow_jax.data.demos import Demos
 
 EXACT_UP_TO = 8
@@ -48,5 +48,4 @@ def pad_to_buckets(demos: Demos, steps: bool = True, dtype=None) -> Demos:
     x = np.zeros((rb, tb, d), source.dtype)
     x[:r, :t] = source
     lengths = np.concatenate([np.asarray(demos.lengths, np.int32), np.ones(rb - r, np.int32)])
-    # device_put: jnp.asarray of a host array compiles a copy program per shape.
-    return Demos(x=jax.device_put(np.asarray(x, dtype)), lengths=jax.device_put(lengths))
+    return Demos(x=to_device(x, dtype), lengths=to_device(lengths))

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cflow_jax._utils.host_index import take
+from cflow_jax._utils.host_arrays import take, to_device
 from cflow_jax.data.checks import check_sequences, is_integer
 from cflow_jax.data.demo_files import per_sequence
 
@@ -99,8 +99,7 @@ class Demos:
         x = np.zeros((len(arrays), int(lengths.max()), num_features), dtype=np.float64)
         for r, a in enumerate(arrays):
             x[r, : a.shape[0]] = a
-        # device_put: jnp.asarray of a host array compiles a copy program per shape.
-        demos = cls(x=jax.device_put(np.asarray(x, dtype=dtype)), lengths=jax.device_put(lengths), ids=ids)
+        demos = cls(x=to_device(x, dtype), lengths=to_device(lengths), ids=ids)
         _remember_finite(demos.x)  # check_sequences checked every value
         return demos
 

@@ -44,7 +44,7 @@ from flax import struct
 
 from cflow_jax import inference
 from cflow_jax._utils.fit_compile import fit_jit
-from cflow_jax._utils.host_index import take_tree
+from cflow_jax._utils.host_arrays import take_tree
 from cflow_jax._utils.side_by_side import map_side_by_side
 from cflow_jax.data.demos import Demos, length_mask
 from cflow_jax.data.validation import key_data

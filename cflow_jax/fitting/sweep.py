@@ -35,6 +35,7 @@ from jax.sharding import PartitionSpec as P
 from cflow_jax._utils.memory_maps import release_if_crowded
 from cflow_jax._utils.progress import progress_bar
 from cflow_jax._utils.side_by_side import map_side_by_side
+from cflow_jax._utils.host_arrays import to_device
 from cflow_jax.data.demos import Demos
 from cflow_jax.data.validation import as_demos, check_feature_dim, check_num_states, demo_groups, warn_states_beyond_keyframes
 from cflow_jax.em.loop import _standardized, em_done, fit_standardizer, stopping_program
@@ -188,7 +189,7 @@ def sweep(
 
     def grid(leaf):
         leaf = np.asarray(leaf)[:count]
-        return jax.device_put(leaf.reshape(shape + leaf.shape[1:]))  # no copy program per shape, as jnp.asarray
+        return to_device(leaf.reshape(shape + leaf.shape[1:]))
 
     return SweepResult(
         models=jax.tree_util.tree_map(grid, model),

@@ -20,6 +20,7 @@ import numpy as np
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
+from cflow_jax._utils.host_arrays import to_device
 from cflow_jax import inference
 from cflow_jax.em.loop import em_continue, em_init, em_result, initial_model
 from cflow_jax.emissions.base import HMMConfig
@@ -90,7 +91,7 @@ def compiled(config: HMMConfig, stage: str, mesh: Mesh | None):
 def put(tree, sharding):
     """Places host arrays as global arrays with the given sharding (works on several hosts)."""
     if sharding is None:
-        return jax.tree_util.tree_map(jax.device_put, tree)  # jnp.asarray: a copy program per shape
+        return jax.tree_util.tree_map(to_device, tree)
 
     def one(a):
         a = np.asarray(a)

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from cflow_jax._utils.host_index import take_tree
+from cflow_jax._utils.host_arrays import take_tree
 from cflow_jax.em.start import initial_model
 from cflow_jax.emissions import family_of
 from cflow_jax.emissions.base import HMMConfig

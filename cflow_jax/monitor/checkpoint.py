@@ -20,12 +20,12 @@ import json
 import os
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from cflow_jax.storage import io as checkpoint_io
 from cflow_jax.storage.codec import FORMAT, META_FILE, VERSION
 from cflow_jax._utils.atomic_dir import atomic_directory
+from cflow_jax._utils.host_arrays import to_device
 from cflow_jax.monitor.fitted import Monitor, MonitorFitInfo
 from cflow_jax.monitor.kfree import KFreeMonitor
 from cflow_jax.monitor.features import GoalModel, ProgressModel, Reference, num_columns
@@ -85,7 +85,7 @@ def _scores(stored):
 
 def _read(directory: Path, meta: dict) -> Monitor:
     with np.load(directory / "rule.npz") as f:
-        arrays = {k: jax.device_put(f[k]) for k in f.files}
+        arrays = {k: to_device(f[k]) for k in f.files}
 
     def reference(i):
         progress = goal = None

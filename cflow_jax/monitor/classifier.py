@@ -111,12 +111,9 @@ def fit_logistic(z: Array, y: Array, l2: Array) -> Array:
     The rows are padded to ``padded_rows(N)`` with weight 0 (they add exact zeros).
     """
     z, y = np.asarray(z), np.asarray(y, bool)
-    n, rows = len(z), padded_rows(len(z))
-    z_pad = np.zeros((rows, z.shape[1]), z.dtype)  # padded on the host: no program per shape
-    z_pad[:n] = z
-    y_pad = np.zeros(rows, bool)
-    y_pad[:n] = y
-    return _fit_logistic(z_pad, y_pad, np.arange(rows) < n, l2)
+    n = len(z)
+    extra = padded_rows(n) - n  # padded on the host: no program per shape
+    return _fit_logistic(np.pad(z, ((0, extra), (0, 0))), np.pad(y, (0, extra)), np.arange(n + extra) < n, l2)
 
 
 @jax.jit

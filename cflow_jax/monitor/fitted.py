@@ -114,7 +114,8 @@ class Monitor:
 
     def decide(self, features) -> Array:
         """Decision values from features. (..., F) -> (...); >= 0 means success."""
-        return _linear_decision(jnp.asarray(features), self.weights, self.bias, self.feature_mean, self.feature_scale,
+        features = features if isinstance(features, jax.Array) else np.asarray(features)  # jit takes numpy as is
+        return _linear_decision(features, self.weights, self.bias, self.feature_mean, self.feature_scale,
                                 self.feature_low, self.feature_high)
 
     def rule_only(self) -> "Monitor":

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cflow_jax._utils.atomic_dir import atomic_directory
+from cflow_jax._utils.host_arrays import to_device
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.fitting.capacity import without_fold_fits
 from cflow_jax.model.hmm import HMM
@@ -211,7 +212,7 @@ def _load(path) -> tuple[object, dict]:
             want_shape = (len(meta["num_states"]), len(meta["seeds"])) + want_shape
         if "prng_impl" not in entry and a.shape != want_shape:
             raise ValueError(f"the checkpoint at {path} is corrupt: array {entry['path']} has shape {a.shape}, its config needs {want_shape}")
-        leaf = jax.device_put(a)  # jnp.asarray would compile a copy program per shape
+        leaf = to_device(a)
         if "prng_impl" in entry:
             leaf = jax.random.wrap_key_data(leaf, impl=entry["prng_impl"])
         out.append(leaf)

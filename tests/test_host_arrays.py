@@ -1,4 +1,4 @@
-"""Host-side indexing of small concrete arrays: the values of jax's indexing, no program compiled."""
+"""Small concrete arrays between host and device: the values of jnp.asarray and jax's indexing, no program compiled."""
 
 import chex
 import jax
@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl.testing import absltest
 
-from cflow_jax._utils.host_index import take, take_tree
+from cflow_jax._utils.host_arrays import take, take_tree, to_device
 
 
 def _compiles(fn):
@@ -40,6 +40,14 @@ class TakeTest(chex.TestCase):
         assert compiles == 0
         assert isinstance(out["w"], jax.Array) and out["w"].shape == (3,) and out["b"].dtype == jnp.int32
         assert int(out["b"]) == 34
+
+    def test_to_device_is_jnp_asarray_without_a_program(self):
+        for a, dtype in ((np.linspace(0, 1, 7), None), (np.arange(5, dtype=np.int64), None), (np.ones((2, 3)), np.float32), (2.5, None)):
+            got, compiles = _compiles(lambda: to_device(a, dtype))
+            want = jnp.asarray(a, dtype)
+            assert compiles == 0 and isinstance(got, jax.Array)
+            chex.assert_trees_all_equal(got, want)
+            assert got.dtype == want.dtype
 
     def test_numpy_stays_numpy(self):
         a = np.arange(6).reshape(3, 2)
