@@ -33,6 +33,11 @@ if _USER_FLAGS_VAR not in os.environ:  # the controller; its xdist workers inher
         # two xdist workers already keep both cores busy, and the splitting costs CPU time.
         if "xla_cpu_parallel_codegen_split_count" not in flags:
             flags = f"{flags} --xla_cpu_parallel_codegen_split_count=1"
+        # XLA's legacy CPU emitters for every program, as cj.fit's own programs use them
+        # (cflow_jax/_utils/fit_compile.py): they compile the tests' small programs in about
+        # 40 % less time (paired, docs/testing.md "Where the time goes").
+        if "xla_cpu_use_fusion_emitters" not in flags:
+            flags = f"{flags} --xla_cpu_use_fusion_emitters=false"
         os.environ["XLA_FLAGS"] = flags.strip()
 
 import jax

@@ -188,6 +188,8 @@ def test_fit_programs_compile_with_legacy_emitters_unless_switched_off(tmp_path)
     import subprocess
     import sys
 
+    from conftest import users_env
+
     code = (
         "import json, numpy as np, cflow_jax as cj\n"
         "from cflow_jax._utils import fit_compile as _fit_compile\n"
@@ -198,7 +200,8 @@ def test_fit_programs_compile_with_legacy_emitters_unless_switched_off(tmp_path)
     )
     runs = {}
     for switch in ("on", "off"):
-        env = {**os.environ, "CFLOW_JAX_FAST_COMPILE": switch, "CFLOW_JAX_CACHE_DIR": "off", "JAX_PLATFORMS": "cpu"}
+        # the user's XLA_FLAGS: the tests' own processes turn the fusion emitters off for every program
+        env = users_env(CFLOW_JAX_FAST_COMPILE=switch, CFLOW_JAX_CACHE_DIR="off", JAX_PLATFORMS="cpu")
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True, cwd=tmp_path)
         runs[switch] = json.loads(out.stdout.strip().splitlines()[-1])
     assert runs["on"]["options"] == {"xla_cpu_use_fusion_emitters": False} and runs["off"]["options"] == {}
