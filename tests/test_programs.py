@@ -184,7 +184,6 @@ def test_large_batches_keep_their_own_shape():
 def test_fit_programs_compile_with_legacy_emitters_unless_switched_off(tmp_path):
     """CFLOW_JAX_FAST_COMPILE=off gives XLA's default emitters; both compile the same fit up to rounding."""
     import json
-    import os
     import subprocess
     import sys
 
