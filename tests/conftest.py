@@ -26,18 +26,18 @@ _USER_FLAGS_VAR = "_CFLOW_JAX_TEST_USER_XLA_FLAGS"
 if _USER_FLAGS_VAR not in os.environ:  # the controller; its xdist workers inherit it
     os.environ[_USER_FLAGS_VAR] = os.environ.get("XLA_FLAGS", "")
     if os.environ.get("CFLOW_JAX_TEST_XLA_DEFAULTS", "") not in ("1", "true", "yes"):
-        flags = os.environ.get("XLA_FLAGS", "")
-        if "xla_backend_optimization_level" not in flags:
-            flags = f"{flags} --xla_backend_optimization_level=0"
-        # Each program's machine code in one piece, not split into parts compiled on threads: the
-        # two xdist workers already keep both cores busy, and the splitting costs CPU time.
-        if "xla_cpu_parallel_codegen_split_count" not in flags:
-            flags = f"{flags} --xla_cpu_parallel_codegen_split_count=1"
-        # XLA's legacy CPU emitters for every program, as cj.fit's own programs use them
-        # (cflow_jax/_utils/fit_compile.py): they compile the tests' small programs in about
-        # 40 % less time (paired, docs/testing.md "Where the time goes").
-        if "xla_cpu_use_fusion_emitters" not in flags:
-            flags = f"{flags} --xla_cpu_use_fusion_emitters=false"
+        test_flags = {
+            "xla_backend_optimization_level": "0",
+            # Each program's machine code in one piece, not split into parts compiled on threads:
+            # the two xdist workers already keep both cores busy, and the splitting costs CPU time.
+            "xla_cpu_parallel_codegen_split_count": "1",
+            # XLA's legacy CPU emitters for every program, as cj.fit's own programs use them
+            # (cflow_jax/_utils/fit_compile.py): they compile the tests' small programs in about
+            # 40 % less time (paired, docs/testing.md "Where the time goes").
+            "xla_cpu_use_fusion_emitters": "false",
+        }
+        flags = os.environ.get("XLA_FLAGS", "")  # a flag the user set keeps the user's value
+        flags += "".join(f" --{name}={value}" for name, value in test_flags.items() if name not in flags)
         os.environ["XLA_FLAGS"] = flags.strip()
 
 import jax

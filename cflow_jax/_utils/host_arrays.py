@@ -26,12 +26,9 @@ def take(a, index):
     """``a[index]``: numpy arrays as numpy; concrete jax arrays on the CPU through the host
     (a jax array again, same dtype); tracers, arrays spread over other processes and arrays on
     other backends as jax indexing."""
-    if isinstance(a, np.ndarray):
-        return a[index]
-    if (isinstance(a, jax.core.Tracer) or not isinstance(a, jax.Array) or not a.is_fully_addressable
-            or jax.default_backend() != "cpu"):
-        return a[index]
-    return to_device(np.asarray(a)[index])
+    concrete_on_cpu = (isinstance(a, jax.Array) and not isinstance(a, jax.core.Tracer) and a.is_fully_addressable
+                       and jax.default_backend() == "cpu")
+    return to_device(np.asarray(a)[index]) if concrete_on_cpu else a[index]
 
 
 def take_tree(tree, index):

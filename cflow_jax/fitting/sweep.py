@@ -32,10 +32,10 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from cflow_jax._utils.host_arrays import to_device
 from cflow_jax._utils.memory_maps import release_if_crowded
 from cflow_jax._utils.progress import progress_bar
 from cflow_jax._utils.side_by_side import map_side_by_side
-from cflow_jax._utils.host_arrays import to_device
 from cflow_jax.data.demos import Demos
 from cflow_jax.data.validation import as_demos, check_feature_dim, check_num_states, demo_groups, warn_states_beyond_keyframes
 from cflow_jax.em.loop import _standardized, em_done, fit_standardizer, stopping_program

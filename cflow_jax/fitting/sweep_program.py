@@ -20,8 +20,8 @@ import numpy as np
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
-from cflow_jax._utils.host_arrays import to_device
 from cflow_jax import inference
+from cflow_jax._utils.host_arrays import to_device
 from cflow_jax.em.loop import em_continue, em_init, em_result, initial_model
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.model.hmm import HMM, emission_log_likes

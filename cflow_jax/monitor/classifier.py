@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cflow_jax import metrics as _metrics
+from cflow_jax._utils.host_arrays import to_device
 
 Array = jax.Array
 
@@ -155,11 +156,11 @@ def fit_rule(kind: str, features: np.ndarray, labels: np.ndarray, l2: float, dty
                 f"got {num_features}: use features='2d' for a richer feature set"
             )
         threshold = fit_threshold(features.sum(axis=1), labels)
-        return LinearRule(jnp.ones(2, dtype), jnp.asarray(-threshold, dtype), jnp.zeros(2, dtype), jnp.ones(2, dtype))
+        return LinearRule(*(to_device(a, dtype) for a in (np.ones(2), -threshold, np.zeros(2), np.ones(2))))
     mean, scale, low, high = feature_scaling(features)
     z = np.asarray((features - mean) / scale, dtype)
-    theta = fit_logistic(z, labels, jnp.asarray(l2, dtype))
-    return LinearRule(theta[:num_features], theta[num_features], *(jnp.asarray(a, dtype) for a in (mean, scale, low, high)))
+    theta = np.asarray(fit_logistic(z, labels, to_device(l2, dtype)))  # sliced on the host: no program per F
+    return LinearRule(*(to_device(a, dtype) for a in (theta[:num_features], theta[num_features], mean, scale, low, high)))
 
 
 def feature_scaling(features: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
