@@ -7,7 +7,7 @@ export JAX_PLATFORMS ?= cpu
 # hmmlearn / numpy on small matrices: threads only add overhead (tens of times slower here).
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: demo test docs bench clean venv
+.PHONY: demo smoke test docs bench clean venv
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -19,6 +19,12 @@ venv: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/python -m cflow_jax.cli experiment monitoring --out results/monitoring --resume
+
+# The path make demo takes (model kinds side by side in threads, first imports and compilations
+# from worker threads), small: about a minute and a half on 2 cores. CI runs it.
+smoke: $(STAMP)
+	CFLOW_JAX_CACHE_DIR=off $(BIN)/python -m cflow_jax.cli experiment monitoring --shapes Angle \
+		--models hmm cflow-fixed knn-dtw --num-states 3 --repeats 1 --families truncation --out results/smoke
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist worksteal -q --durations=15

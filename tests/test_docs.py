@@ -89,3 +89,14 @@ def test_every_page_of_docs_is_in_a_table_of_contents():
     assert any(e.endswith("</README>") for e in entries)
     notebooks = (ROOT / "docs" / "notebooks.md").read_text()
     assert "/notebooks/*" in notebooks
+
+
+def test_the_docs_checks_import_without_sphinx():
+    # `make test` after `make venv` alone has no Sphinx (only `make docs` installs it).
+    import subprocess
+
+    code = ("import sys; sys.modules['sphinx'] = None; sys.path.insert(0, 'docs/_ext'); "
+            "import public_api, docstring_style; print(public_api.missing_docstrings())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]"

@@ -20,12 +20,12 @@ def module_names(package: str, module: str):
     ``package.module`` (imported on first use), as it was when ``package`` was that one module.
     """
     target = f"{package}.{module}"
-    submodules: set[str] = set()
+    found: dict[str, frozenset] = {}  # filled once by one assignment: a thread never sees it half made
 
     def __getattr__(name: str):
-        if not submodules:
-            submodules.update(m.name for m in pkgutil.iter_modules(importlib.import_module(package).__path__))
-        if name in submodules:
+        if "submodules" not in found:
+            found["submodules"] = frozenset(m.name for m in pkgutil.iter_modules(importlib.import_module(package).__path__))
+        if name in found["submodules"]:
             return importlib.import_module(f"{package}.{name}")
         try:
             return getattr(importlib.import_module(target), name)

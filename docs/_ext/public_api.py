@@ -18,10 +18,6 @@ import inspect
 import re
 from pathlib import Path
 
-from sphinx.util import logging
-
-logger = logging.getLogger(__name__)
-
 API_PAGE = Path(__file__).resolve().parents[1] / "api.md"
 _DOCUMENTED = re.compile(r"^\s*(?:\.\. )?auto(?:function|class|module|exception|data)::\s*cflow_jax\.(\w+)\s*$", re.M)
 
@@ -72,6 +68,8 @@ def api_page_mismatch(text: str) -> tuple[list[str], list[str]]:
 
 
 def _check(app) -> None:
+    from sphinx.util import logging  # only the build needs Sphinx: the tests import this module without it
+
     problems = []
     missing = missing_docstrings()
     if missing:
@@ -82,7 +80,7 @@ def _check(app) -> None:
     if unknown:
         problems.append("docs/api.md documents names that are not public in cflow_jax/__init__.py: " + ", ".join(unknown))
     for problem in problems:
-        logger.warning(problem, type="cflow_jax", subtype="public_api")
+        logging.getLogger(__name__).warning(problem, type="cflow_jax", subtype="public_api")
 
 
 def setup(app):
