@@ -41,7 +41,7 @@ import numpy as np
 
 from cflow_jax.experiments.monitor_eval import ROW_VARIANTS
 from cflow_jax.experiments.monitoring_report import interval
-from cflow_jax.monitor.feature_choice import CANDIDATES
+from cflow_jax.monitor.feature_choice import TABLE_CANDIDATES as CANDIDATES
 
 FAMILIES = ("truncation", "end_offset", "detour", "time_warp")
 

@@ -256,7 +256,7 @@ def test_monitor_cross_fits_one_labelled_file_by_demo_id(demo_files, capsys):
     capsys.readouterr()
     assert main(["monitor", "--model", str(d / "m"), "--train", str(d / "train.csv"), "--test", str(d / "test.csv")]) == 0
     rows, last, head = _monitor_rows(capsys.readouterr().out)
-    assert "cross-fitted, 8 refits over 8 demonstration groups" in head[-1]
+    assert any("cross-fitted, 8 refits over 8 demonstration groups" in h for h in head)
     assert [r[0] for r in rows] == [str(i) for i in range(100, 120)]
     assert [r[1] for r in rows] == ["success"] * 10 + ["failure"] * 10
     # The same monitor through the API: out-of-fold features, one fold per demo_id.
@@ -312,13 +312,14 @@ def test_monitor_group_column_and_in_sample_option(demo_files, capsys):
     model = cj.load(d / "m")
     pos, neg = np.flatnonzero(labels == 1), np.flatnonzero(labels == 0)
     api = cj.fit_monitor(model, demos[pos], demos[neg], groups=(groups[pos], groups[neg]), key=0)
-    assert api.feature_set == DEFAULT_CROSS_FIT_SET and api.info.feature_scores is None and f"'{DEFAULT_CROSS_FIT_SET}' features fitted" in out
+    assert DEFAULT_CROSS_FIT_SET == "auto" and api.info.feature_scores is not None and f"'{api.feature_set}' features fitted" in out
+    assert f"evidence: {api.feature_choice}" in out  # the set chosen, with the candidates' nested scores
     rows, _, _ = _monitor_rows(out)
     expected = np.asarray(api.decision_function(cj.load_csv(d / "test.csv")[0]))
     np.testing.assert_allclose([float(r[4]) for r in rows], expected, atol=1e-3)
     assert main(args + ["--feature-set", "auto"]) == 0
     auto = cj.fit_monitor(model, demos[pos], demos[neg], groups=(groups[pos], groups[neg]), key=0, feature_set="auto")
-    assert f"{auto.feature_set!r} features (chosen on cross-fitted folds)" in capsys.readouterr().out
+    assert f"evidence: {auto.feature_choice}" in capsys.readouterr().out
     assert main(args + ["--no-cross-fit"]) == 0
     rows, _, head = _monitor_rows(capsys.readouterr().out)
     assert head[-1].endswith("in-sample") and "'thesis' features fitted" in head[-1]

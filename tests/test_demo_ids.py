@@ -65,8 +65,9 @@ def test_the_fit_records_its_key_and_checkpoints_keep_it(demos, model, tmp_path)
 
 
 def test_a_monitor_cross_fits_on_the_demos_ids_and_refits_with_the_models_key(demos, model):
-    mon = cj.fit_monitor(model, demos, "reversed")
-    assert mon.info.num_refits == 4 and mon.feature_set == DEFAULT_CROSS_FIT_SET
+    with pytest.warns(UserWarning, match="knows no failure that runs forwards"):
+        mon = cj.fit_monitor(model, demos, "reversed")
+    assert mon.info.num_refits == 4 and DEFAULT_CROSS_FIT_SET == "auto" and mon.feature_choice.scores is not None
     explicit = cj.fit_monitor(model, demos.with_ids(None), "reversed", groups=(demos.ids, None), key=7)
     np.testing.assert_array_equal(np.asarray(mon.info.folds), np.asarray(explicit.info.folds))
     np.testing.assert_allclose(np.asarray(mon.info.features), np.asarray(explicit.info.features), rtol=1e-6)

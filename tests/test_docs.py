@@ -100,3 +100,34 @@ def test_the_docs_checks_import_without_sphinx():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+_STATED_DEFAULT = re.compile(r"<!-- default: ([\w.]+?)(?:\[(\d+)\])? -->`([^`]*)`")
+USER_PAGES = ("monitoring", "cli", "your_data")
+
+
+def _code_value(path: str, index):
+    import importlib
+
+    parts = path.split(".")
+    for cut in range(len(parts) - 1, 0, -1):
+        try:
+            value = importlib.import_module(".".join(parts[:cut]))
+        except ImportError:
+            continue
+        for name in parts[cut:]:
+            value = getattr(value, name)
+        return value if index is None else value[int(index)]
+    raise ImportError(path)
+
+
+def test_every_default_a_page_states_is_the_codes():
+    """A page states a default as <!-- default: module.CONSTANT -->`value`: the value must be the code's."""
+    pages = sorted((ROOT / "docs").rglob("*.md")) + [ROOT / "README.md"]
+    stated = {}
+    for page in pages:
+        for path, index, text in _STATED_DEFAULT.findall(page.read_text()):
+            stated.setdefault(page.stem, []).append(path)
+            assert text == str(_code_value(path, index or None)), f"{page.relative_to(ROOT)} states {path} = {text!r}"
+    for page in USER_PAGES:  # the pages that state the monitor's default evidence
+        assert "cflow_jax.monitor.defaults.DEFAULT_CROSS_FIT_SET" in stated.get(page, []), page

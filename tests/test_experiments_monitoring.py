@@ -9,7 +9,7 @@ from cflow_jax.experiments.monitoring import GROWS, MonitoringProtocol, train_de
 from cflow_jax.experiments.store import ProtocolMismatchError, ResultStore
 from cflow_jax.experiments.monitoring_report import interval, summarize
 from cflow_jax.monitor import fit_monitor_from_features
-from cflow_jax.monitor.feature_choice import CANDIDATES
+from cflow_jax.monitor.feature_choice import TABLE_CANDIDATES as CANDIDATES
 
 
 def _features(rng, n, shift):

@@ -251,8 +251,10 @@ def test_cross_fit_negatives_of_unseen_demos(data):
                          feature_set="goal_dims")
     # no fold holds a negative: a fixed set needs no choice ...
     assert mon.feature_set == "goal_dims" and mon.info.feature_scores is None and mon.reference is not None
-    with pytest.raises(ValueError, match="at least two demonstration folds"):  # ... "auto" cannot choose, and says so
-        cj.fit_monitor(model, train, extra_nm, groups=(ids, extra_ids), num_folds=2, feature_set="auto")
+    # ... "auto" (the default) fits models of the failures: with the failures of one demonstration no fold
+    # keeps any to fit them on, and it says so
+    with pytest.raises(ValueError, match="every negative is held out by this fold \\(give negatives from two or more demonstrations\\)"):
+        cj.fit_monitor(model, train, extra_nm, groups=(ids, extra_ids), num_folds=2)
     np.testing.assert_array_equal(np.asarray(mon.info.folds)[len(train) :], -1)
     by_full_model = cj.monitor_features(model, extra_nm, "goal_dims", mon.reference)
     np.testing.assert_allclose(np.asarray(mon.info.features)[len(train) :], np.asarray(by_full_model), rtol=1e-5)

@@ -84,7 +84,7 @@ class FeatureJitTest(chex.TestCase):
         demos = mf.prepare(model, train)
         negative = cj.fit(CONFIG, train.reversed(), jax.random.PRNGKey(0))
         for fs in FEATURE_SETS:
-            progress = mf.fit_reference(model, train, fs, negative_model=negative)
+            progress = mf.fit_reference(model, train, fs, negative_model=negative, negatives=train.reversed())
             f = self.variant(mf.features_of, static_argnames="feature_set")(model, progress, demos, feature_set=fs)
             p = self.variant(mf.prefix_features_of, static_argnames="feature_set")(model, progress, demos, feature_set=fs)
             width = mf.num_columns(fs, model.num_features)
@@ -96,7 +96,7 @@ class FeatureJitTest(chex.TestCase):
             np.testing.assert_allclose(last, np.asarray(f), rtol=1e-6)
 
 
-@pytest.mark.parametrize("feature_set", ["thesis", "all"])  # "all" holds every column of every set (tested above)
+@pytest.mark.parametrize("feature_set", ["thesis", "every"])  # "every" holds every column of every set
 @pytest.mark.parametrize("predict_with", ["in-sample", "folds", "full", "calibrated"])
 def test_online_prefix_features_equal_offline_features_of_the_prefix(data, feature_set, predict_with):
     model = data["model"]

@@ -75,7 +75,8 @@ def test_default_monitor_row_equals_fit_monitor_through_the_public_api(units, sp
     got = {name: rec[f"{FAMILY}/nm/2d/default/{name}"] for name in ("f1", "auc", "best_f1")}
     assert got == pytest.approx(_scores(y, d), abs=1e-6)
     assert not any("/reversed/2d/default/" in m for m in rec)
-    assert f"feature_set={mon.feature_set!r}" in rec["default_monitor"] and f"predict_with={mon.predict_with!r}" in rec["default_monitor"]
+    assert "feature_set chosen per unit" in rec["default_monitor"] and f"predict_with={mon.predict_with!r}" in rec["default_monitor"]
+    assert rec["default_evidence"][FAMILY] == mon.feature_set
     # the thesis' monitor of the same unit is still there, on the thesis' two features
     assert 0.0 <= rec[f"{FAMILY}/nm/2d/in-sample/f1"] <= 1.0
     assert set(units["hmm"]["ensemble"]) >= {f"{FAMILY}/nm/2d/default/f1", f"{FAMILY}/nm/2d/cross-fit-folds/f1"}

@@ -60,16 +60,22 @@ def test_readme_own_data_example_runs_twice_and_judges_the_new_executions(tmp_pa
     data_block, example = _python_blocks(_section(README.read_text(), OWN_DATA))
     printed = _run(data_block + "\n" + example, tmp_path, times=2)
     _, _, labels = cj.load_csv(tmp_path / "new.csv")
-    verdicts = re.search(r"verdicts \[([01 ]+)\]", printed[0]).group(1).split()
-    np.testing.assert_array_equal(np.array(verdicts, int), labels)  # every new execution judged right
+    verdicts = np.array(re.search(r"verdicts \[([01 ]+)\]", printed[0]).group(1).split(), int)
+    p_values = np.array(re.search(r"p-values \[([^\]]+)\]", printed[0]).group(1).split(), float)
+    # every failure caught; a success passes unless it is less typical of the training successes
+    # than the anchor's rate (the text: the second new success, p = 0.05)
+    np.testing.assert_array_equal(verdicts[labels == 0], 0)
+    np.testing.assert_array_equal(verdicts[labels == 1] == 1, p_values[labels == 1] > 0.05)
+    assert np.flatnonzero((labels == 1) & (verdicts == 0)).tolist() == [1]
+    assert np.all(p_values[labels == 0] < 0.01)
     proba = np.array(re.search(r"p\(success\) \[([^\]]+)\]", printed[0]).group(1).split(), float)
-    np.testing.assert_array_equal(proba >= 0.5, labels == 1)
+    assert np.all(proba[verdicts == 1] >= 0.5) and np.all(proba[verdicts == 0] <= 0.5)  # printed to 2 decimals
     streamed = re.findall(r"\(([0-9.]+), (True|False)\)", re.search(r"streamed \[(.*)\]", printed[0]).group(1))
     assert float(streamed[-1][0]) == pytest.approx(proba[-1], abs=0.011)  # the stream ends where predict_proba does
     assert float(streamed[-1][0]) < 0.5  # the last new execution is a failure
     restored = cj.load(tmp_path / "runs" / "my_monitor")
     new, _, _ = cj.load_csv(tmp_path / "new.csv")
-    np.testing.assert_array_equal(np.asarray(restored.predict(new)).astype(int), labels)
+    np.testing.assert_array_equal(np.asarray(restored.predict(new)).astype(int), verdicts)
 
 
 @pytest.mark.slow

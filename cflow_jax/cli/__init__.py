@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 from cflow_jax.monitor.defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
+from cflow_jax.monitor.feature_sets import FEATURE_SETS as _FEATURE_SETS
 
 # The model kinds of cflow_jax.experiments.models, written out so that parsing the command
 # line imports nothing heavy (tests check that the two lists agree).
@@ -49,8 +50,7 @@ WHICH_KIND = (
 REFERENCE_KINDS = ("hmmlearn", "knn-dtw")
 # The near-miss families of cflow_jax.data.near_miss, likewise (a test checks they agree).
 NEAR_MISS_FAMILIES = ("truncation", "end_offset", "detour", "time_warp")
-# The monitoring feature sets of cflow_jax.monitor.features, likewise.
-FEATURE_SETS = ("thesis", "predictive", "goal", "goal_dims", "all", "path", "contrast")
+FEATURE_SETS = tuple(_FEATURE_SETS)  # cflow_jax.monitor.feature_sets: no jax
 
 
 def _embedded_example():
@@ -397,8 +397,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--feature-set", choices=FEATURE_SETS + ("auto",),
                    help="monitoring features: the thesis' two, 'predictive' (+3 that localise a deviation), "
                    "'goal' (+ the goal log-likelihood of the last keyframe), 'goal_dims' (+ the same by "
-                   "dimension), 'all', 'path' (+ where the execution leaves the success path), 'contrast' (+ the log-likelihood "
-                   "ratio against a model of the negatives), or 'auto' (the set that scores best on cross-fitted folds); "
+                   "dimension), 'all', 'path' (+ where the execution leaves the success path and the goal under the model's own "
+                   "density), 'contrast' (+ the log-likelihood ratio against a model of the negatives), 'dtw' (+ the time-warped "
+                   "distances to the training successes and failures), 'every', or 'auto' ('contrast' unless another set "
+                   "is clearly better on cross-fitted folds); "
                    f"default: '{DEFAULT_CROSS_FIT_SET}' when cross-fitted with --features 2d, else '{IN_SAMPLE_SET}'")
     p.add_argument("--no-cross-fit", action="store_true", help="fit the classifier on in-sample features")
     p.add_argument("--num-folds", type=_positive_int, help="cross-fit folds (default: leave one demonstration out)")

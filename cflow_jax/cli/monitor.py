@@ -119,8 +119,12 @@ def run_monitor(args, load_model) -> int:
     verdict = proba >= 0.5
     num_neg = len(positives) if isinstance(negatives, str) else len(negatives)
     mode = f"cross-fitted, {int(mon.info.num_refits)} refits over {num_groups} demonstration groups" if cross_fit else "in-sample"
-    chosen = " (chosen on cross-fitted folds)" if mon.info.feature_scores is not None else ""
-    print(f"{args.features} monitor on the {mon.feature_set!r} features{chosen} fitted on {len(positives)} successes and {num_neg} failures of {source}: {mode}")
+    print(f"{args.features} monitor on the {mon.feature_set!r} features fitted on {len(positives)} successes and {num_neg} failures of {source}: {mode}")
+    if mon.info.feature_scores is not None:
+        print(f"evidence: {mon.feature_choice}")
+    if mon.anchor is not None and float(mon.anchor.shift) > 0:
+        print(f"verdict anchored on the successes: boundary moved up {float(mon.anchor.shift):.2f} to where at most "
+              f"{mon.anchor.alpha:.0%} of new successful demonstrations fall (p_value below {mon.anchor.alpha:g})")
     if args.save:
         cj.save(mon, args.save, overwrite=args.overwrite)
         print(f"monitor saved to {args.save} (cflow-jax score --monitor {args.save} --data FILE)")

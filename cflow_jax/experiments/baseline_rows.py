@@ -111,7 +111,8 @@ def _decisions(mon, batch) -> Decisions:
 
 
 def _described(mon) -> str:
-    return f"features={mon.kind!r}, feature_set={mon.feature_set!r}, predict_with={mon.predict_with!r}, {mon.info.num_refits} fold models"
+    chosen = "chosen per unit" if mon.info.feature_scores is not None else repr(mon.feature_set)
+    return f"features={mon.kind!r}, feature_set {chosen}, predict_with={mon.predict_with!r}, {mon.info.num_refits} fold models"
 
 
 def default_monitor_rows(kind: str, fitted, folds: list, train, near_miss: dict, near_miss_ids: dict, test: dict, num_states, seed: int) -> dict:
@@ -121,7 +122,8 @@ def default_monitor_rows(kind: str, fitted, folds: list, train, near_miss: dict,
     positives of fold f, FittedOverK of fold f)]; train: LasaKeyframes of the training
     successes; near_miss / near_miss_ids: {family: training near-miss Demos / their demo ids};
     test: {family: (test success Demos, test near-miss Demos)}. Each K row also gets
-    "default_monitor": how the fitted monitor is set up (its kind, feature set, predict_with).
+    "default_monitor": how the fitted monitor is set up (its kind, predict_with), and
+    "default_evidence": {family: the feature set it decided on (chosen per unit by "auto")}.
     """
     tests = _test_set(test)
     by_family: dict = {family: {} for family in tests}
@@ -135,6 +137,7 @@ def default_monitor_rows(kind: str, fitted, folds: list, train, near_miss: dict,
             by_family[family][k] = _decisions(mon, batch)
             if mon is not None:
                 rows[k]["default_monitor"] = _described(mon)
+                rows[k].setdefault("default_evidence", {})[family] = mon.feature_set
     for family, decisions in by_family.items():
         record_scores(rows, f"{family}/nm/2d/{DEFAULT_VARIANT}", decisions, tests[family][1])
     return rows

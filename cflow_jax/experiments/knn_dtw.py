@@ -10,12 +10,11 @@ so its decision values are scored like a monitor's (ROC AUC, best-threshold macr
 Every keyframe is first standardised by the training successes' per-dimension mean and
 standard deviation over all their keyframes (a constant dimension keeps scale 1).
 
-DTW: the local cost of matching keyframes a_i and b_j is their squared Euclidean distance;
-the distance is the square root of the smallest summed local cost over warping paths from
-(1, 1) to (T_a, T_b) with steps (1, 0), (0, 1), (1, 1), no window, no length normalisation
-(the convention of tslearn's ``dtw``). Sequences here are short (3 to 12 keyframes), so
-every pair of a test batch and a training set is computed at once: numpy over the (A, B)
-pair axes, a Python loop over the T_a x T_b cells of the recursion.
+DTW (``cflow_jax.monitor.dtw.dtw_distances``): the local cost of matching keyframes a_i and
+b_j is their squared Euclidean distance; the distance is the square root of the smallest summed
+local cost over warping paths from (1, 1) to (T_a, T_b) with steps (1, 0), (0, 1), (1, 1), no
+window, no length normalisation (the convention of tslearn's ``dtw``). A monitor's "dtw" columns
+are the same distances (``feature_set="dtw"``).
 
 It needs no model, no K and no cross-fitting; ``cflow_jax.experiments.monitoring`` gives it
 the rows of the model kind ``knn-dtw`` (thesis-style tables beside the goal models).
@@ -28,6 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from cflow_jax.data.validation import as_demos
+from cflow_jax.monitor.dtw import dtw_distances, standardisation
 
 __all__ = ["KnnDtw", "dtw_distances", "fit_knn_dtw"]
 
@@ -35,32 +35,6 @@ __all__ = ["KnnDtw", "dtw_distances", "fit_knn_dtw"]
 def _padded(demos) -> tuple[np.ndarray, np.ndarray]:
     demos = as_demos(demos)
     return np.asarray(demos.x, np.float64), np.asarray(demos.lengths, np.int64)
-
-
-def dtw_distances(x, x_lengths, y, y_lengths) -> np.ndarray:
-    """DTW distance of every pair: x (A, T_a, D), x_lengths (A,), y (B, T_b, D), y_lengths (B,)
-    (zero padded past each length; module docstring for the cost) -> (A, B) float64."""
-    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-    x_lengths, y_lengths = np.asarray(x_lengths, np.int64), np.asarray(y_lengths, np.int64)
-    if x.ndim != 3 or y.ndim != 3 or x.shape[-1] != y.shape[-1]:
-        raise ValueError(f"pass x (A, T_a, D) and y (B, T_b, D) with one D; got shapes {x.shape} and {y.shape}")
-    if x_lengths.shape != x.shape[:1] or y_lengths.shape != y.shape[:1]:
-        raise ValueError(f"pass one length per sequence: x_lengths ({x.shape[0]},), y_lengths ({y.shape[0]},); "
-                         f"got {x_lengths.shape} and {y_lengths.shape}")
-    if np.any(x_lengths < 1) or np.any(x_lengths > x.shape[1]) or np.any(y_lengths < 1) or np.any(y_lengths > y.shape[1]):
-        raise ValueError("every length must lie in 1..T_max of its batch")
-    # (A, B, T_a, T_b) local costs
-    cost = np.sum((x[:, None, :, None, :] - y[None, :, None, :, :]) ** 2, axis=-1)
-    t_a, t_b = x.shape[1], y.shape[1]
-    acc = np.full((t_a + 1, t_b + 1, x.shape[0], y.shape[0]), np.inf)
-    acc[0, 0] = 0.0
-    # Cells past a sequence's length are computed too but never reach (T_a, T_b) of that pair.
-    for i in range(1, t_a + 1):
-        for j in range(1, t_b + 1):
-            best = np.minimum(np.minimum(acc[i - 1, j], acc[i, j - 1]), acc[i - 1, j - 1])
-            acc[i, j] = cost[:, :, i - 1, j - 1] + best
-    ends = acc[x_lengths[:, None], y_lengths[None, :], np.arange(x.shape[0])[:, None], np.arange(y.shape[0])[None, :]]
-    return np.sqrt(ends)
 
 
 class KnnDtw(NamedTuple):
@@ -104,9 +78,6 @@ def fit_knn_dtw(positives, negatives) -> KnnDtw:
     neg_x, neg_len = _padded(negatives)
     if pos_x.shape[-1] != neg_x.shape[-1]:
         raise ValueError(f"positives have {pos_x.shape[-1]} features and negatives {neg_x.shape[-1]}: pass one D for both")
-    keyframes = pos_x[np.arange(pos_x.shape[1])[None, :] < pos_len[:, None]]
-    mean = keyframes.mean(axis=0)
-    std = keyframes.std(axis=0)
-    scale = np.where(std > 0, std, 1.0)
+    mean, scale = standardisation(as_demos(positives))
     knn = KnnDtw(mean, scale, (), ())
     return knn._replace(positives=knn._standardised(positives), negatives=knn._standardised(negatives))

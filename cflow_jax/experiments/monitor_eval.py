@@ -48,7 +48,7 @@ import numpy as np
 
 from cflow_jax import metrics
 from cflow_jax.monitor.classifier import DEFAULT_L2
-from cflow_jax.monitor.feature_choice import AUTO, CANDIDATES, choose_feature_set, columns, dim_of
+from cflow_jax.monitor.feature_choice import AUTO, TABLE_CANDIDATES, choose_feature_set, columns, dim_of
 from cflow_jax.monitor.fit import fit_monitor_from_features
 
 VARIANTS = ("in-sample", "cross-fit", "cross-fit-folds")
@@ -135,8 +135,9 @@ def _chosen_columns(oof: dict | None, folds: list, neg_name: str, k) -> tuple[st
         return "thesis", THESIS_COLUMNS
     fold_ids = np.concatenate([np.full(len(f[name][k]), i) for name in ("pos", neg_name) for i, f in enumerate(folds)])
     labels = np.r_[np.ones(len(pos), bool), np.zeros(len(neg), bool)]
-    chosen = choose_feature_set(np.concatenate([pos, neg]), labels, fold_ids, l2=DEFAULT_L2, dtype=None, fallback="thesis").chosen
-    return chosen, columns(chosen, dim_of(pos.shape[1]))
+    chosen = choose_feature_set(np.concatenate([pos, neg]), labels, fold_ids, l2=DEFAULT_L2, dtype=None, fallback="thesis",
+                                candidates=TABLE_CANDIDATES, computed="all", margin=None).chosen
+    return chosen, columns(chosen, dim_of(pos.shape[1], "all"), "all")
 
 
 def _select(source: dict, k, cols) -> dict:
@@ -176,7 +177,7 @@ def evaluate_family(family: str, full: dict, oof: dict | None, folds: list, num_
                     chosen, cols = _chosen_columns(oof, folds, neg_name, k) if feat == "2d" else ("thesis", THESIS_COLUMNS)
                     full_k, folds_k = _select(full, k, cols), [_select(f, k, cols) for f in folds]
                     oof_k = None if oof is None else _select(oof, k, cols)
-                    for name in CANDIDATES:
+                    for name in TABLE_CANDIDATES:
                         rows[k][f"{family}/{neg}/{feat}/set_{name}"] = float(name == chosen)
                 full_test = [test_set(full_k, k)]
                 by_variant["in-sample"][k] = monitor_decisions(full_k["pos"][k], full_k[neg_name][k], full_test, feat, n, chosen)

@@ -47,13 +47,33 @@ def _is_metric(name: str, value) -> bool:
     return "/" in name or name.endswith("_ll_per_kf") or name == "iterations"
 
 
+def evidence_counts(records: Sequence[dict], protocol) -> dict:
+    """{model: {family: {feature set: count}}}: what the default monitor decided on, over units x K."""
+    out: dict = {}
+    for r in records:
+        for family, chosen in (r.get("default_evidence") or {}).items():
+            counts = out.setdefault(r["key"]["model"], {}).setdefault(family, {})
+            counts[chosen] = counts.get(chosen, 0) + 1
+    return out
+
+
+def evidence_table(summary: dict) -> str:
+    """Markdown: per model and family, the sets the default monitor chose and how often (units x K)."""
+    counts = summary.get("default_evidence") or {}
+    families = summary["families"]
+    rows = [[kind] + [", ".join(f"{name} {n}" for name, n in sorted(per.get(f, {}).items(), key=lambda kv: -kv[1])) or "-" for f in families]
+            for kind, per in counts.items()]
+    return markdown_table(["model", *families], rows) if rows else "not run"
+
+
 def summarize(records: Sequence[dict], protocol) -> dict:
     """{"models": {kind: {row: {metric: interval(...)} | counts}}} over shapes and repeats."""
     shapes = {shape_name(s) for s in protocol.shapes}
     ks = [int(k) for k in protocol.num_states]
     rows = [str(k) for k in ks] + list(K_FREE)
     out = {"families": list(protocol.near_miss_families), "variants": list(ROW_VARIANTS), "rows": rows + [MEAN_OVER_K], "interval": INTERVAL, "models": {},
-           "default_monitor": sorted({r["default_monitor"] for r in records if r.get("default_monitor")})}
+           "default_monitor": sorted({r["default_monitor"] for r in records if r.get("default_monitor")}),
+           "default_evidence": evidence_counts(records, protocol)}
     for kind in protocol.models:
         mine = [r for r in records if r["key"]["model"] == kind and r["key"]["shape"] in shapes]
         per_row = {}
@@ -219,6 +239,7 @@ def write_outputs(summary: dict, out: Path, title: str) -> None:
     parts += [_monitors_paragraph(summary, feature_set), ""]
     parts += ["## macro-F1 of every family (2-D monitor, near-miss negatives, mean over K)", "", overview_table(summary), ""]
     parts += ["## ROC AUC of every family (mean over K)", "", overview_table(summary, "auc"), ""]
+    parts += ["## the evidence the default monitor chose (count over units x K)", "", evidence_table(summary), ""]
     for family in summary["families"]:
         parts += [f"## {family}", "", "### macro-F1, 2-D monitor, near-miss negatives", "", family_table(summary, family), ""]
         parts += ["### ROC AUC", "", family_table(summary, family, "auc"), ""]

@@ -10,6 +10,8 @@ below its level it stays there (the alarm latches):
                                 point of the task (belief-aligned, Park et al. 2016)
 ``worst_stretch_deviation``     the worst two keyframes in a row
 ``log_likelihood_ratio_cusum``  the CUSUM of the goal model against the negative model
+``dtw_open_end``                the time-warped distance of the execution so far to the best-
+                                matching beginning of a training success (``monitor.dtw``)
 
 A feature set's alarm uses those of its columns it has. Each column's level is fitted on the
 out-of-fold training successes (scored by fold models that never saw them, as new executions
@@ -30,7 +32,7 @@ Array = jax.Array
 
 __all__ = ["ALARM_COLUMNS", "ALARM_MARGIN", "MIN_ALARM_SPREAD", "alarm_columns", "alarm_flags", "fit_alarm_levels"]
 
-ALARM_COLUMNS: tuple[str, ...] = ("progress_deviation", "worst_stretch_deviation", "log_likelihood_ratio_cusum")
+ALARM_COLUMNS: tuple[str, ...] = ("progress_deviation", "worst_stretch_deviation", "log_likelihood_ratio_cusum", "dtw_open_end")
 """The columns an alarm can watch (running minima: a prefix's value never rises)."""
 
 ALARM_MARGIN = 1.0

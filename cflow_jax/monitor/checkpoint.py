@@ -6,7 +6,8 @@ A monitor checkpoint is a directory::
       cflow_jax.json   format, kind "monitor" or "kfree_monitor", the monitor's settings
       rule.npz         the linear rule (with its clip bounds; a monitor saved before they existed
                        loads without them and decides unclipped), calibration, alarm level,
-                       progress expectations and goal Gaussians, fit info
+                       progress expectations, goal Gaussians and DTW references, the anchor,
+                       fit info
       model/           its model, a model checkpoint (``cj.save``)
       fold_0/ ...      its fold models, when it predicts with them
       member_K/ ...    (K-free monitor) one monitor checkpoint per K
@@ -28,11 +29,15 @@ from cflow_jax._utils.atomic_dir import atomic_directory
 from cflow_jax._utils.host_arrays import to_device
 from cflow_jax.monitor.fitted import Monitor, MonitorFitInfo
 from cflow_jax.monitor.kfree import KFreeMonitor
+from cflow_jax.monitor.anchor import SuccessAnchor
+from cflow_jax.monitor.dtw import SequenceBank
 from cflow_jax.monitor.features import GoalModel, ProgressModel, Reference, num_columns
 
 __all__ = ["is_monitor", "is_monitor_checkpoint", "load_monitor", "save_monitor"]
 
 KINDS = ("monitor", "kfree_monitor")
+_BANKS = ("successes", "failures")  # a Reference's DTW references
+_BANK_FIELDS = ("x", "lengths", "valid", "shift", "scale")
 _RULE = ("weights", "bias", "feature_mean", "feature_scale", "feature_low", "feature_high", "calibration", "alarm_level",
          "proba_slope", "proba_intercept")
 
@@ -65,8 +70,14 @@ def _write(mon: Monitor, directory: Path) -> dict:
             arrays[f"goal_{i}_mean"], arrays[f"goal_{i}_scale_tril"] = np.asarray(ref.goal.mean), np.asarray(ref.goal.scale_tril)
         if ref is not None and ref.negative is not None:
             checkpoint_io.save_tree(ref.negative, directory / f"negative_{i}")
+        for bank in _BANKS:
+            if ref is not None and getattr(ref, bank) is not None:
+                arrays.update({f"{bank}_{i}_{field}": np.asarray(getattr(getattr(ref, bank), field)) for field in _BANK_FIELDS})
     meta = {"kind": "monitor", "classifier": mon.kind, "feature_set": mon.feature_set, "predict_with": mon.predict_with,
-            "num_folds": len(mon.fold_models or ()), "info": None, "alarm_columns": list(mon.alarm_columns)}
+            "num_folds": len(mon.fold_models or ()), "info": None, "alarm_columns": list(mon.alarm_columns), "anchor": None}
+    if mon.anchor is not None:
+        arrays.update({f"anchor_{name}": np.asarray(getattr(mon.anchor, name)) for name in ("shift", "mean", "spread")})
+        meta["anchor"] = {"count": mon.anchor.count, "alpha": mon.anchor.alpha}
     if mon.info is not None:
         for name in ("features", "labels", "folds"):
             arrays[f"info_{name}"] = np.asarray(getattr(mon.info, name))
@@ -94,9 +105,11 @@ def _read(directory: Path, meta: dict) -> Monitor:
         if f"goal_{i}_mean" in arrays:
             goal = GoalModel(arrays[f"goal_{i}_mean"], arrays[f"goal_{i}_scale_tril"])
         negative = checkpoint_io.load_tree(directory / f"negative_{i}") if (directory / f"negative_{i}").exists() else None
-        if progress is None and goal is None and negative is None:
+        banks = {bank: SequenceBank(**{field: arrays[f"{bank}_{i}_{field}"] for field in _BANK_FIELDS})
+                 for bank in _BANKS if f"{bank}_{i}_x" in arrays}
+        if progress is None and goal is None and negative is None and not banks:
             return None
-        return Reference(progress=progress, goal=goal, negative=negative)
+        return Reference(progress=progress, goal=goal, negative=negative, **banks)
 
     model = checkpoint_io.load_tree(directory / "model")
     width = num_columns(meta["feature_set"], model.num_features)
@@ -115,8 +128,11 @@ def _read(directory: Path, meta: dict) -> Monitor:
     alarm_columns = tuple(meta.get("alarm_columns", ()))
     if "alarm_columns" not in meta and rule["alarm_level"] is not None:  # saved when the one alarm watched the progress deviation
         alarm_columns, rule["alarm_level"] = ("progress_deviation",), rule["alarm_level"].reshape(1)
+    anchor = None
+    if meta.get("anchor") is not None:
+        anchor = SuccessAnchor(shift=arrays["anchor_shift"], mean=arrays["anchor_mean"], spread=arrays["anchor_spread"], **meta["anchor"])
     return Monitor(
-        kind=meta["classifier"], **rule, alarm_columns=alarm_columns, info=info,
+        kind=meta["classifier"], **rule, alarm_columns=alarm_columns, info=info, anchor=anchor,
         feature_set=meta["feature_set"], model=model, reference=reference(0),
         fold_models=folds, fold_reference=None if folds is None else tuple(reference(i + 1) for i in range(len(folds))),
         predict_with=meta["predict_with"],

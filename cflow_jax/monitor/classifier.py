@@ -29,6 +29,7 @@ import numpy as np
 
 from cflow_jax import metrics as _metrics
 from cflow_jax._utils.host_arrays import to_device
+from cflow_jax.monitor.anchor import anchor_statistics
 
 Array = jax.Array
 
@@ -102,19 +103,28 @@ def padded_rows(n: int) -> int:
     return max(16, 1 << (int(n) - 1).bit_length())
 
 
-def fit_logistic(z: Array, y: Array, l2: Array) -> Array:
+def padded_columns(f: int) -> int:
+    """The number of feature columns ``fit_logistic`` is compiled for when fitting f: 32, then the
+    next power of two. The default monitor fits rules on every candidate set and on the chosen one
+    (2 to 14 + D columns); padded with zero columns (which get weight 0), they share one program."""
+    return max(32, 1 << (int(f) - 1).bit_length())
+
+
+def fit_logistic(z: Array, y: Array, l2: Array) -> np.ndarray:
     """Class-balanced, L2-penalised logistic regression by damped Newton steps.
 
-    z: (N, F) standardised features; y: (N,) bool. Returns theta (F + 1,): weights, then bias.
+    z: (N, F) standardised features; y: (N,) bool. Returns theta (F + 1,) numpy: weights, then bias.
     Loss: sum_i w_i softplus(-y_i' theta.x_i) / sum_i w_i + l2/2 |weights|^2, y' = +-1 and
     w_i = 1 / (number of sequences of i's class). Strictly convex, so the optimum is
     finite even on separable data; each Newton step takes the best of 16 halvings.
-    The rows are padded to ``padded_rows(N)`` with weight 0 (they add exact zeros).
+    The rows are padded to ``padded_rows(N)`` with weight 0 (they add exact zeros), the columns to
+    ``padded_columns(F)`` with zeros (their weights are 0: no gradient, and the L2 term).
     """
     z, y = np.asarray(z), np.asarray(y, bool)
-    n = len(z)
-    extra = padded_rows(n) - n  # padded on the host: no program per shape
-    return _fit_logistic(np.pad(z, ((0, extra), (0, 0))), np.pad(y, (0, extra)), np.arange(n + extra) < n, l2)
+    n, f = z.shape
+    extra, wide = padded_rows(n) - n, padded_columns(f) - f  # padded on the host: no program per shape
+    theta = np.asarray(_fit_logistic(np.pad(z, ((0, extra), (0, wide))), np.pad(y, (0, extra)), np.arange(n + extra) < n, l2))
+    return np.concatenate([theta[:f], theta[-1:]])
 
 
 @jax.jit
@@ -159,7 +169,7 @@ def fit_rule(kind: str, features: np.ndarray, labels: np.ndarray, l2: float, dty
         return LinearRule(*(to_device(a, dtype) for a in (np.ones(2), -threshold, np.zeros(2), np.ones(2))))
     mean, scale, low, high = feature_scaling(features)
     z = np.asarray((features - mean) / scale, dtype)
-    theta = np.asarray(fit_logistic(z, labels, to_device(l2, dtype)))  # sliced on the host: no program per F
+    theta = fit_logistic(z, labels, to_device(l2, dtype))  # sliced on the host: no program per F
     return LinearRule(*(to_device(a, dtype) for a in (theta[:num_features], theta[num_features], mean, scale, low, high)))
 
 
@@ -169,18 +179,25 @@ def feature_scaling(features: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return features.mean(axis=0), np.maximum(features.std(axis=0), MIN_FEATURE_SCALE), features.min(axis=0), features.max(axis=0)
 
 
-def nested_decisions(features: np.ndarray, labels: np.ndarray, folds: np.ndarray, l2: float, dtype, kind: str = "2d") -> np.ndarray:
+def nested_decisions(features: np.ndarray, labels: np.ndarray, folds: np.ndarray, l2: float, dtype, kind: str = "2d",
+                     anchor_alpha: float | None = None) -> np.ndarray:
     """(N,) decision of each held-out row by a rule fitted without its fold (NaN: not held out).
 
     features (N, F), labels (N,) bool, folds (N,) int (-1: held by no fold, always used for
-    fitting). A fold whose other folds lack a class is not judged (NaN rows)."""
+    fitting). A fold whose other folds lack a class is not judged (NaN rows). anchor_alpha: each
+    rule's decisions shifted by its own anchor (``monitor.anchor``, fitted on its training rows),
+    as the monitor's verdict is; None: the rules' own decisions."""
     out = np.full(len(labels), np.nan)
     for fold in np.unique(folds[folds >= 0]):
         held = folds == fold
         train = ~held
         if labels[train].all() or not labels[train].any():
             continue
-        out[held] = fit_rule(kind, features[train], labels[train], l2, dtype).decide(features[held])
+        rule = fit_rule(kind, features[train], labels[train], l2, dtype)
+        out[held] = rule.decide(features[held])
+        anchor = anchor_statistics(rule.decide(features[train]), labels[train], folds[train], anchor_alpha)
+        if anchor is not None:
+            out[held] -= anchor[0]
     return out
 
 

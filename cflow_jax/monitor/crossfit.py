@@ -15,7 +15,8 @@ import numpy as np
 
 from cflow_jax.data.validation import as_demos
 from cflow_jax.fitting import subset_fits, training
-from cflow_jax.monitor.features import fit_reference, needs_negative, numpy_features
+from cflow_jax.monitor.dtw import pad_banks
+from cflow_jax.monitor.features import fit_reference, needs_negative, numpy_features, uses_negatives
 
 __all__ = ["CrossFit", "assign_folds", "check_ids", "cross_fit", "fit_negative_models", "fold_assignment", "groups_from_ids",
            "resolve_groups"]
@@ -158,8 +159,9 @@ def cross_fit(positives, negatives, pos_fold: np.ndarray, neg_fold: np.ndarray, 
               negative_models=None) -> CrossFit:
     """Refits one model per fold and scores the held-out sequences with it.
 
-    pos_fold, neg_fold: (R_pos,), (R_neg,) every sequence's fold (``assign_folds``; with a
-    "contrast" set fold_unmatched=True, so that every negative is scored out of fold).
+    pos_fold, neg_fold: (R_pos,), (R_neg,) every sequence's fold (``assign_folds``; with a set
+    that fits on negatives, ``uses_negatives``, fold_unmatched=True, so that every negative is
+    scored out of fold).
     fit_fold: optional (fold index, training positives) -> model, in place of
     ``training.fit(config, train, key)`` (``cj.fit``) (e.g. one member of a sweep over the fold's positives).
     negative_models: a "contrast" set's per-fold negative models (``fit_negative_models``), or
@@ -181,7 +183,8 @@ def cross_fit(positives, negatives, pos_fold: np.ndarray, neg_fold: np.ndarray, 
                 negative = negative_models[fold] if negative_models is not None else _fold_negative(refit.config, negatives, neg_fold != fold, key)
         except ValueError as e:
             raise ValueError(f"cross-fitting: refitting without fold {fold} failed: {e}") from e
-        reference = fit_reference(refit, train, feature_set, negative_model=negative)
+        fold_negatives = negatives[np.flatnonzero(neg_fold != fold)] if uses_negatives(feature_set) and (neg_fold != fold).any() else None
+        reference = fit_reference(refit, train, feature_set, negative_model=negative, negatives=fold_negatives)
         f_pos = numpy_features(refit, reference, positives[held_pos], feature_set)
         if pos_f is None:
             pos_f = np.full((len(positives), f_pos.shape[1]), np.nan)
@@ -192,7 +195,19 @@ def cross_fit(positives, negatives, pos_fold: np.ndarray, neg_fold: np.ndarray, 
         models.append(refit)
         references.append(reference)
         train_folds.append(in_train)
-    return CrossFit(pos_f, neg_f, pos_fold, neg_fold, tuple(models), tuple(references), tuple(train_folds))
+    return CrossFit(pos_f, neg_f, pos_fold, neg_fold, tuple(models), tuple(_padded(references)), tuple(train_folds))
+
+
+def _padded(references: list) -> list:
+    """The fold References with their DTW banks padded to one shape, so that they stack (a stream
+    steps every fold model in one vmapped program)."""
+    if not references or references[0] is None:
+        return references
+    out = list(references)
+    for name in ("successes", "failures"):
+        banks = pad_banks([getattr(r, name) for r in out])
+        out = [r.replace(**{name: b}) for r, b in zip(out, banks)]
+    return out
 
 
 def _fold_negative(config, negatives, subset: np.ndarray, key):

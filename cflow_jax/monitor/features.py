@@ -53,10 +53,28 @@ import numpy as np
 from flax import struct
 
 from cflow_jax import inference
+from cflow_jax._utils.host_arrays import to_device
 from cflow_jax.data.demos import Demos
 from cflow_jax.data.validation import as_demos, check_feature_dim
 from cflow_jax.model.hmm import HMM, emission_log_likes, score_batched, scoring_model
 from cflow_jax.monitor import steps as monitoring_steps
+from cflow_jax.monitor.dtw import SequenceBank, fit_bank, standardisation
+from cflow_jax.monitor.feature_sets import (  # noqa: F401 (re-exported: the sets' names live with the features)
+    FEATURE_SETS,
+    GOAL_DIMENSIONS,
+    check_feature_set,
+    feature_names,
+    fixed_columns,
+    needs_failures,
+    needs_goal,
+    needs_goal_dims,
+    needs_negative,
+    needs_progress,
+    needs_reference,
+    needs_successes,
+    num_columns,
+    uses_negatives,
+)
 from cflow_jax.monitor.goal import GOAL_PRIOR_COUNT, GoalModel, fit_goal_standardised, goal_dimension_log_likelihoods, goal_log_likelihood
 
 Array = jax.Array
@@ -83,85 +101,12 @@ __all__ = [
     "prefix_features_of",
 ]
 
-_THESIS = ("log_likelihood_per_keyframe", "log_terminal_probability")
-_PREDICTIVE = _THESIS + ("min_predictive_log_likelihood", "last_predictive_log_likelihood", "progress_deviation")
-_PATH = ("progress_deviation", "worst_stretch_deviation", "goal_model_log_likelihood")
-_CONTRAST = ("log_likelihood_ratio_per_keyframe", "min_log_likelihood_ratio", "log_likelihood_ratio_cusum")
-GOAL_DIMENSIONS = "goal_log_likelihood_by_dimension"
-"""Stands for D columns in ``FEATURE_SETS``, "goal_log_likelihood_0" .. "_{D-1}"."""
-FEATURE_SETS: dict[str, tuple[str, ...]] = {
-    "thesis": _THESIS,
-    "predictive": _PREDICTIVE,
-    "goal": _THESIS + ("goal_log_likelihood",),
-    "goal_dims": _THESIS + (GOAL_DIMENSIONS,),
-    "all": _PREDICTIVE + ("goal_log_likelihood", GOAL_DIMENSIONS),
-    "path": _THESIS + (GOAL_DIMENSIONS,) + _PATH,
-    "contrast": _THESIS + (GOAL_DIMENSIONS,) + _CONTRAST,
-}
-"""Column names of every feature set (``GOAL_DIMENSIONS``: one column per data dimension).
-"all" holds every column of the goal model's thesis, predictive and goal families (as it did
-before "path" and "contrast"); "path" adds to "goal_dims" where the execution leaves the
-success path and the goal under the model's own emission; "contrast" adds to "goal_dims" the
-log-likelihood ratio against a negative model (the same kind fitted on the training
-negatives): its mean, its worst keyframe and its CUSUM."""
-
 PRIOR_COUNT = 1.0
 """Pseudo-observations that shrink each state's expectation toward the pooled one (states a
 training positive barely visits borrow the pooled mean and spread)."""
 
 MIN_SPREAD = 1e-2
 """Floor of sigma_k (nats): a state whose training keyframes all score alike still has a spread."""
-
-
-def check_feature_set(feature_set) -> str:
-    if feature_set not in FEATURE_SETS:
-        raise ValueError(f"feature_set must be one of {sorted(FEATURE_SETS)}; got {feature_set!r}")
-    return feature_set
-
-
-def feature_names(feature_set: str, dim: int | None = None) -> tuple[str, ...]:
-    """The column names of a feature set for data of dimension ``dim`` (needed by the sets
-    with ``GOAL_DIMENSIONS``, whose D columns are "goal_log_likelihood_0" .. "_{D-1}")."""
-    names = FEATURE_SETS[check_feature_set(feature_set)]
-    if GOAL_DIMENSIONS not in names:
-        return names
-    if dim is None or dim < 1:
-        raise ValueError(f"feature set {feature_set!r} has one column per data dimension: give dim >= 1; got {dim!r}")
-    i = names.index(GOAL_DIMENSIONS)
-    return names[:i] + tuple(f"goal_log_likelihood_{d}" for d in range(dim)) + names[i + 1:]
-
-
-def num_columns(feature_set: str, dim: int) -> int:
-    """How many columns a feature set has for data of dimension ``dim``."""
-    return len(feature_names(feature_set, dim))
-
-
-def fixed_columns(feature_set: str) -> int:
-    """The columns of a set that do not come one per data dimension (all of a fixed-width set)."""
-    return len(FEATURE_SETS[feature_set]) - needs_goal_dims(feature_set)
-
-
-def needs_goal_dims(feature_set: str) -> bool:
-    return GOAL_DIMENSIONS in FEATURE_SETS[feature_set]
-
-
-def needs_progress(feature_set: str) -> bool:
-    return "progress_deviation" in FEATURE_SETS[feature_set]
-
-
-def needs_negative(feature_set: str) -> bool:
-    """Whether the set has columns of a negative model (the log-likelihood ratio)."""
-    return "log_likelihood_ratio_per_keyframe" in FEATURE_SETS[feature_set]
-
-
-def needs_goal(feature_set: str) -> bool:
-    """Whether the set has a column of the goal Gaussian (whole or by dimension)."""
-    return "goal_log_likelihood" in FEATURE_SETS[feature_set] or needs_goal_dims(feature_set)
-
-
-def needs_reference(feature_set: str) -> bool:
-    """Whether the set has columns fitted on training data (a Reference)."""
-    return needs_progress(feature_set) or needs_goal(feature_set) or needs_negative(feature_set)
 
 
 @struct.dataclass
@@ -180,12 +125,15 @@ class Reference:
     """What a feature set fits on the training data of one model (None parts unused).
 
     progress: per-state expectations (positives); goal: the goal Gaussian (positives);
-    negative: the negative model, an HMM of the goal model's kind fitted on the negatives.
+    negative: the negative model, an HMM of the goal model's kind fitted on the negatives;
+    successes, failures: the positives and negatives as DTW references (``monitor.dtw``).
     """
 
     progress: ProgressModel | None = None
     goal: GoalModel | None = None
     negative: HMM | None = None
+    successes: SequenceBank | None = None
+    failures: SequenceBank | None = None
 
 
 def prepare(model: HMM, demos) -> Demos:
@@ -193,6 +141,18 @@ def prepare(model: HMM, demos) -> Demos:
     demos = as_demos(demos)
     check_feature_dim(model.num_features, demos)
     return Demos(x=jnp.asarray(demos.x, model.shift.dtype), lengths=jnp.asarray(demos.lengths))
+
+
+def padded_positives(model: HMM, demos) -> Demos:
+    """``prepare``'d demos with rows of length 0 appended up to 16, then the next power of two, so
+    that the positives of every fold (a few rows fewer or more) fit a reference in one compiled
+    program; a row of length 0 counts for nothing in ``fit_progress`` and ``fit_goal``."""
+    demos = prepare(model, demos)
+    r, t, d = demos.x.shape
+    extra = max(16, 1 << (r - 1).bit_length()) - r
+    x = np.pad(np.asarray(demos.x), ((0, extra), (0, 0), (0, 0)))
+    lengths = np.pad(np.asarray(demos.lengths, np.int32), (0, extra))
+    return Demos(x=to_device(x, model.shift.dtype), lengths=to_device(lengths))
 
 
 def log_forward_batch(model: HMM, demos: Demos) -> inference.LogForwardResult:
@@ -228,7 +188,7 @@ def fit_progress(model: HMM, positives) -> ProgressModel:
     weighted ones, shrunk toward the pooled values with ``PRIOR_COUNT`` pseudo-observations;
     spreads are floored at ``MIN_SPREAD``. -> ProgressModel with (K,) leaves.
     """
-    return _fit_progress(scoring_model(model), prepare(model, positives))
+    return _fit_progress(scoring_model(model), padded_positives(model, positives))
 
 
 def fit_goal(model: HMM, positives) -> GoalModel:
@@ -236,16 +196,27 @@ def fit_goal(model: HMM, positives) -> GoalModel:
     mean and covariance (S + GOAL_PRIOR_COUNT I) / (R + GOAL_PRIOR_COUNT), S the scatter
     about the mean. positives: Demos (R, T_max, D) or a list of (T_i, D) arrays. -> GoalModel."""
     scored = scoring_model(model)
-    return fit_goal_standardised(scored.shift, scored.scale, prepare(model, positives))
+    return fit_goal_standardised(scored.shift, scored.scale, padded_positives(model, positives))
 
 
-def fit_reference(model: HMM, positives, feature_set: str, negative_model: HMM | None = None) -> Reference | None:
+def fit_reference(model: HMM, positives, feature_set: str, negative_model: HMM | None = None, negatives=None) -> Reference | None:
     """The Reference a feature set needs, fitted on positives (None for "thesis").
 
     negative_model: the set's negative model (required by "contrast"; fitted by the caller on
-    the negatives, ``cflow_jax.monitor.crossfit.fit_negative_models``)."""
+    the negatives, ``cflow_jax.monitor.crossfit.fit_negative_models``). negatives: Demos of
+    the training failures (required by the sets with "dtw_to_failures")."""
     if not needs_reference(check_feature_set(feature_set)):
         return None
+    successes = failures = None
+    if needs_successes(feature_set) or needs_failures(feature_set):
+        positives = prepare(model, positives)
+        shift, scale = standardisation(positives)
+        dtype = model.shift.dtype
+        successes = fit_bank(positives, shift, scale, dtype) if needs_successes(feature_set) else None
+        if needs_failures(feature_set):
+            if negatives is None:
+                raise ValueError(f"feature set {feature_set!r} measures the distance to the training failures: pass negatives")
+            failures = fit_bank(prepare(model, negatives), shift, scale, dtype)
     if needs_negative(feature_set):
         if not isinstance(negative_model, HMM):
             raise ValueError(f"feature set {feature_set!r} contrasts the goal model with a negative model: pass negative_model, "
@@ -256,6 +227,8 @@ def fit_reference(model: HMM, positives, feature_set: str, negative_model: HMM |
         progress=fit_progress(model, positives) if needs_progress(feature_set) else None,
         goal=fit_goal(model, positives) if needs_goal(feature_set) else None,
         negative=scoring_model(negative_model) if needs_negative(feature_set) else None,
+        successes=successes,
+        failures=failures,
     )
 
 

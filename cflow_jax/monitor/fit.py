@@ -32,6 +32,7 @@ from __future__ import annotations
 from cflow_jax.model.hmm import HMM
 from cflow_jax.monitor import kfree
 from cflow_jax.monitor.alarm import ALARM_MARGIN
+from cflow_jax.monitor.anchor import ANCHOR_ALPHA
 from cflow_jax.monitor.classifier import DEFAULT_L2
 from cflow_jax.monitor.features import FEATURE_SETS, features_core, monitor_features  # noqa: F401 (re-exported)
 from cflow_jax.monitor.fitted import Monitor, MonitorFitInfo  # noqa: F401 (re-exported)
@@ -75,6 +76,7 @@ def fit_monitor(
     predict_with: str = "folds",
     alarm_margin: float = ALARM_MARGIN,
     fold_fitter=None,
+    anchor_alpha: float | None = ANCHOR_ALPHA,
     **kfree_kwargs,
 ) -> Monitor:
     """Fits a success / failure monitor on a goal model's features.
@@ -117,6 +119,10 @@ def fit_monitor(
         the feature set has; ``cflow_jax.monitor.alarm``).
     fold_fitter: optional (fold index, training positives) -> model, used for the fold
         models instead of ``cj.fit(refit_config, train, key)`` (e.g. sweep members).
+    anchor_alpha: with cross-fitting, the verdict also needs the decision typical of the
+        out-of-fold training successes: at most this share of new successful demonstrations is
+        rejected by that test (``cflow_jax.monitor.anchor``; ``monitor.p_value(demos)``); None
+        turns it off (the classifier's boundary alone).
     Returns a Monitor bound to ``model``; ``monitor.info`` holds the training features,
     labels and folds.
     """
@@ -126,14 +132,14 @@ def fit_monitor(
                 raise ValueError("key, refit_config and fold_fitter are for one model: a sweep's fold models use each member's own config and seed")
             return kfree.fit_kfree_monitor(model, positives, negatives, features=features, groups=groups, num_folds=num_folds, cross_fit=cross_fit,
                                            l2=l2, feature_set=feature_set, predict_with=predict_with,
-                                           alarm_margin=alarm_margin, **kfree_kwargs)
+                                           alarm_margin=alarm_margin, anchor_alpha=anchor_alpha, **kfree_kwargs)
         raise ValueError(f"model must be a fitted HMM (cj.fit) or a cj.sweep result; got {type(model).__name__}")
     if kfree_kwargs:
         raise TypeError(f"unexpected arguments {sorted(kfree_kwargs)} (they are for a sweep result)")
     return fit_model_monitor(
         model, positives, negatives, features=features, cross_fit=cross_fit, groups=groups, num_folds=num_folds, key=key,
         refit_config=refit_config, l2=l2, feature_set=feature_set, predict_with=predict_with,
-        alarm_margin=alarm_margin, fold_fitter=fold_fitter,
+        alarm_margin=alarm_margin, fold_fitter=fold_fitter, anchor_alpha=anchor_alpha,
     )
 
 

@@ -16,6 +16,7 @@ from flax import struct
 from cflow_jax.data.validation import as_demos
 from cflow_jax.model.hmm import HMM
 from cflow_jax.monitor.alarm import alarm_flags
+from cflow_jax.monitor.anchor import anchor_p_values
 from cflow_jax.monitor.classifier import linear_decision
 from cflow_jax.monitor.features import bucketed_features, feature_names, monitor_features, needs_reference
 
@@ -83,6 +84,8 @@ class Monitor:
     alarm_columns: the names of the A alarm columns (static).
     proba_slope, proba_intercept: () p(success) = sigmoid(slope * decision + intercept)
         (``predict_proba``), fitted on held-out decisions; None: uncalibrated (slope 1).
+    anchor: the verdict's anchor on the training successes (``cflow_jax.monitor.anchor``; the
+        bias already holds its shift), or None.
     """
 
     kind: str = struct.field(pytree_node=False)
@@ -104,6 +107,16 @@ class Monitor:
     alarm_columns: tuple = struct.field(pytree_node=False, default=())
     proba_slope: Any = None
     proba_intercept: Any = None
+    anchor: Any = None
+
+    @property
+    def feature_choice(self):
+        """The evidence the verdict is made on and how it was chosen: a ``FeatureChoice`` (chosen set,
+        the candidates' nested macro-F1 and ROC AUC with feature_set="auto", ``str()`` says it in a line)."""
+        from cflow_jax.monitor.feature_choice import FeatureChoice
+
+        scores = None if self.info is None else self.info.feature_scores
+        return FeatureChoice(self.feature_set, scores, named=scores is None)
 
     @property
     def threshold(self) -> float:
@@ -125,7 +138,7 @@ class Monitor:
         return Monitor(kind=self.kind, weights=self.weights, bias=self.bias, feature_mean=self.feature_mean,
                        feature_scale=self.feature_scale, feature_low=self.feature_low, feature_high=self.feature_high,
                        feature_set=self.feature_set, alarm_level=self.alarm_level, alarm_columns=self.alarm_columns,
-                       proba_slope=self.proba_slope, proba_intercept=self.proba_intercept)
+                       proba_slope=self.proba_slope, proba_intercept=self.proba_intercept, anchor=self.anchor)
 
     def _model_and_demos(self, args):
         if len(args) == 1:
@@ -190,6 +203,16 @@ class Monitor:
         the rule was not fitted on (``monitor.classifier.fit_platt``; module
         ``cflow_jax.monitor``)."""
         return self.probability(self.decision_function(*args))
+
+    def p_value(self, *args) -> np.ndarray:
+        """(demos) or (model, demos) -> (R,) float64: how typical each execution is of the training
+        successes, P(a new successful demonstration's worst execution decides at most this), under
+        the anchor's t model (``cflow_jax.monitor.anchor``). The anchor rejects where it is below
+        ``anchor.alpha``. Needs an anchor (a cross-fitted monitor with two or more folds)."""
+        if self.anchor is None:
+            raise ValueError("this monitor has no anchor on its successes (fitted in-sample, with one fold, or with "
+                             "anchor_alpha=None): fit it cross-fitted on two or more demonstrations")
+        return anchor_p_values(self.anchor, np.asarray(self.decision_function(*args)))
 
     def predict(self, *args) -> Array:
         """(demos) or (model, demos) -> (R,) bool, True = success: ``predict_proba >= 0.5``."""

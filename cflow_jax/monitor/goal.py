@@ -41,12 +41,13 @@ class GoalModel:
 def fit_goal_standardised(shift: Array, scale: Array, demos: Demos) -> GoalModel:
     """The goal Gaussian of the demos' last keyframes, standardised by (D,) shift and scale:
     mean and covariance (S + GOAL_PRIOR_COUNT I) / (R + GOAL_PRIOR_COUNT), S the scatter
-    about the mean. demos: checked Demos (R, T_max, D)."""
-    last = jnp.take_along_axis(demos.x, (demos.lengths - 1)[:, None, None], axis=1)[:, 0]
+    about the mean. demos: checked Demos (R, T_max, D); rows of length 0 (padding) count for nothing."""
+    last = jnp.take_along_axis(demos.x, jnp.maximum(demos.lengths - 1, 0)[:, None, None], axis=1)[:, 0]
     z = (last - shift) / scale  # (R, D)
     d = z.shape[1]
     unused = GaussianParams(means=jnp.zeros((1, d), z.dtype), scale_trils=jnp.eye(d, dtype=z.dtype)[None])  # every end is "reached"
-    one = weighted_moments(z, jnp.ones((z.shape[0], 1), z.dtype), 0.0, GOAL_PRIOR_COUNT, unused)  # the Gaussian HMM's M-step, K = 1
+    weights = (demos.lengths > 0).astype(z.dtype)[:, None]
+    one = weighted_moments(z, weights, 0.0, GOAL_PRIOR_COUNT, unused)  # the Gaussian HMM's M-step, K = 1
     return GoalModel(mean=one.means[0], scale_tril=one.scale_trils[0])
 
 

@@ -47,6 +47,7 @@ from cflow_jax.data.validation import as_demos
 from cflow_jax.model.hmm import HMM
 from cflow_jax.monitor.fitted import Monitor
 from cflow_jax.monitor.alarm import ALARM_MARGIN
+from cflow_jax.monitor.anchor import ANCHOR_ALPHA
 from cflow_jax.monitor.classifier import DEFAULT_L2
 from cflow_jax.monitor.one_model import _auto_cross_fit, fit_model_monitor
 
@@ -160,6 +161,7 @@ def fit_kfree_monitor(
     predict_with: str = "folds",
     alarm_margin: float = ALARM_MARGIN,
     cross_fit: bool | str = "auto",
+    anchor_alpha: float | None = ANCHOR_ALPHA,
 ) -> KFreeMonitor:
     """Fits one monitor per K and combines them (module docstring).
 
@@ -205,7 +207,7 @@ def fit_kfree_monitor(
         mon = fit_model_monitor(
             by_k[k], positives, negatives, features=features, cross_fit=cross_fit, groups=groups,
             num_folds=num_folds, key=jax.random.PRNGKey(seed_of[k]), refit_config=None, l2=l2, feature_set=feature_set,
-            predict_with=predict_with, alarm_margin=alarm_margin, fold_fitter=fitter,
+            predict_with=predict_with, alarm_margin=alarm_margin, fold_fitter=fitter, anchor_alpha=anchor_alpha,
         )
         members.append(mon)
         f1.append(float(mon.info.train_macro_f1))

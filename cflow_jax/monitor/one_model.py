@@ -21,9 +21,10 @@ from cflow_jax.data.validation import as_demos, as_key, check_feature_dim, fit_k
 from cflow_jax.fitting import training
 from cflow_jax.monitor import crossfit
 from cflow_jax.monitor.alarm import fit_alarm_levels
+from cflow_jax.monitor.anchor import ANCHOR_ALPHA, fit_anchor
 from cflow_jax.monitor.classifier import DEFAULT_L2, KINDS, PROBA_INTERCEPT, fit_platt, fit_rule, nested_decisions
 from cflow_jax.monitor.defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
-from cflow_jax.monitor.feature_choice import AUTO, choose_feature_set, columns, restrict_reference
+from cflow_jax.monitor.feature_choice import AUTO, COMPUTED, choose_feature_set, columns, restrict_reference
 from cflow_jax.monitor.features import (
     FEATURE_SETS,
     check_feature_set,
@@ -35,6 +36,7 @@ from cflow_jax.monitor.features import (
     needs_goal_dims,
     needs_negative,
     numpy_features,
+    uses_negatives,
 )
 from cflow_jax.monitor.fitted import Monitor, MonitorFitInfo
 
@@ -43,6 +45,11 @@ Array = jax.Array
 __all__ = ["DEFAULT_CROSS_FIT_SET", "DEFAULT_L2", "FEATURE_NAMES", "PREDICT_WITH", "fit_model_monitor", "fit_monitor_from_features", "reversed_negatives"]
 
 FEATURE_NAMES = FEATURE_SETS[IN_SAMPLE_SET]
+REVERSED_WARNING = (
+    "negatives='reversed': the monitor is trained on the successes run backwards, so it knows no failure that runs "
+    "forwards (a stop short of the goal, an end beside it, a detour, a wrong speed); those are judged only by how "
+    "unlike the training successes they are. Pass recorded failures or near-misses as negatives to train on them."
+)
 PREDICT_WITH = ("folds", "full", "calibrated")
 
 
@@ -58,14 +65,14 @@ def _check_kind(kind, l2):
         raise ValueError(f"l2 must be >= 0; got {l2}")
 
 
-def calibrate(kind: str, features: np.ndarray, labels: np.ndarray, folds, l2: float, dtype, rule) -> tuple[float, float]:
+def calibrate(kind: str, features: np.ndarray, labels: np.ndarray, folds, l2: float, dtype, rule, anchor_alpha=None) -> tuple[float, float]:
     """(slope, intercept) of ``predict_proba``: Platt's scaling of the decisions of rules fitted
-    without each row's fold (``nested_decisions``), or of ``rule``'s own in-sample decisions
-    where the folds give no held-out decisions of both classes (an in-sample monitor:
-    over-confident, as its features are)."""
+    without each row's fold (``nested_decisions``, each shifted by its own anchor as the verdict
+    is), or of ``rule``'s own in-sample decisions where the folds give no held-out decisions of
+    both classes (an in-sample monitor: over-confident, as its features are)."""
     d = np.full(len(labels), np.nan)
     if folds is not None and len(np.unique(folds[folds >= 0])) >= 2:
-        d = nested_decisions(features, labels, folds, l2, dtype, kind)
+        d = nested_decisions(features, labels, folds, l2, dtype, kind, anchor_alpha=anchor_alpha)
     judged = np.isfinite(d)
     if not (labels[judged].any() and not labels[judged].all()):
         d, judged = rule.decide(features), np.ones(len(labels), bool)
@@ -73,7 +80,7 @@ def calibrate(kind: str, features: np.ndarray, labels: np.ndarray, folds, l2: fl
 
 
 def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", l2: float = DEFAULT_L2, dtype=None, feature_set=None,
-                              folds=None) -> Monitor:
+                              folds=None, anchor_alpha: float | None = ANCHOR_ALPHA) -> Monitor:
     """The classifier of ``fit_monitor`` fitted on given features. (R_pos, F), (R_neg, F) -> Monitor.
 
     Use it with features computed elsewhere (cached, or from ``monitor_features``).
@@ -81,7 +88,10 @@ def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", 
     columns: "thesis" 2, "goal" 3, "predictive" 5; name the sets whose width depends on D);
     it must match F.
     folds: (R_pos + R_neg,) int fold of each row (-1: none), for the probability's calibration
-    on decisions of rules fitted without each fold (default: in-sample decisions).
+    on decisions of rules fitted without each fold (default: in-sample decisions) and the anchor.
+    anchor_alpha: the false-rejection rate of the verdict's anchor on the successes
+    (``cflow_jax.monitor.anchor``; needs folds holding successes of two or more demonstrations);
+    None: the classifier's boundary alone.
     """
     _check_kind(features, l2)
     pos_f = np.asarray(pos_features, np.float64)
@@ -112,9 +122,12 @@ def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", 
     dtype = jnp.zeros(()).dtype if dtype is None else dtype
     rule = fit_rule(features, train_features, labels, l2, dtype)
     folds = None if folds is None else np.asarray(folds)
-    slope, intercept = calibrate(features, train_features, labels, folds, l2, dtype, rule)
+    anchor = None if folds is None else fit_anchor(rule.decide(train_features), labels, folds, anchor_alpha, dtype)
+    if anchor is not None:  # the boundary moved up to the successes' lower edge: decision >= 0 still means success
+        rule = rule._replace(bias=rule.bias - anchor.shift)
+    slope, intercept = calibrate(features, train_features, labels, folds, l2, dtype, rule, anchor_alpha)
     mon = Monitor(kind=features, weights=rule.weights, bias=rule.bias, feature_mean=rule.mean, feature_scale=rule.scale,
-                  feature_low=rule.low, feature_high=rule.high, feature_set=feature_set,
+                  feature_low=rule.low, feature_high=rule.high, feature_set=feature_set, anchor=anchor,
                   proba_slope=jnp.asarray(slope, dtype), proba_intercept=jnp.asarray(intercept, dtype))
     train_f1 = _metrics.macro_f1(labels, np.asarray(mon.decide(jnp.asarray(train_features, dtype))) >= 0)
     info = MonitorFitInfo(
@@ -141,7 +154,8 @@ def _auto_cross_fit(groups) -> bool:
 
 
 def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, groups, num_folds, key, refit_config,
-                      l2: float, feature_set: str, predict_with: str, alarm_margin: float, fold_fitter) -> Monitor:
+                      l2: float, feature_set: str, predict_with: str, alarm_margin: float, fold_fitter,
+                      anchor_alpha: float | None = ANCHOR_ALPHA) -> Monitor:
     """``cj.fit_monitor`` for one fitted HMM ``model`` (the arguments: ``cflow_jax.monitor.fit_monitor``)."""
     _check_kind(features, l2)
     if feature_set not in (None, AUTO):
@@ -157,6 +171,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         if negatives != "reversed":
             raise ValueError(f"negatives must be Demos, a list of arrays or 'reversed'; got {negatives!r}")
         negatives = positives.reversed()
+        warnings.warn(REVERSED_WARNING, stacklevel=3)
     negatives = as_demos(negatives)
     check_feature_dim(model.num_features, negatives)
 
@@ -174,7 +189,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
             "feature_set='auto' chooses the features on cross-fitted folds: pass groups=(pos_ids, neg_ids) "
             "naming two or more training demonstrations (and keep cross_fit on), or name a feature set"
         )
-    computed = "all" if auto else feature_set
+    computed = COMPUTED if auto else feature_set
     key = as_key(fit_key(model) if key is None else key)
     config = model.config if refit_config is None else refit_config
     if not cross_fit and num_folds is not None:
@@ -182,12 +197,12 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
     pos_fold = neg_fold = None
     if cross_fit:  # a negative model is trained on negatives: every one is held out by a fold
         pos_ids, neg_ids = crossfit.resolve_groups(groups, len(positives), len(negatives), reversed_mode)
-        pos_fold, neg_fold = crossfit.assign_folds(pos_ids, neg_ids, num_folds, fold_unmatched=needs_negative(computed))
+        pos_fold, neg_fold = crossfit.assign_folds(pos_ids, neg_ids, num_folds, fold_unmatched=uses_negatives(computed))
     negative_model = fold_negatives = None
     if needs_negative(computed):
         negative_model, fold_negatives = crossfit.fit_negative_models(config, negatives, pos_fold, neg_fold, key,
                                                                       pad_to=positives.x.shape[:2])
-    reference = fit_reference(model, positives, computed, negative_model=negative_model)
+    reference = fit_reference(model, positives, computed, negative_model=negative_model, negatives=negatives)
     extra = {}
     if not cross_fit:
         pos_f = numpy_features(model, reference, positives, computed)
@@ -211,7 +226,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
     choice = None
     if auto:
         labels = np.r_[np.ones(len(pos_f), bool), np.zeros(len(neg_f), bool)]
-        choice = choose_feature_set(np.concatenate([pos_f, neg_f]), labels, folds, l2, model.shift.dtype)
+        choice = choose_feature_set(np.concatenate([pos_f, neg_f]), labels, folds, l2, model.shift.dtype, anchor_alpha=anchor_alpha)
         feature_set = choice.chosen
         kept = columns(feature_set, model.num_features)
         pos_f, neg_f = pos_f[:, kept], neg_f[:, kept]
@@ -223,7 +238,8 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
     alarm_columns, levels = fit_alarm_levels(pos_f, feature_names(feature_set, model.num_features), alarm_margin)
     if alarm_columns:
         extra.update(alarm_columns=alarm_columns, alarm_level=jnp.asarray(levels, model.shift.dtype))
-    mon = fit_monitor_from_features(pos_f, neg_f, features=features, l2=l2, dtype=model.shift.dtype, feature_set=feature_set, folds=folds)
+    mon = fit_monitor_from_features(pos_f, neg_f, features=features, l2=l2, dtype=model.shift.dtype, feature_set=feature_set, folds=folds,
+                                    anchor_alpha=anchor_alpha)
     info = mon.info.replace(folds=jnp.asarray(folds, jnp.int32), num_refits=int(num_refits),
                             feature_scores=None if choice is None else choice.scores)
     return mon.replace(info=info, model=model, reference=reference, **extra)

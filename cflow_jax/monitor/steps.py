@@ -35,6 +35,9 @@ the predictive log-likelihood under the goal model and c'_t the same under the n
     log_likelihood_ratio_cusum          -max_t G_t, G_t = max(0, G_{t-1} + c'_t - c_t): the
                                         sequential test's (CUSUM's) evidence for a failure
                                         at its highest, negated so that higher = more like success
+    dtw_to_successes, dtw_to_failures,  time-warped distances to the training executions
+    dtw_open_end                        (``monitor.dtw``: one row of the DTW recursion per
+                                        reference and keyframe)
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from cflow_jax.inference.sequential import log_filter_step, log_predict_step
+from cflow_jax.monitor.dtw import bank_columns, bank_start, bank_step
 
 Array = jax.Array
 
@@ -71,7 +75,8 @@ class FeatureCarry:
     log_predicted: (K,) log p(s_t | x_{1:t-1}) of the keyframe to come (log_initial at first).
     count: () keyframes seen. sum_c, min_c: () running sum and minimum of c_t.
     min_z, last_z, min_stretch: () the progress deviation's running minimum, last value and
-        the worst two-keyframe stretch. negative: NegativeCarry or None.
+        the worst two-keyframe stretch. negative: NegativeCarry or None. dtw_successes,
+        dtw_failures: (P, T + 1) the DTW rows against the reference successes / failures, or None.
     """
 
     log_predicted: Array
@@ -82,6 +87,8 @@ class FeatureCarry:
     last_z: Array
     min_stretch: Array
     negative: Any = None
+    dtw_successes: Any = None
+    dtw_failures: Any = None
 
 
 def init_carry(model, reference) -> FeatureCarry:
@@ -92,8 +99,10 @@ def init_carry(model, reference) -> FeatureCarry:
     negative = None
     if reference is not None and getattr(reference, "negative", None) is not None:
         negative = NegativeCarry(log_predicted=reference.negative.log_initial, sum_ratio=zero, min_ratio=inf, cusum=zero, max_cusum=zero)
+    banks = [None if reference is None else getattr(reference, name, None) for name in ("successes", "failures")]
+    rows = [None if b is None else bank_start(b) for b in banks]
     return FeatureCarry(log_predicted=model.log_initial, count=zero, sum_c=zero, min_c=inf, min_z=inf, last_z=zero,
-                        min_stretch=inf, negative=negative)
+                        min_stretch=inf, negative=negative, dtw_successes=rows[0], dtw_failures=rows[1])
 
 
 def step_columns(model, reference, carry: FeatureCarry, x: Array, log_like: Array, negative_log_like) -> tuple[FeatureCarry, dict, Array]:
@@ -135,9 +144,18 @@ def step_columns(model, reference, carry: FeatureCarry, x: Array, log_like: Arra
         columns["log_likelihood_ratio_per_keyframe"] = negative.sum_ratio / count
         columns["min_log_likelihood_ratio"] = negative.min_ratio
         columns["log_likelihood_ratio_cusum"] = -negative.max_cusum
+    dtw_successes, dtw_failures = carry.dtw_successes, carry.dtw_failures
+    if dtw_successes is not None:
+        dtw_successes = bank_step(reference.successes, dtw_successes, x)
+    if dtw_failures is not None:
+        dtw_failures = bank_step(reference.failures, dtw_failures, x)
+    if dtw_successes is not None or dtw_failures is not None:
+        columns.update(bank_columns(reference.successes if dtw_successes is not None else None,
+                                    reference.failures if dtw_failures is not None else None, dtw_successes, dtw_failures))
     new = FeatureCarry(
         log_predicted=log_predict_step(log_filtered, model.log_transition), count=count, sum_c=carry.sum_c + c,
         min_c=columns["min_predictive_log_likelihood"], min_z=min_z, last_z=last_z, min_stretch=min_stretch, negative=negative,
+        dtw_successes=dtw_successes, dtw_failures=dtw_failures,
     )
     return new, columns, log_filtered
 
