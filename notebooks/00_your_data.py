@@ -147,15 +147,19 @@ print("state means (your units):\n", np.round(cj.emission_parameters(model)["mea
 # on the model's features of the training successes against the training failures. With `groups`
 # (the demonstration of every sequence: here each sequence is its own) it **cross-fits**: each
 # demonstration is scored by a model refitted without it, so the classifier learns from the kind of scores a new execution gets,
-# not from the over-confident scores of the model's own training data. Its default features
-# ("contrast") are the thesis' two (log-likelihood per keyframe, log terminal probability), the goal
-# scored coordinate by coordinate, and the log-likelihood ratio of the execution under the goal model
-# against a *negative model*, the same kind fitted on the failures (cross-fitted too). Its
-# probability is calibrated on training executions its rule did not see.
+# not from the over-confident scores of the model's own training data. It **chooses its evidence**
+# on those folds (`mon.feature_choice`): "contrast" (the thesis' two features, the goal scored
+# coordinate by coordinate, and the log-likelihood ratio of the execution under the goal model
+# against a *negative model*, the same kind fitted on the failures) unless another set (the goal
+# under the model's own density, time-warped distances to the training executions, ...) is
+# clearly better there. Its verdict also asks that an execution be typical of the training
+# successes (`mon.p_value` >= 0.05), so that a failure subtler than the training ones is not let
+# through; its probability is calibrated on training executions its rule did not see.
 
 # %%
 mon = cj.fit_monitor(model, demos[train_pos], demos[train_neg], groups=(demo_ids[train_pos], demo_ids[train_neg]), key=0)
-print(f"features: {mon.feature_set!r}, {mon.info.num_refits} refits (one per training success)")
+print(f"evidence: {mon.feature_choice}")
+print(f"{mon.info.num_refits} refits (one per training success)")
 
 new = demos[np.r_[new_pos, new_neg]]
 y_new = np.r_[np.ones(len(new_pos), bool), np.zeros(len(new_neg), bool)]
@@ -166,7 +170,7 @@ print(f"macro-F1 on the new executions: {cj.metrics.macro_f1(y_new, verdicts):.3
 
 # %% [markdown]
 # Every new failure comes out below 1/2; one of the six new successes falls on the wrong side
-# (0.38). Ten training demonstrations of each kind leave the boundary loose: more demonstrations,
+# (0.2). Ten training demonstrations of each kind leave the boundary loose: more demonstrations,
 # or several keyframe sequences per demonstration (a `group` column names the demonstration of
 # each), tighten it.
 

@@ -48,7 +48,7 @@ if importlib.util.find_spec("cflow_jax") is None:
 
 # %%
 # %matplotlib inline
-import os, time
+import os, time, warnings
 
 import jax
 import jax.numpy as jnp
@@ -142,15 +142,18 @@ y_true = np.r_[np.ones(len(test.success), bool), np.zeros(len(test.near_miss), b
 negative_kinds = {"reversed": "reversed", "near-miss": train.near_miss}
 
 monitors, f1 = {}, {}
-for name, model in models.items():
-    for feat in ("1d", "2d"):
-        for neg_name, negatives in negative_kinds.items():
-            # in-sample, as in the thesis (LASA's Demos carry their demonstration ids, so a
-            # cross-fitted monitor, below, would otherwise be the default)
-            mon = cj.fit_monitor(model, train.success, negatives, features=feat, cross_fit=False)
-            y_pred = np.asarray(mon.predict(model, test_batch))
-            monitors[name, feat, neg_name] = mon
-            f1[name, feat, neg_name] = cj.metrics.macro_f1(y_true, y_pred)
+with warnings.catch_warnings(record=True) as caught:  # the reversed-negatives monitors warn: printed once below
+    warnings.simplefilter("always", UserWarning)
+    for name, model in models.items():
+        for feat in ("1d", "2d"):
+            for neg_name, negatives in negative_kinds.items():
+                # in-sample, as in the thesis (LASA's Demos carry their demonstration ids, so a
+                # cross-fitted monitor, below, would otherwise be the default)
+                mon = cj.fit_monitor(model, train.success, negatives, features=feat, cross_fit=False)
+                y_pred = np.asarray(mon.predict(model, test_batch))
+                monitors[name, feat, neg_name] = mon
+                f1[name, feat, neg_name] = cj.metrics.macro_f1(y_true, y_pred)
+print("warning:", *sorted({str(w.message) for w in caught}))
 
 rows = ["| goal model | features | negatives: reversed | negatives: near-miss |", "|---|---|---|---|"]
 for name in models:
@@ -232,25 +235,26 @@ plt.show()
 # `"goal_dims"` gives the same by coordinate (one column per dimension, so the classifier learns
 # which coordinates define the goal: here the end position, not the end velocity);
 # `"predictive"` adds three that localise a deviation along the way, `"all"` every column.
-# `"contrast"`, the default of a cross-fitted monitor, adds to the goal by coordinate a **near-miss
-# model**: an HMM of the same kind fitted on the training near-misses (cross-fitted too), and the
-# per-keyframe log-likelihood ratio of the goal model against it (its mean, its minimum, and a running
-# sum as in a sequential test, which gives the monitor an alarm level). On LASA shapes it ties
-# `"goal_dims"` on the final verdict ([the evidence](../docs/monitoring_paths.md)) and adds the alarm.
-# `feature_set="auto"` still chooses: it
-# cross-fits once on every column and scores each candidate set's classifier on the out-of-fold
-# features of a demonstration it was not fitted on (no extra refits); with two demonstrations that
-# choice is noisy, which is why it is not the default.
+# `"contrast"` adds to the goal by coordinate a **near-miss model**: an HMM of the same kind fitted
+# on the training near-misses (cross-fitted too), and the per-keyframe log-likelihood ratio of the
+# goal model against it (its mean, its minimum, and a running sum as in a sequential test, which
+# gives the monitor an alarm level). `"path"` scores the goal under the model's **own** emission (a
+# C-FlowHMM's flow: a goal that is an arc, not a point), `"dtw"` the time-warped distances to the
+# training successes and failures. The default, `feature_set="auto"`, cross-fits once on every
+# column, scores each candidate set on the out-of-fold features of a demonstration it was not
+# fitted on (no extra refits), and keeps `"contrast"` unless another set is better there by more
+# than 0.05 nested macro-F1: with two demonstrations the nested scores are noisy, and a margin
+# keeps the choice from chasing that noise ([the evidence](../docs/evidence/verdicts.md)).
 
 # %%
 groups = (train.success_ids, train.near_miss_ids)
-mon_goal = cj.fit_monitor(model, train.success, train.near_miss, groups=groups, key=key)  # "contrast"
+mon_default = cj.fit_monitor(model, train.success, train.near_miss, groups=groups, key=key)  # "auto"
+f1_default = cj.metrics.macro_f1(y_true, np.asarray(mon_default.predict(test_batch)))
+mon_goal = cj.fit_monitor(model, train.success, train.near_miss, groups=groups, key=key, feature_set="goal_dims")
 f1_goal = cj.metrics.macro_f1(y_true, np.asarray(mon_goal.predict(test_batch)))
-mon_auto = cj.fit_monitor(model, train.success, train.near_miss, groups=groups, key=key, feature_set="auto")
-f1_auto = cj.metrics.macro_f1(y_true, np.asarray(mon_auto.predict(test_batch)))
-for candidate, (nested_f1, nested_auc) in mon_auto.info.feature_scores.items():
+for candidate, (nested_f1, nested_auc) in mon_default.feature_choice.scores.items():
     print(f"{candidate:>10}: nested macro-F1 {nested_f1:.3f}, AUC {nested_auc:.3f}")
-print(f"test macro-F1: default {mon_goal.feature_set!r} {f1_goal:.3f}; auto chose {mon_auto.feature_set!r} {f1_auto:.3f}; "
+print(f"test macro-F1: default (chose {mon_default.feature_set!r}) {f1_default:.3f}; 'goal_dims' {f1_goal:.3f}; "
       f"thesis features {f1_cf:.3f} (all cross-fitted)")
 
 # %% [markdown]
@@ -267,7 +271,7 @@ print(f"test macro-F1: default {mon_goal.feature_set!r} {f1_goal:.3f}; auto chos
 # (`deviation_alarm`: the first such keyframe, −1 if none).
 
 # %%
-mon = mon_goal  # the default monitor of the C-FlowHMM: cross-fitted, "contrast"
+mon = mon_default  # the default monitor of the C-FlowHMM: cross-fitted, its evidence chosen
 accepted = np.flatnonzero(np.asarray(mon.predict(test.success)))
 print(f"the monitor accepts {len(accepted)} of {len(test.success)} held-out successes; we follow the first of them")
 pair = test.success[[accepted[0]]].concatenate(test.near_miss[[0]])

@@ -284,3 +284,17 @@ def test_subset_fits_of_a_mixture_run_side_by_side_one_compilation_per_shape_and
     for i, (shape_i, start_i, end_i, _) in enumerate(calls):
         for shape_j, start_j, end_j, _ in calls[i + 1:]:
             assert shape_i != shape_j or end_i <= start_j or end_j <= start_i
+
+
+def test_the_choice_says_what_it_chose_in_a_short_repr():
+    from cflow_jax.emissions.flow_capacity import DEFAULT_LEVELS, describe_level
+    from cflow_jax.fitting.capacity import CapacitySelection
+
+    held = np.array([-3.2, -3.1, np.nan, np.nan])
+    gaussian = CapacitySelection(levels=np.asarray(DEFAULT_LEVELS), held_out=held, chosen=np.int32(0), num_folds=3)
+    assert gaussian.gaussian and "level 0 of 4, the flow is the identity: a Gaussian HMM" in repr(gaussian)
+    assert "0: -3.20, 1: -3.10" in repr(gaussian) and "nan" not in repr(gaussian) and len(repr(gaussian)) < 300
+    flow = gaussian.replace(chosen=np.int32(1))
+    assert not flow.gaussian and describe_level(DEFAULT_LEVELS[1]) in flow.describe() and "RealNVP" in flow.describe()
+    info = cj.FitInfo(iterations=np.int32(7), trace=np.full(500, np.nan), converged=np.bool_(True), capacity=flow)
+    assert repr(info).startswith("FitInfo(7 EM iterations, criterion met; CapacitySelection(") and len(repr(info)) < 400

@@ -64,9 +64,12 @@ def test_fit_of_a_flow_chooses_its_capacity_over_the_files_demonstrations(demo_f
     args = ["fit", "--data", str(d / "train.csv"), "--model", "cflow", "--num-states", "2", "--max-iters", "3", "--out", str(d / "flow")]
     assert main(args) == 0
     out = capsys.readouterr().out
-    assert "capacity chosen on 5 folds of held-out demonstrations" in out  # 8 demo ids, at most 5 folds
+    assert "chosen on 5 folds of held-out demonstrations" in out  # 8 demo ids, at most 5 folds
     model = cj.load(d / "flow")
     assert model.config.capacity == "fixed" and model.info.capacity.num_folds == 5
+    assert model.info.capacity.describe() in out
+    if model.info.capacity.gaussian:  # level 0 says what it is in words
+        assert "the flow is the identity: a Gaussian HMM" in out
 
 
 def test_a_saved_monitor_scores_new_files(demo_files, capsys):

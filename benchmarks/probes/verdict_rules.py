@@ -170,8 +170,17 @@ def report(units, rules, margin) -> str:
     for (protocol, model, size), mine in sorted(groups.items()):
         lines.append(f"\n### {protocol} {model} train {size} ({len(mine)} units)\n")
         lines.append("| rule | macro-F1 | best-threshold | gap | ROC AUC | ECE | rejected | caught | chosen |\n|---|---|---|---|---|---|---|---|---|")
+        first = None
+        knn = [metrics.macro_f1(u["test_labels"], u["knn_decisions"] >= 0) for u in mine]
+        paired = []
         for r in rules:
             rs = [score(u, r, margin) for u in mine]
+            f1s = np.array([x["f1"] for x in rs])
+            if first is None:
+                first = f1s
+            else:
+                paired.append(f"- {r} - {rules[0]}: {_cell(f1s - first)}")
+            paired.append(f"- {r} - knn-dtw: {_cell(f1s - np.array(knn))}")
             p, y = np.concatenate([x["p"] for x in rs]), np.concatenate([x["y"] for x in rs])
             chosen = defaultdict(int)
             for x in rs:
@@ -180,8 +189,9 @@ def report(units, rules, margin) -> str:
                          f"{np.mean([x['best'] - x['f1'] for x in rs]):.3f} | {np.mean([x['auc'] for x in rs]):.3f} | {ece(p, y):.3f} | "
                          f"{np.mean([x['rejected'] for x in rs]):.3f} | {np.mean([x['caught'] for x in rs]):.3f} | "
                          + " ".join(f"{k}:{v}" for k, v in sorted(chosen.items())) + " |")
-        knn = [metrics.macro_f1(u["test_labels"], u["knn_decisions"] >= 0) for u in mine]
         lines.append(f"| knn-dtw | {_cell(knn)} | | | {np.mean([metrics.roc_auc(u['test_labels'], u['knn_decisions']) for u in mine]):.3f} | | | | |")
+        lines.append("\nPaired macro-F1 differences (per unit, 95 % t interval):\n")
+        lines += paired
     return "\n".join(lines)
 
 

@@ -146,9 +146,7 @@ def _fit(args) -> int:
           f"({'criterion met' if bool(model.info.converged) else 'iteration cap reached'}); saved to {args.out}")
     selection = getattr(model.info, "capacity", None)
     if selection is not None:
-        level = ", ".join(f"{v:g}" for v in np.asarray(selection.levels)[int(selection.chosen)])
-        print(f"capacity chosen on {selection.num_folds} folds of held-out demonstrations: level {int(selection.chosen)} "
-              f"(gate, input noise, scale bound, decay = {level})")
+        print(selection.describe())
     return 0
 
 

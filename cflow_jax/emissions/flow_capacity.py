@@ -68,6 +68,14 @@ def level_config(config, level) -> dict:
     return {f: float(v) for f, v in zip(LEVEL_FIELDS, level) if hasattr(config, f)}
 
 
+def describe_level(level) -> str:
+    """A capacity level in words: a gate of 0 is "the flow is the identity: a Gaussian HMM"."""
+    gate, noise, bound, decay = (float(v) for v in level)
+    if gate == 0.0:
+        return "the flow is the identity: a Gaussian HMM"
+    return f"a RealNVP flow (gate {gate:g}, input noise {noise:g}, scale bound {bound:g}, weight decay {decay:g})"
+
+
 def check_levels(levels) -> tuple[tuple[float, float, float, float], ...]:
     """Validated levels as a tuple of 4-tuples of floats; ValueError says what is wrong."""
     try:

@@ -50,7 +50,7 @@ from cflow_jax.data.demos import Demos, length_mask
 from cflow_jax.data.validation import key_data
 from cflow_jax.em.loop import em_continue, em_init, em_result, fit_standardizer, initial_model, standardized
 from cflow_jax.emissions.base import HMMConfig
-from cflow_jax.emissions.flow_capacity import LEVEL_FIELDS, capacity_from_level, level_config
+from cflow_jax.emissions.flow_capacity import LEVEL_FIELDS, capacity_from_level, describe_level, level_config
 from cflow_jax.model.hmm import HMM, emission_log_likes
 
 Array = jax.Array
@@ -98,6 +98,22 @@ class CapacitySelection:
     chosen: Array
     num_folds: int = struct.field(pytree_node=False, default=0)
     fold_fits: FoldFits | None = None
+
+    @property
+    def gaussian(self) -> bool:
+        """Whether the chosen level holds the flow at the identity: the model is a Gaussian HMM."""
+        return float(np.asarray(self.levels)[int(self.chosen), 0]) == 0.0
+
+    def describe(self) -> str:
+        """The choice in words: the chosen level, what it means, the held-out score of every level tried."""
+        levels, held = np.asarray(self.levels), np.asarray(self.held_out, np.float64)
+        chosen = int(self.chosen)
+        scores = ", ".join(f"{i}: {v:.2f}" for i, v in enumerate(held) if np.isfinite(v))
+        return (f"capacity level {chosen} of {len(levels)}, {describe_level(levels[chosen])}; chosen on {self.num_folds} folds "
+                f"of held-out demonstrations (log-likelihood per keyframe by level {scores})")
+
+    def __repr__(self) -> str:
+        return f"CapacitySelection({self.describe()})"
 
 
 def data_fingerprint(demos: Demos, *extra) -> str:

@@ -45,6 +45,15 @@ class FitInfo:
     capacity: Any = None
     key: Any = None
 
+    def __repr__(self) -> str:
+        """Short: the iterations, how EM stopped and the capacity choice; the trace on request (``info.trace``)."""
+        try:
+            stopped = f"{int(self.iterations)} EM iterations, {'criterion met' if bool(self.converged) else 'iteration cap reached'}"
+        except (TypeError, ValueError):  # a stack of fits (sweep members) or traced values
+            stopped = f"iterations {getattr(self.iterations, 'shape', '?')}"
+        capacity = "" if self.capacity is None else f"; {self.capacity!r}"
+        return f"FitInfo({stopped}{capacity})"
+
 
 @struct.dataclass
 class HMM:
