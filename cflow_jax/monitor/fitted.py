@@ -181,9 +181,9 @@ class Monitor:
         f = monitor_features(model, demos, self.feature_set, self.reference)
         return f - self.calibration if self.predict_with == "calibrated" else f
 
-    def decision_function(self, *args) -> Array:
-        """Signed score of each demo: (demos) or (model, demos) -> (R,); >= 0 means success."""
-        return self.decide(self.scoring_features(*args))
+    def decision_function(self, *args) -> np.ndarray:
+        """Signed score of each demo: (demos) or (model, demos) -> (R,) float64 numpy; >= 0 means success."""
+        return np.asarray(self.decide(self.scoring_features(*args)), np.float64)
 
     def log_odds(self, decisions) -> Array:
         """Calibrated log-odds of success of decision values: proba_slope * d + proba_intercept
@@ -196,13 +196,13 @@ class Monitor:
         """p(success) of decision values: sigmoid(proba_slope * d + proba_intercept). (...) -> (...)."""
         return jax.nn.sigmoid(self.log_odds(decisions))
 
-    def predict_proba(self, *args) -> Array:
-        """Calibrated p(success) of each demo: (demos) or (model, demos) -> (R,).
+    def predict_proba(self, *args) -> np.ndarray:
+        """Calibrated p(success) of each demo: (demos) or (model, demos) -> (R,) float64 numpy.
 
         Platt's scaling of the decision values, fitted on decisions of training executions
         the rule was not fitted on (``monitor.classifier.fit_platt``; module
         ``cflow_jax.monitor``)."""
-        return self.probability(self.decision_function(*args))
+        return np.asarray(self.probability(self.decision_function(*args)), np.float64)
 
     def p_value(self, *args) -> np.ndarray:
         """(demos) or (model, demos) -> (R,) float64: how typical each execution is of the training
@@ -212,10 +212,10 @@ class Monitor:
         if self.anchor is None:
             raise ValueError("this monitor has no anchor on its successes (fitted in-sample, with one fold, or with "
                              "anchor_alpha=None): fit it cross-fitted on two or more demonstrations")
-        return anchor_p_values(self.anchor, np.asarray(self.decision_function(*args)))
+        return anchor_p_values(self.anchor, self.decision_function(*args))
 
-    def predict(self, *args) -> Array:
-        """(demos) or (model, demos) -> (R,) bool, True = success: ``predict_proba >= 0.5``."""
+    def predict(self, *args) -> np.ndarray:
+        """(demos) or (model, demos) -> (R,) bool numpy, True = success: ``predict_proba >= 0.5``."""
         return self.predict_proba(*args) >= 0.5
 
     def alarm_positions(self, num_features: int) -> tuple[int, ...]:

@@ -96,21 +96,21 @@ class KFreeMonitor:
         (``Monitor.probability``'s argument: one scale for every K). -> (len(num_states), R)."""
         return jnp.stack([m.log_odds(m.decision_function(demos)) for m in self.members])
 
-    def decision_function(self, demos) -> Array:
-        """-> (R,); >= 0 means success. "ensemble": the mean of the members' log-odds; "select":
-        the chosen member's decision."""
+    def decision_function(self, demos) -> np.ndarray:
+        """-> (R,) float64 numpy; >= 0 means success. "ensemble": the mean of the members' log-odds;
+        "select": the chosen member's decision."""
         if self.combine == "select":
             return self.member(self.chosen).decision_function(demos)
-        return jnp.mean(self.member_decisions(demos), axis=0)
+        return np.asarray(jnp.mean(self.member_decisions(demos), axis=0), np.float64)
 
-    def predict_proba(self, demos) -> Array:
-        """p(success) -> (R,): sigmoid of the ensemble's mean log-odds, or the chosen member's probability."""
+    def predict_proba(self, demos) -> np.ndarray:
+        """p(success) -> (R,) float64 numpy: sigmoid of the ensemble's mean log-odds, or the chosen member's probability."""
         if self.combine == "select":
             return self.member(self.chosen).predict_proba(demos)
-        return jax.nn.sigmoid(self.decision_function(demos))
+        return 1.0 / (1.0 + np.exp(-self.decision_function(demos)))
 
-    def predict(self, demos) -> Array:
-        """-> (R,) bool, True = success: ``predict_proba >= 0.5``."""
+    def predict(self, demos) -> np.ndarray:
+        """-> (R,) bool numpy, True = success: ``predict_proba >= 0.5``."""
         return self.predict_proba(demos) >= 0.5
 
 
