@@ -13,7 +13,8 @@ from cflow_jax.experiments.store import ResultStore
 from cflow_jax.fitting import training
 
 FAMILY = "detour"
-PROTOCOL = MonitoringProtocol(shapes=("Angle",), models=("hmm", "knn-dtw"), num_states=(3,), repeats=1, near_miss_families=(FAMILY,))
+PROTOCOL = MonitoringProtocol(shapes=("Angle",), models=("hmm", "knn-dtw", "kernel-ridge"), num_states=(3,), repeats=1,
+                              near_miss_families=(FAMILY,))
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +66,18 @@ def test_knn_dtw_rows_equal_the_classifier_called_on_the_same_split(units, split
     assert not any("in-sample" in m for m in rows[3])
 
 
+def test_kernel_ridge_rows_equal_the_classifier_called_on_the_same_split(units, split):
+    from cflow_jax.experiments.kernel_classifier import fit_kernel_ridge
+
+    train, test = split
+    y = _labels(test)
+    rows = units["kernel-ridge"]
+    classifier = fit_kernel_ridge(train.success, train.near_miss)
+    d = np.r_[classifier.decision_function(test.success), classifier.decision_function(test.near_miss)]
+    for name, want in _scores(y, d).items():
+        assert all(row[f"{FAMILY}/nm/2d/kernel-ridge/{name}"] == pytest.approx(want, abs=1e-12) for row in rows.values())
+
+
 def test_default_monitor_row_equals_fit_monitor_through_the_public_api(units, split):
     train, test = split
     y = _labels(test)
@@ -101,6 +114,7 @@ def test_the_tables_and_the_figure_show_every_row(units, tmp_path):
     summary = summarize(store.records, PROTOCOL)
     table = family_table(summary, FAMILY)
     assert "| knn-dtw | 1nn-dtw |" in table and "| hmm | default |" in table and "| hmm | in-sample |" in table
+    assert "| kernel-ridge | kernel-ridge |" in table
     assert "| knn-dtw | in-sample |" not in table and "| hmm | 1nn-dtw |" not in table
     write_outputs({**summary, "protocol": PROTOCOL.__dict__}, tmp_path, title="monitoring")
     text = (tmp_path / "table.md").read_text()

@@ -47,7 +47,7 @@ WHICH_KIND = (
     "itself matters (it scored +0.20 nats per keyframe above the Gaussian HMM on held-out demos "
     "of 10 shapes with 2 demos each) or demonstrations are many."
 )
-REFERENCE_KINDS = ("hmmlearn", "knn-dtw")
+REFERENCE_KINDS = ("hmmlearn", "knn-dtw", "kernel-ridge")
 # The near-miss families of cflow_jax.data.near_miss, likewise (a test checks they agree).
 NEAR_MISS_FAMILIES = ("truncation", "end_offset", "detour", "time_warp")
 FEATURE_SETS = tuple(_FEATURE_SETS)  # cflow_jax.monitor.feature_sets: no jax
@@ -329,7 +329,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shapes", nargs="+", help="LASA shapes; pool several as A+B")
     p.add_argument("--models", nargs="+", metavar="KIND",
                    help=f"monitoring: model kinds among {', '.join((*MODEL_KINDS, *REFERENCE_KINDS))} (knn-dtw: 1-NN with "
-                   "dynamic time warping on the labelled training executions, no goal model); transfer: rows of "
+                   "dynamic time warping on the labelled training executions; kernel-ridge: MiniRocket-style random "
+                   "convolution kernels with a ridge classifier; neither fits a goal model); transfer: rows of "
                    "the table, e.g. 'state traversal' 'hmm target only' (default: the protocol's)")
     p.add_argument("--num-states", nargs="+", type=_positive_int, help="values of K")
     p.add_argument("--repeats", type=_positive_int)

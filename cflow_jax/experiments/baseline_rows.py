@@ -20,7 +20,11 @@
   training successes ("reversed"), scored on the same test sets; it has no K, so every K row
   and K-free row holds the same scores (their mean over K is that score too).
 
-Both are recorded under the features "2d" (``<family>/<negatives>/2d/<variant>/<score>``),
+* ``kernel-ridge`` (``KERNEL_VARIANT``), the model kind ``kernel-ridge``: the random-convolution-kernel
+  classifier (``kernel_classifier.fit_kernel_ridge``, MiniRocket-style features and a ridge) on the same
+  training executions, like ``1nn-dtw``.
+
+All are recorded under the features "2d" (``<family>/<negatives>/2d/<variant>/<score>``),
 the column the tables read for the 2-D monitors; neither has a "1d" form.
 """
 
@@ -33,7 +37,8 @@ import numpy as np
 from cflow_jax.data.validation import as_key
 from cflow_jax.experiments.knn_dtw import fit_knn_dtw
 from cflow_jax.experiments.models import fit_hmmlearn
-from cflow_jax.experiments.monitor_eval import DEFAULT_VARIANT, K_FREE, KNN_VARIANT, Decisions, record_scores, score
+from cflow_jax.experiments.kernel_classifier import fit_kernel_ridge
+from cflow_jax.experiments.monitor_eval import DEFAULT_VARIANT, K_FREE, KERNEL_VARIANT, KNN_VARIANT, Decisions, record_scores, score
 from cflow_jax.fitting import training
 
 __all__ = ["default_monitor_rows", "knn_dtw_rows"]
@@ -47,19 +52,23 @@ def _test_set(test) -> dict:
     return out
 
 
-def knn_dtw_rows(train, near_miss: dict, test: dict, num_states) -> dict:
-    """The ``knn-dtw`` unit: {row: record} for every K and K-free row.
+_MODEL_FREE = {"knn-dtw": (KNN_VARIANT, fit_knn_dtw), "kernel-ridge": (KERNEL_VARIANT, fit_kernel_ridge)}
+
+
+def knn_dtw_rows(train, near_miss: dict, test: dict, num_states, kind: str = "knn-dtw") -> dict:
+    """The unit of a model-free kind (``knn-dtw``, ``kernel-ridge``): {row: record} for every K and K-free row.
 
     train: LasaKeyframes of the training successes; near_miss: {family: training near-miss
     Demos}; test: {family: (test success Demos, test near-miss Demos)}.
     """
+    variant, fit = _MODEL_FREE[kind]
     t0 = time.perf_counter()
-    reversed_knn = fit_knn_dtw(train.success, train.success.reversed())
+    reversed_fit = fit(train.success, train.success.reversed())
     values = {}
     for family, (batch, y) in _test_set(test).items():
-        for neg, knn in (("nm", fit_knn_dtw(train.success, near_miss[family])), ("reversed", reversed_knn)):
-            for name, value in score(y, knn.decision_function(batch)).items():
-                values[f"{family}/{neg}/2d/{KNN_VARIANT}/{name}"] = value
+        for neg, classifier in (("nm", fit(train.success, near_miss[family])), ("reversed", reversed_fit)):
+            for name, value in score(y, classifier.decision_function(batch)).items():
+                values[f"{family}/{neg}/2d/{variant}/{name}"] = value
     seconds = time.perf_counter() - t0
     return {row: {"failed": False, "fit_seconds": seconds / len(num_states), **values} for row in (*num_states, *K_FREE)}
 

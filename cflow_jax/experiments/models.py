@@ -25,10 +25,10 @@ MODEL_KINDS: dict[str, Callable[[int], HMMConfig]] = {
     "cflow-mix": lambda k: CFlowHMMConfig(num_states=k, base_components=2),
 }
 
-REFERENCE_KINDS = ("hmmlearn", "knn-dtw")
+REFERENCE_KINDS = ("hmmlearn", "knn-dtw", "kernel-ridge")
 """Outside references: hmmlearn's GaussianHMM (a goal model), and 1-NN with DTW on the labelled
 training executions (``cflow_jax.experiments.knn_dtw``), which fits no goal model."""
-MODEL_FREE_KINDS = ("knn-dtw",)
+MODEL_FREE_KINDS = ("knn-dtw", "kernel-ridge")
 
 ALL_KINDS = tuple(MODEL_KINDS) + REFERENCE_KINDS
 
@@ -144,7 +144,7 @@ def fit_over_k(kind: str, demos, num_states, seed: int, progress: bool = False, 
 
     num_states = tuple(int(k) for k in num_states)
     if kind in MODEL_FREE_KINDS:
-        raise ValueError(f"{kind!r} fits no goal model: it has no K (cflow_jax.experiments.knn_dtw)")
+        raise ValueError(f"{kind!r} fits no goal model: it has no K (cflow_jax.experiments.knn_dtw, kernel_classifier)")
     if kind == "hmmlearn":
         return FittedOverK({k: fit_hmmlearn(demos, k, seed) for k in num_states}, feature_set=feature_set, train=demos)
     if like is not None:

@@ -54,7 +54,9 @@ from cflow_jax.monitor.fit import fit_monitor_from_features
 VARIANTS = ("in-sample", "cross-fit", "cross-fit-folds")
 DEFAULT_VARIANT = "default"  # cj.fit_monitor at its defaults (experiments.baseline_rows)
 KNN_VARIANT = "1nn-dtw"  # the knn-dtw kind's 1-NN DTW classifier (experiments.baseline_rows)
-ROW_VARIANTS = (*VARIANTS, DEFAULT_VARIANT, KNN_VARIANT)  # every monitor a table may show
+KERNEL_VARIANT = "kernel-ridge"  # the kernel-ridge kind's random-kernel classifier (experiments.kernel_classifier)
+MODEL_FREE_VARIANTS = (KNN_VARIANT, KERNEL_VARIANT)
+ROW_VARIANTS = (*VARIANTS, DEFAULT_VARIANT, *MODEL_FREE_VARIANTS)  # every monitor a table may show
 THESIS_COLUMNS = [0, 1]  # the thesis' two features come first in every set, "all" included
 NEGATIVES = ("nm", "reversed")
 FEATURES = ("2d", "1d")

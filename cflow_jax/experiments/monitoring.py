@@ -10,9 +10,10 @@ near-miss (of the same family) or reversed negatives, "2d" or "1d" features, and
 on the test successes against the test near-misses of each family, three ways
 (``monitor_eval``: in-sample, cross-fit, cross-fit-folds), at every K and K-free
 (ensemble over K, K selected by its training score); beside them, with cross-fitting, the
-library's default monitor on the same models (``baseline_rows``). The kind ``knn-dtw`` is
-no goal model: 1-NN with DTW on the same labelled training executions (``knn_dtw``), the
-baseline a user would pick instead, scored on the same test sets. Every unit's numbers go to
+library's default monitor on the same models (``baseline_rows``). The kinds ``knn-dtw`` and
+``kernel-ridge`` are no goal models: 1-NN with DTW (``knn_dtw``) and a random-convolution-kernel
+classifier (``kernel_classifier``) on the same labelled training executions, the baselines a
+user would pick instead, scored on the same test sets. Every unit's numbers go to
 ``results.jsonl`` as it finishes; ``monitoring_report`` summarises them (mean and a 95 %
 t interval over shapes and repeats), writes ``table.md``, ``results.json`` and plots.
 """
@@ -77,7 +78,7 @@ class MonitoringProtocol:
     """
 
     shapes: tuple = ("Angle", "Multi_Models_1")
-    models: tuple = ("hmm", "genhmm-2", "cflow", "cflow-thesis", "hmmlearn", "knn-dtw")
+    models: tuple = ("hmm", "genhmm-2", "cflow", "cflow-thesis", "hmmlearn", "knn-dtw", "kernel-ridge")
     num_states: tuple = (3, 5, 7)
     repeats: int = 2
     train_fraction: float = 0.3
@@ -119,7 +120,7 @@ def train_demos(n: int) -> float:
 
 FULL_PROTOCOL = MonitoringProtocol(
     shapes=("Angle", "CShape", "GShape", "JShape", "Leaf_1", "Sine", "Snake", "Multi_Models_1", "Multi_Models_2", "Multi_Models_3", "Multi_Models_4"),
-    models=("hmm", "genhmm-2", "genhmm-5", "cflow", "cflow-thesis", "hmmlearn", "knn-dtw"),
+    models=("hmm", "genhmm-2", "genhmm-5", "cflow", "cflow-thesis", "hmmlearn", "knn-dtw", "kernel-ridge"),
     num_states=tuple(range(3, 10)),
     repeats=5,
 )
@@ -166,7 +167,7 @@ def run_unit(shape, kind: str, repeat: int, protocol: MonitoringProtocol, progre
     train_nm = {f: splits[f][0].near_miss for f in families}
     test_sets = {f: (test.success, splits[f][1].near_miss) for f in families}
     if kind in MODEL_FREE_KINDS:
-        return knn_dtw_rows(train, train_nm, test_sets, num_states)
+        return knn_dtw_rows(train, train_nm, test_sets, num_states, kind=kind)
 
     t0 = time.perf_counter()
     computed = "all" if protocol.feature_set == AUTO else protocol.feature_set

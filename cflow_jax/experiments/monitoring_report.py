@@ -17,7 +17,17 @@ import numpy as np
 
 from cflow_jax.data.lasa import LASA_NUM_DEMOS
 from cflow_jax.data.split import num_train_demos
-from cflow_jax.experiments.monitor_eval import DEFAULT_VARIANT, FEATURES, K_FREE, KNN_VARIANT, NEGATIVES, ROW_VARIANTS, VARIANTS
+from cflow_jax.experiments.monitor_eval import (
+    DEFAULT_VARIANT,
+    FEATURES,
+    K_FREE,
+    KERNEL_VARIANT,
+    KNN_VARIANT,
+    MODEL_FREE_VARIANTS,
+    NEGATIVES,
+    ROW_VARIANTS,
+    VARIANTS,
+)
 from cflow_jax.experiments.store import markdown_table, write_json
 
 MEAN_OVER_K = "mean_over_K"
@@ -186,9 +196,11 @@ THESIS_VARIANT = "in-sample"
 
 
 def _metric_of(per: dict, family: str, variant: str, row: str) -> str:
-    """The F1 metric a model's rows hold for ``variant``: its own, or the 1-NN DTW baseline's."""
+    """The F1 metric a model's rows hold for ``variant``: its own, or its model-free classifier's (1-NN DTW, kernel ridge)."""
     own = f"{family}/nm/2d/{variant}/f1"
-    return own if own in per.get(row, {}) else f"{family}/nm/2d/{KNN_VARIANT}/f1"
+    if own in per.get(row, {}):
+        return own
+    return next((m for v in MODEL_FREE_VARIANTS if (m := f"{family}/nm/2d/{v}/f1") in per.get(row, {})), own)
 
 
 def _family_bars(summary: dict, variant: str) -> dict:
@@ -210,8 +222,9 @@ def _monitors_paragraph(summary: dict, feature_set: str) -> str:
             f"out of fold, tested with the full model / the fold models; **{DEFAULT_VARIANT}** the library's default monitor, "
             f"`cj.fit_monitor(model, successes, near_misses, groups=...)` with its defaults on the same models ({default}); "
             f"**{KNN_VARIANT}** the model kind knn-dtw, 1-NN with dynamic time warping on the same labelled training "
-            "executions (standardised by the training successes), the baseline a user would pick instead: no K, its one "
-            "score stands in every K row.")
+            "executions (standardised by the training successes), the baseline a user would pick instead; "
+            f"**{KERNEL_VARIANT}** the model kind kernel-ridge, MiniRocket-style random-convolution-kernel features with a ridge "
+            "classifier on the same executions: neither has a K, their one score stands in every K row.")
 
 
 def write_outputs(summary: dict, out: Path, title: str) -> None:
