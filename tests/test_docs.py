@@ -131,3 +131,11 @@ def test_every_default_a_page_states_is_the_codes():
             assert text == str(_code_value(path, index or None)), f"{page.relative_to(ROOT)} states {path} = {text!r}"
     for page in USER_PAGES:  # the pages that state the monitor's default evidence
         assert "cflow_jax.monitor.defaults.DEFAULT_CROSS_FIT_SET" in stated.get(page, []), page
+
+
+def test_the_docs_speak_of_the_library_alone():
+    """No page speaks of issues: a user page says how to do a thing, an evidence page reports a measurement."""
+    word = re.compile(r"\bissues?\b", re.I)
+    for page in sorted((ROOT / "docs").rglob("*.md")) + [ROOT / "README.md"]:
+        hits = [i + 1 for i, line in enumerate(page.read_text().splitlines()) if word.search(line)]
+        assert not hits, f"{page.relative_to(ROOT)} speaks of issues on lines {hits}"

@@ -157,6 +157,17 @@ def score(u, rule: str, margin: float) -> dict:
             "p": p, "y": yt, "evidence": evidence}
 
 
+def kernel_decisions(u) -> np.ndarray:
+    """The kernel-ridge baseline's decisions on the unit's test executions, fitted on its training executions."""
+    from cflow_jax.data.demos import Demos
+    from cflow_jax.experiments.kernel_classifier import fit_kernel_ridge
+
+    n = int(u["train_labels"].sum())
+    train = Demos(x=u["train_x"], lengths=u["train_lengths"])
+    fitted = fit_kernel_ridge(train[np.arange(n)], train[np.arange(n, len(u["train_labels"]))])
+    return fitted.decision_function(Demos(x=u["test_x"], lengths=u["test_lengths"]))
+
+
 def _cell(values) -> str:
     iv = interval(values)
     return f"{iv['mean']:.3f}" + ("" if iv["ci95"] is None else f" ± {iv['ci95']:.3f}")
@@ -172,6 +183,8 @@ def report(units, rules, margin) -> str:
         lines.append("| rule | macro-F1 | best-threshold | gap | ROC AUC | ECE | rejected | caught | chosen |\n|---|---|---|---|---|---|---|---|---|")
         first = None
         knn = [metrics.macro_f1(u["test_labels"], u["knn_decisions"] >= 0) for u in mine]
+        kernel_d = [kernel_decisions(u) for u in mine]
+        kernel = [metrics.macro_f1(u["test_labels"], d >= 0) for u, d in zip(mine, kernel_d)]
         paired = []
         for r in rules:
             rs = [score(u, r, margin) for u in mine]
@@ -181,6 +194,7 @@ def report(units, rules, margin) -> str:
             else:
                 paired.append(f"- {r} - {rules[0]}: {_cell(f1s - first)}")
             paired.append(f"- {r} - knn-dtw: {_cell(f1s - np.array(knn))}")
+            paired.append(f"- {r} - kernel-ridge: {_cell(f1s - np.array(kernel))}")
             p, y = np.concatenate([x["p"] for x in rs]), np.concatenate([x["y"] for x in rs])
             chosen = defaultdict(int)
             for x in rs:
@@ -190,6 +204,7 @@ def report(units, rules, margin) -> str:
                          f"{np.mean([x['rejected'] for x in rs]):.3f} | {np.mean([x['caught'] for x in rs]):.3f} | "
                          + " ".join(f"{k}:{v}" for k, v in sorted(chosen.items())) + " |")
         lines.append(f"| knn-dtw | {_cell(knn)} | | | {np.mean([metrics.roc_auc(u['test_labels'], u['knn_decisions']) for u in mine]):.3f} | | | | |")
+        lines.append(f"| kernel-ridge | {_cell(kernel)} | | | {np.mean([metrics.roc_auc(u['test_labels'], d) for u, d in zip(mine, kernel_d)]):.3f} | | | | |")
         lines.append("\nPaired macro-F1 differences (per unit, 95 % t interval):\n")
         lines += paired
     return "\n".join(lines)
