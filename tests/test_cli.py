@@ -97,8 +97,13 @@ def test_a_saved_monitor_scores_new_files(demo_files, capsys):
     assert header.split(",")[5:8] == ["success", "p_success", "margin"]
     with pytest.raises(SystemExit, match="one of them"):
         main(["score", "--data", str(d / "test.csv")])
-    with pytest.raises(SystemExit, match="not a monitor"):
+    with pytest.raises(SystemExit, match="not a monitor saved by cflow-jax monitor --save; a goal model goes to --model"):
         main(["score", "--monitor", str(d / "m"), "--data", str(d / "test.csv")])
+    # a monitor's directory passed as a model says which it is and which option takes it
+    for command in (["score", "--model", str(d / "mon"), "--data", str(d / "test.csv")],
+                    ["monitor", "--model", str(d / "mon"), "--train", str(d / "train.csv"), "--test", str(d / "test.csv")]):
+        with pytest.raises(SystemExit, match="holds a Monitor, not a goal model saved by cflow-jax fit; a saved monitor goes to --monitor"):
+            main(command)
 
 
 def test_cli_errors_are_clear(demo_files):
@@ -344,6 +349,12 @@ def test_monitor_argument_errors(demo_files):
     (d / "odd.csv").write_text("demo_id,keyframe,a,b,label\n0,0,1,2,maybe\n")
     with pytest.raises(SystemExit, match="neither success nor failure"):
         main(base + ["--train", str(d / "odd.csv")])
+    # a test file of another width fails before any fitting, naming --test
+    demos, ids, labels = cj.load_csv(d / "test.csv")
+    cj.save_csv([np.c_[s, s[:, :1]] for s in demos.to_sequences()], d / "wide.csv", labels=labels)
+    train = ["monitor", "--model", str(d / "model"), "--positives", str(d / "pos.npz"), "--negatives", "reversed"]
+    with pytest.raises(SystemExit, match=r"--test .*wide.csv has 3 feature columns, the model 2"):
+        main(train + ["--test", str(d / "wide.csv")])
 
 
 def test_experiment_monitoring_writes_results_and_resumes(tmp_path, capsys):

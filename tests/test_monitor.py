@@ -285,8 +285,12 @@ def test_fit_monitor_errors(data):
         cj.fit_monitor(model, train, "reversed", features="3d")
     with pytest.raises(ValueError, match="'reversed'"):
         cj.fit_monitor(model, train, "backwards")
-    with pytest.raises(ValueError, match="features but the model"):
+    with pytest.raises(ValueError, match="^positives: the demos have 3 features but the model"):
         cj.fit_monitor(model, [np.zeros((4, 3))], "reversed")
+    with pytest.raises(ValueError, match="^negatives: no sequences given"):  # the error names the argument
+        cj.fit_monitor(model, train, [])
+    with pytest.raises(ValueError, match="^negatives: the demos have 3 features"):
+        cj.fit_monitor(model, train, [np.zeros((4, 3))])
     with pytest.raises(ValueError, match="threshold is defined"):
         _ = cj.fit_monitor(model, train, "reversed", features="2d").threshold
     with pytest.raises(ValueError, match="non-finite"):

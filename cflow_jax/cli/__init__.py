@@ -150,7 +150,7 @@ def _fit(args) -> int:
     return 0
 
 
-def _load_model(path):
+def _load(path):
     import cflow_jax as cj
 
     try:
@@ -159,13 +159,25 @@ def _load_model(path):
         raise SystemExit(f"error: {e}") from None
 
 
+def _load_model(path, option: str = "--model"):
+    """The goal model saved at path (a SystemExit that says which command takes anything else)."""
+    from cflow_jax.model.hmm import HMM
+
+    model = _load(path)
+    if not isinstance(model, HMM):
+        raise SystemExit(f"error: {option} {path} holds a {type(model).__name__}, not a goal model saved by cflow-jax fit; "
+                         "a saved monitor goes to --monitor (cflow-jax score --monitor DIR, cflow-jax monitor --monitor DIR --stream)")
+    return model
+
+
 def _load_monitor(path):
     """The Monitor saved at path (a SystemExit that says what to pass for anything else)."""
     from cflow_jax.monitor.fitted import Monitor
 
-    monitor = _load_model(path)
+    monitor = _load(path)
     if not isinstance(monitor, Monitor):
-        raise SystemExit(f"error: {path} holds a {type(monitor).__name__}, not a monitor saved by cflow-jax monitor --save")
+        raise SystemExit(f"error: --monitor {path} holds a {type(monitor).__name__}, not a monitor saved by cflow-jax monitor --save; "
+                         "a goal model goes to --model (cflow-jax score --model DIR, cflow-jax monitor --model DIR ...)")
     return monitor
 
 

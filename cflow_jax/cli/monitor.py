@@ -96,6 +96,12 @@ def run_monitor(args, load_model) -> int:
     test = read_table(args.test)
     truth = None if test.labels is None else success_labels(test.labels, args.test)
     model = load_model()
+    train_file = args.train or args.positives
+    for option, path, demos in (("--train" if args.train else "--positives", train_file, positives), ("--test", args.test, test.demos),
+                                ("--negatives", args.negatives, None if isinstance(negatives, str) else negatives)):
+        if demos is not None and demos.x.shape[-1] != model.num_features:  # before any fitting
+            raise SystemExit(f"error: {option} {path} has {demos.x.shape[-1]} feature columns, the model {model.num_features}: "
+                             "give files with the columns the model was fitted on")
     from cflow_jax.monitor.features import feature_names
 
     try:

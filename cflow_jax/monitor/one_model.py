@@ -139,6 +139,16 @@ def fit_monitor_from_features(pos_features, neg_features, features: str = "2d", 
     return mon.replace(info=info)
 
 
+def _argument(demos, name: str, model) -> Demos:
+    """Checked Demos of one argument of ``fit_monitor``; a ValueError names the argument."""
+    try:
+        demos = as_demos(demos)
+        check_feature_dim(model.num_features, demos)
+    except ValueError as e:
+        raise ValueError(f"{name}: {e}") from None
+    return demos
+
+
 def _auto_cross_fit(groups) -> bool:
     if groups is None:
         return False
@@ -162,8 +172,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         check_feature_set(feature_set)
     if predict_with not in PREDICT_WITH:
         raise ValueError(f"predict_with must be one of {PREDICT_WITH}; got {predict_with!r}")
-    positives = as_demos(positives)
-    check_feature_dim(model.num_features, positives)
+    positives = _argument(positives, "positives", model)
     if groups is None:
         groups = crossfit.groups_from_ids(positives, negatives)
     reversed_mode = isinstance(negatives, str)
@@ -172,8 +181,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
             raise ValueError(f"negatives must be Demos, a list of arrays or 'reversed'; got {negatives!r}")
         negatives = positives.reversed()
         warnings.warn(REVERSED_WARNING, stacklevel=3)
-    negatives = as_demos(negatives)
-    check_feature_dim(model.num_features, negatives)
+    negatives = _argument(negatives, "negatives", model)
 
     if cross_fit == "auto":
         cross_fit = _auto_cross_fit(groups)
