@@ -24,6 +24,7 @@ from cflow_jax import metrics
 from cflow_jax.experiments.monitoring_report import interval
 from cflow_jax.monitor import anchor, classifier, feature_choice
 from cflow_jax.monitor.feature_sets import feature_names
+from cflow_jax.monitor.alarm import ALARM_MARGIN, fit_alarm_levels
 from cflow_jax.monitor.one_model import fit_monitor_from_features
 
 FLOOR = 0.5
@@ -152,7 +153,18 @@ def score(u, rule: str, margin: float) -> dict:
             a_pos = classifier.fit_platt(nd[nd >= 0], ny[nd >= 0])[0] if (ny[nd >= 0].any() and not ny[nd >= 0].all()) else a
             a_neg = classifier.fit_platt(nd[nd < 0], ny[nd < 0])[0] if (ny[nd < 0].any() and not ny[nd < 0].all()) else a
             p = 1 / (1 + np.exp(-np.where(d >= 0, a_pos, a_neg) * d))
-    return {"f1": metrics.macro_f1(yt, d >= 0), "best": metrics.best_threshold_macro_f1(yt, d),
+    alarm = {}
+    names = feature_names(evidence, sum(n.startswith("goal_log_likelihood_") for n in u["names"]))
+    alarm_cols, levels = fit_alarm_levels(f[y], names, ALARM_MARGIN)
+    if alarm_cols:  # the monitor's alarm: some running-minimum column of its set below its level, at any prefix
+        idx = [names.index(c) for c in alarm_cols]
+        prefix = u["test_prefix"][..., cols][..., idx]
+        fired = np.any(np.nan_to_num(prefix, nan=np.inf) < levels, axis=-1)
+        first = np.where(fired.any(1), fired.argmax(1), -1)
+        alarm = {"alarm_success": float(np.mean(first[yt] >= 0)),
+                 "alarm_early": float(np.mean((first[~yt] >= 0) & (first[~yt] < lengths[~yt] - 1))),
+                 "flagged_by_end": float(np.mean((first[~yt] >= 0) | (d[~yt] < 0)))}
+    return {**alarm, "f1": metrics.macro_f1(yt, d >= 0), "best": metrics.best_threshold_macro_f1(yt, d),
             "auc": metrics.roc_auc(yt, d), "rejected": float(np.mean(d[yt] < 0)), "caught": float(np.mean(d[~yt] < 0)),
             "p": p, "y": yt, "evidence": evidence}
 
@@ -210,19 +222,36 @@ def report(units, rules, margin) -> str:
     return "\n".join(lines)
 
 
+def alarm_report(units, rule: str, margin: float) -> str:
+    """Per protocol, model, size and family: successes ever alarmed, failures alarmed before their
+    last keyframe, failures flagged by the end (alarm or verdict)."""
+    lines = ["| protocol | model | train | family | successes ever alarmed | failures alarmed early | flagged by the end | units with an alarm |",
+             "|---|---|---|---|---|---|---|---|"]
+    groups = defaultdict(list)
+    for u in units:
+        groups[(u["protocol"], u["model"], u["train_size"], u["family"])].append(score(u, rule, margin))
+    for (protocol, model, size, family), rs in sorted(groups.items()):
+        with_alarm = [r for r in rs if "alarm_success" in r]
+        if with_alarm:
+            cells = [f"{np.mean([r[k] for r in with_alarm]):.3f}" for k in ("alarm_success", "alarm_early", "flagged_by_end")]
+            lines.append(f"| {protocol} | {model} | {size} | {family} | " + " | ".join(cells) + f" | {len(with_alarm)}/{len(rs)} |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("units", nargs="+")
     ap.add_argument("--rules", nargs="+", default=["contrast:midway", "contrast:anchor"])
     ap.add_argument("--margin", type=float, default=1.0)
     ap.add_argument("--two-slopes", action="store_true")
+    ap.add_argument("--alarms", action="store_true", help="the alarms of the first rule, per family")
     ap.add_argument("--criterion", default="f1", help="f1, auc, mean or logloss, optionally @MARGIN (keep the first candidate)")
     args = ap.parse_args(argv)
     global CRITERION, TWO_SLOPES
     CRITERION = args.criterion
     TWO_SLOPES = args.two_slopes
     units = [u for path in args.units for u in pickle.loads(open(path, "rb").read())]
-    print(report(units, args.rules, args.margin))
+    print(alarm_report(units, args.rules[0], args.margin) if args.alarms else report(units, args.rules, args.margin))
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from cflow_jax._utils.host_arrays import to_device
 from cflow_jax.data.demos import Demos
 
 Array = jax.Array
@@ -63,12 +64,21 @@ def standardisation(positives: Demos) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit_bank(demos: Demos, shift: np.ndarray, scale: np.ndarray, dtype) -> SequenceBank:
-    """The bank of ``demos`` (checked Demos (P, T, D)) standardised by ``shift`` and ``scale`` (D,)."""
+    """The bank of ``demos`` (checked Demos (P, T, D)) standardised by ``shift`` and ``scale`` (D,),
+    padded to 8, then the next power of two, in P and T (padding rows are invalid, padding steps
+    zeros past each length) so that the banks of every fold and unit share one compiled program."""
     x, lengths = np.asarray(demos.x, np.float64), np.asarray(demos.lengths)
-    mask = np.arange(x.shape[1])[None, :, None] < lengths[:, None, None]
-    z = np.where(mask, (x - shift) / scale, 0.0)
-    return SequenceBank(x=jnp.asarray(z, dtype), lengths=jnp.asarray(lengths, jnp.int32), valid=jnp.ones(len(lengths), bool),
-                        shift=jnp.asarray(shift, dtype), scale=jnp.asarray(scale, dtype))
+    t = int(lengths.max())
+    mask = np.arange(t)[None, :, None] < lengths[:, None, None]
+    z = np.where(mask, (x[:, :t] - shift) / scale, 0.0)
+    p_pad, t_pad = _padded(len(lengths)) - len(lengths), _padded(t) - t
+    z = np.pad(z, ((0, p_pad), (0, t_pad), (0, 0)))
+    return SequenceBank(x=to_device(z, dtype), lengths=to_device(np.pad(lengths, (0, p_pad), constant_values=1), np.int32),
+                        valid=to_device(np.arange(len(z)) < len(lengths)), shift=to_device(shift, dtype), scale=to_device(scale, dtype))
+
+
+def _padded(n: int) -> int:
+    return max(8, 1 << (int(n) - 1).bit_length())
 
 
 def pad_banks(banks: list) -> list:
