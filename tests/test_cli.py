@@ -13,7 +13,7 @@ import pytest
 import cflow_jax as cj
 from cflow_jax.experiments import transfer
 from cflow_jax.experiments.models import MODEL_KINDS
-from cflow_jax.cli import main
+from cflow_jax.cli import build_parser, main
 from cflow_jax.monitor.defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
 
 
@@ -567,3 +567,15 @@ def test_summary_averages_scalars_and_ignores_traces():
     assert entry["truncation/nm/2d/in-sample/f1"] == pytest.approx({"mean": 0.75, "std": np.std([0.5, 1.0], ddof=1), "ci95": half, "n": 2})
     assert entry["iterations"]["mean"] == 4.0 and entry["stopped_on_criterion"] == 2
     assert "trace_per_kf" not in entry
+
+
+def test_every_subcommand_has_a_description_and_every_option_a_help():
+    import argparse
+
+    parser = build_parser()
+    subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name, sub in subparsers.choices.items():
+        assert sub.description, f"cflow-jax {name} has no description"
+        for action in sub._actions:
+            if not isinstance(action, argparse._HelpAction):
+                assert action.help, f"cflow-jax {name} {'/'.join(action.option_strings) or action.dest} has no help text"

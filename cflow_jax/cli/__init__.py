@@ -330,11 +330,17 @@ def build_parser() -> argparse.ArgumentParser:
     def command(name, **kwargs):
         return sub.add_parser(name, formatter_class=_HelpFormatter, **kwargs)
 
-    p = command("demo", help="fit a Gaussian HMM on an embedded example and print its scores")
+    p = command("demo", help="fit a Gaussian HMM on an embedded example and print its scores",
+                description=_wrapped("Fits a Gaussian HMM (K = 4) on 12 embedded 2-D reach demonstrations and prints "
+                                     "each one's scores: a check that the install works, in seconds."))
     p.set_defaults(func=_demo)
 
-    p = command("experiment", help="thesis experiments on the LASA handwriting demonstrations", epilog=_kinds_help())
-    p.add_argument("name", choices=("monitoring", "multi-object", "transfer"))
+    p = command("experiment", help="thesis experiments on the LASA handwriting demonstrations", epilog=_kinds_help(),
+                description=_wrapped("Runs one of the thesis' experiments on LASA keyframe demonstrations (every model "
+                                     "kind on the same splits, with the baselines a user would pick instead) and writes "
+                                     "results.jsonl, results.json, table.md and figures to --out; --resume continues."))
+    p.add_argument("name", choices=("monitoring", "multi-object", "transfer"),
+                   help="monitoring (thesis 5.8.2), multi-object (5.8.3: two objects pooled) or transfer (5.8.4)")
     p.add_argument("--full", action="store_true", help="the thesis-sized protocol (K = 3..9, 5 repeats, more shapes)")
     p.add_argument("--out", help="output folder (default results/NAME)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run, skipping finished work")
@@ -345,7 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "convolution kernels with a ridge classifier; neither fits a goal model); transfer: rows of "
                    "the table, e.g. 'state traversal' 'hmm target only' (default: the protocol's)")
     p.add_argument("--num-states", nargs="+", type=_positive_int, help="values of K")
-    p.add_argument("--repeats", type=_positive_int)
+    p.add_argument("--repeats", type=_positive_int, help="random splits per shape (default: the protocol's)")
     p.add_argument("--no-cross-fit", action="store_true", help="skip the cross-fitted monitors")
     p.add_argument("--one-at-a-time", action="store_true",
                    help="monitoring: run one unit at a time (default: the model kinds side by side, one per core; same numbers)")
@@ -379,10 +385,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a progress bar of EM iterations (its program is not kept in the compilation cache)")
     p.set_defaults(func=_fit)
 
-    p = command("score", help="log-likelihood, terminal probability and Viterbi path of each demo")
+    p = command("score", help="log-likelihood, terminal probability and Viterbi path of each demo",
+                description=_wrapped("Scores the demos of a file with a saved goal model (--model) or a saved monitor "
+                                     "(--monitor, which adds each demo's verdict, p(success) and margin): log-likelihood, "
+                                     "per keyframe, terminal probability and the Viterbi path."))
     p.add_argument("--model", help="checkpoint of the goal model (cflow-jax fit)")
     p.add_argument("--monitor", help="a saved monitor (cflow-jax monitor --save): scores with its model and adds its verdict")
-    p.add_argument("--data", required=True)
+    p.add_argument("--data", required=True, help="demos to score (.csv or .npz, the model's feature columns)")
     p.add_argument("--csv", help="also write the scores to this CSV file")
     p.set_defaults(func=_score)
 
