@@ -66,11 +66,28 @@ def test_auto_monitor_is_the_monitor_of_the_chosen_set(data, tmp_path):
     named = cj.fit_monitor(data["model"], data["train"], data["nm"], groups=groups, feature_set=mon.feature_set)
     test = data["test"].concatenate(data["test_nm"])
     np.testing.assert_allclose(np.asarray(mon.decision_function(test)), np.asarray(named.decision_function(test)), rtol=1e-5, atol=1e-5)
-    chex.assert_trees_all_close(mon.reference, named.reference)
+    # the auto monitor keeps every column's reference (one scoring program whichever set won); the parts
+    # the chosen set uses are the named monitor's
+    assert mon.computed == COMPUTED and named.computed is None and mon.scoring_set == COMPUTED
+    for part in ("progress", "goal", "negative", "successes", "failures"):
+        if getattr(named.reference, part, None) is not None:
+            chex.assert_trees_all_close(getattr(mon.reference, part), getattr(named.reference, part))
+    np.testing.assert_allclose(np.asarray(mon.scoring_features(test)), np.asarray(named.scoring_features(test)), rtol=1e-5, atol=1e-5)
+    stream = mon.stream()  # streamed, the chosen columns of every prefix: the offline verdict at the end
+    last = []
+    for seq in test.to_sequences():
+        stream.reset()
+        last.append([stream.step(x) for x in seq][-1])
+    np.testing.assert_allclose([o.p_success for o in last], mon.predict_proba(test), atol=1e-5)
+    assert last[0].features.shape == (len(feature_names(mon.feature_set, test.x.shape[-1])),)
+    online = cj.monitor_online(mon, test)
+    np.testing.assert_allclose(np.asarray(online.probability)[np.arange(len(test)), np.asarray(test.lengths) - 1],
+                               mon.predict_proba(test), atol=1e-5)
     cj.save(mon, tmp_path / "mon")
     back = cj.load(tmp_path / "mon")
     assert back.feature_set == mon.feature_set and back.info.feature_scores == mon.info.feature_scores
-    assert str(back.feature_choice) == str(mon.feature_choice)
+    assert str(back.feature_choice) == str(mon.feature_choice) and back.computed == COMPUTED
+    np.testing.assert_array_equal(back.predict_proba(test), mon.predict_proba(test))
     assert named.feature_choice.named and named.feature_choice.scores is None
 
 

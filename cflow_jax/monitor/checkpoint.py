@@ -73,7 +73,7 @@ def _write(mon: Monitor, directory: Path) -> dict:
         for bank in _BANKS:
             if ref is not None and getattr(ref, bank) is not None:
                 arrays.update({f"{bank}_{i}_{field}": np.asarray(getattr(getattr(ref, bank), field)) for field in _BANK_FIELDS})
-    meta = {"kind": "monitor", "classifier": mon.kind, "feature_set": mon.feature_set, "predict_with": mon.predict_with,
+    meta = {"kind": "monitor", "classifier": mon.kind, "feature_set": mon.feature_set, "computed": mon.computed, "predict_with": mon.predict_with,
             "num_folds": len(mon.fold_models or ()), "info": None, "alarm_columns": list(mon.alarm_columns), "anchor": None}
     if mon.anchor is not None:
         arrays.update({f"anchor_{name}": np.asarray(getattr(mon.anchor, name)) for name in ("shift", "mean", "spread")})
@@ -112,7 +112,7 @@ def _read(directory: Path, meta: dict) -> Monitor:
         return Reference(progress=progress, goal=goal, negative=negative, **banks)
 
     model = checkpoint_io.load_tree(directory / "model")
-    width = num_columns(meta["feature_set"], model.num_features)
+    width = num_columns(meta["feature_set"], model.num_features)  # the rule's width: the chosen set's
     if arrays["weights"].shape[0] != width:  # "all" had 6 columns before it held the goal by coordinate
         raise ValueError(
             f"{directory}: the monitor's rule has {arrays['weights'].shape[0]} weights but its feature set "
@@ -132,7 +132,7 @@ def _read(directory: Path, meta: dict) -> Monitor:
     if meta.get("anchor") is not None:
         anchor = SuccessAnchor(shift=arrays["anchor_shift"], mean=arrays["anchor_mean"], spread=arrays["anchor_spread"], **meta["anchor"])
     return Monitor(
-        kind=meta["classifier"], **rule, alarm_columns=alarm_columns, info=info, anchor=anchor,
+        kind=meta["classifier"], **rule, alarm_columns=alarm_columns, info=info, anchor=anchor, computed=meta.get("computed"),
         feature_set=meta["feature_set"], model=model, reference=reference(0),
         fold_models=folds, fold_reference=None if folds is None else tuple(reference(i + 1) for i in range(len(folds))),
         predict_with=meta["predict_with"],

@@ -26,20 +26,9 @@ import numpy as np
 
 from cflow_jax import metrics
 from cflow_jax.monitor.classifier import nested_decisions
-from cflow_jax.monitor.features import (
-    Reference,
-    feature_names,
-    fixed_columns,
-    needs_failures,
-    needs_goal,
-    needs_negative,
-    needs_progress,
-    needs_reference,
-    needs_successes,
-)
+from cflow_jax.monitor.features import feature_names, fixed_columns
 
-__all__ = ["AUTO", "AUTO_MARGIN", "CANDIDATES", "COMPUTED", "TABLE_CANDIDATES", "FeatureChoice", "choose_feature_set", "columns", "dim_of",
-           "restrict_reference"]
+__all__ = ["AUTO", "AUTO_MARGIN", "CANDIDATES", "COMPUTED", "TABLE_CANDIDATES", "FeatureChoice", "choose_feature_set", "columns", "dim_of"]
 
 AUTO = "auto"
 CANDIDATES: tuple[str, ...] = ("contrast", "goal_dims", "path", "dtw", "thesis")
@@ -125,16 +114,3 @@ def choose_feature_set(features: np.ndarray, labels: np.ndarray, folds: np.ndarr
         return FeatureChoice(best, scores, default=best, margin=0.0)
     chosen = best if scores[best][0] > scores[candidates[0]][0] + margin else candidates[0]
     return FeatureChoice(chosen, scores, default=candidates[0], margin=margin)
-
-
-def restrict_reference(reference: Reference | None, name: str) -> Reference | None:
-    """The parts of a Reference fitted for ``COMPUTED`` that set ``name`` uses (None for "thesis")."""
-    if reference is None or not needs_reference(name):
-        return None
-    return Reference(
-        progress=reference.progress if needs_progress(name) else None,
-        goal=reference.goal if needs_goal(name) else None,
-        negative=reference.negative if needs_negative(name) else None,
-        successes=reference.successes if needs_successes(name) else None,
-        failures=reference.failures if needs_failures(name) else None,
-    )

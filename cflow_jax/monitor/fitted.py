@@ -72,6 +72,9 @@ class Monitor:
         success iff decision >= 0. For "1d" weights = (1, 1), mean 0, scale 1 and bias = -threshold.
     info: MonitorFitInfo, or None.
     feature_set: the features it classifies (a name of ``FEATURE_SETS``).
+    computed: the set its models compute, of which ``feature_set``'s columns are taken (``scoring_set``;
+        "every" for the default "auto", so that whichever set is chosen, one compiled program scores
+        it), or None: ``feature_set`` itself.
     model: the model it was fitted for (None from ``fit_monitor_from_features``).
     reference: the Reference of ``model`` (what its feature set fitted on the training
         positives; None for "thesis").
@@ -95,6 +98,7 @@ class Monitor:
     feature_scale: Array
     info: Any = None
     feature_set: str = struct.field(pytree_node=False, default="thesis")
+    computed: Any = struct.field(pytree_node=False, default=None)
     model: Any = None
     reference: Any = None
     fold_models: Any = None
@@ -140,6 +144,18 @@ class Monitor:
                        feature_set=self.feature_set, alarm_level=self.alarm_level, alarm_columns=self.alarm_columns,
                        proba_slope=self.proba_slope, proba_intercept=self.proba_intercept, anchor=self.anchor)
 
+    @property
+    def scoring_set(self) -> str:
+        """The feature set the monitor's models compute (``computed``, else ``feature_set``)."""
+        return self.computed or self.feature_set
+
+    def chosen_columns(self, features: Array, num_features: int) -> Array:
+        """(..., F of ``scoring_set``) -> (..., F of ``feature_set``): the columns the rule decides on."""
+        if self.computed is None or self.computed == self.feature_set:
+            return features
+        every = feature_names(self.computed, num_features)
+        return features[..., np.asarray([every.index(c) for c in feature_names(self.feature_set, num_features)])]
+
     def _model_and_demos(self, args):
         if len(args) == 1:
             model, demos = None, args[0]
@@ -154,7 +170,7 @@ class Monitor:
             model = self.model
         elif not isinstance(model, HMM):
             raise ValueError(f"model must be a fitted HMM; got {type(model).__name__}")
-        if not own and (self.predict_with != "full" or needs_reference(self.feature_set)):
+        if not own and (self.predict_with != "full" or needs_reference(self.scoring_set)):
             raise ValueError(
                 f"this monitor (predict_with={self.predict_with!r}, feature_set={self.feature_set!r}) is "
                 "bound to the model it was fitted for: call it with the demos only"
@@ -164,7 +180,7 @@ class Monitor:
     def features(self, *args) -> Array:
         """Features of the model it scores with, uncalibrated: (demos) or (model, demos) -> (R, F)."""
         model, demos = self._model_and_demos(args)
-        return monitor_features(model, demos, self.feature_set, self.reference)
+        return self.chosen_columns(monitor_features(model, demos, self.scoring_set, self.reference), model.num_features)
 
     def scoring_features(self, *args) -> Array:
         """The features its decision is made on. -> (R, F).
@@ -176,9 +192,9 @@ class Monitor:
         model, demos = self._model_and_demos(args)
         if self.predict_with == "folds":
             demos = as_demos(demos)  # checked once for every fold model
-            per_fold = [bucketed_features(m, p, demos, self.feature_set) for m, p in zip(self.fold_models, self.fold_reference)]
-            return jnp.mean(jnp.stack(per_fold), axis=0)
-        f = monitor_features(model, demos, self.feature_set, self.reference)
+            per_fold = [bucketed_features(m, p, demos, self.scoring_set) for m, p in zip(self.fold_models, self.fold_reference)]
+            return self.chosen_columns(jnp.mean(jnp.stack(per_fold), axis=0), model.num_features)
+        f = self.chosen_columns(monitor_features(model, demos, self.scoring_set, self.reference), model.num_features)
         return f - self.calibration if self.predict_with == "calibrated" else f
 
     def decision_function(self, *args) -> np.ndarray:

@@ -24,7 +24,7 @@ from cflow_jax.monitor.alarm import fit_alarm_levels
 from cflow_jax.monitor.anchor import ANCHOR_ALPHA, fit_anchor
 from cflow_jax.monitor.classifier import DEFAULT_L2, KINDS, PROBA_INTERCEPT, fit_platt, fit_rule, nested_decisions
 from cflow_jax.monitor.defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
-from cflow_jax.monitor.feature_choice import AUTO, COMPUTED, choose_feature_set, columns, restrict_reference
+from cflow_jax.monitor.feature_choice import AUTO, COMPUTED, choose_feature_set, columns
 from cflow_jax.monitor.features import (
     FEATURE_SETS,
     check_feature_set,
@@ -238,8 +238,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
         feature_set = choice.chosen
         kept = columns(feature_set, model.num_features)
         pos_f, neg_f = pos_f[:, kept], neg_f[:, kept]
-        reference = restrict_reference(reference, feature_set)
-        extra["fold_reference"] = tuple(restrict_reference(r, feature_set) for r in extra["fold_reference"])
+        extra["computed"] = computed  # the models keep every column's reference: one scoring program, whichever set won
         if "calibration" in extra:
             extra["calibration"] = extra["calibration"][jnp.asarray(kept)]
 

@@ -67,11 +67,11 @@ class OnlineResult(NamedTuple):
 
 def prefix_scoring_features(monitor: Monitor, demos: Demos) -> Array:
     """Scoring features of every prefix (checked demos). -> (R, T_max, F)."""
-    fs = monitor.feature_set
+    fs, dim = monitor.scoring_set, monitor.model.num_features
     if monitor.predict_with == "folds":
         per_fold = [prefix_features_of(m, p, demos, fs) for m, p in zip(monitor.fold_models, monitor.fold_reference)]
-        return jnp.mean(jnp.stack(per_fold), axis=0)
-    f = prefix_features_of(monitor.model, monitor.reference, demos, fs)
+        return monitor.chosen_columns(jnp.mean(jnp.stack(per_fold), axis=0), dim)
+    f = monitor.chosen_columns(prefix_features_of(monitor.model, monitor.reference, demos, fs), dim)
     return f - monitor.calibration if monitor.predict_with == "calibrated" else f
 
 

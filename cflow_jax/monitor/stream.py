@@ -29,7 +29,7 @@ import numpy as np
 
 from cflow_jax.inference.sequential import log_filter_step, log_predict_step
 from cflow_jax.model.hmm import emission_log_likes, scoring_model
-from cflow_jax.monitor.features import negative_log_likes, step_function
+from cflow_jax.monitor.features import feature_names, negative_log_likes, step_function
 from cflow_jax.monitor.steps import init_carry
 
 __all__ = ["MonitorStream", "StreamOutput", "monitor_fingerprint"]
@@ -48,7 +48,7 @@ class StreamOutput(NamedTuple):
 def monitor_fingerprint(monitor) -> str:
     """A hash of everything a monitor decides with (rule, models, references, settings)."""
     h = hashlib.sha256()
-    h.update(repr((monitor.kind, monitor.feature_set, monitor.predict_with, monitor.alarm_columns)).encode())
+    h.update(repr((monitor.kind, monitor.feature_set, monitor.computed, monitor.predict_with, monitor.alarm_columns)).encode())
     parts = (monitor.weights, monitor.bias, monitor.feature_mean, monitor.feature_scale, monitor.feature_low, monitor.feature_high,
              monitor.calibration, monitor.alarm_level, monitor.proba_slope, monitor.proba_intercept, monitor.model,
              monitor.reference, monitor.fold_models, monitor.fold_reference)
@@ -66,6 +66,14 @@ def _scorers(monitor) -> tuple[list, list]:
     return [scoring_model(monitor.model)], [monitor.reference]
 
 
+def _columns(monitor, num_features: int):
+    """The positions of the monitor's columns among its scoring set's (a static tuple), or None."""
+    if monitor.computed is None or monitor.computed == monitor.feature_set:
+        return None
+    every = feature_names(monitor.computed, num_features)
+    return tuple(every.index(c) for c in feature_names(monitor.feature_set, num_features))
+
+
 def _stack(trees):
     """The trees stacked along a new leading axis (one vmapped program for every fold model), or
     None when they differ in structure (e.g. fold models of different configs)."""
@@ -80,8 +88,8 @@ def _one_scorer(feature_set: str, model, reference, carry, x):
     return step(carry, x, emission_log_likes(model, x), negative_log_likes(reference, x))
 
 
-@partial(jax.jit, static_argnames=("feature_set", "mean_of_folds", "num_features", "stacked"))
-def _step(params, carries, x, *, feature_set: str, mean_of_folds: bool, num_features: int, stacked: bool):
+@partial(jax.jit, static_argnames=("feature_set", "columns", "mean_of_folds", "num_features", "stacked"))
+def _step(params, carries, x, *, feature_set: str, columns, mean_of_folds: bool, num_features: int, stacked: bool):
     """One keyframe for every scoring model: -> (carries, (2 + K + F,) [p, alarm, belief, features])
     (one array: one transfer to the host per keyframe)."""
     models, references, main, rule, calibration = params
@@ -92,6 +100,8 @@ def _step(params, carries, x, *, feature_set: str, mean_of_folds: bool, num_feat
         outs = [one(m, r, c, x) for m, r, c in zip(models, references, carries["scorers"])]
         scorers, rows, beliefs = [o[0] for o in outs], jnp.stack([o[1] for o in outs]), jnp.stack([o[2] for o in outs])
     features = jnp.mean(rows, axis=0) if mean_of_folds else rows[0]
+    if columns is not None:  # the chosen set's columns of the computed set
+        features = features[jnp.asarray(columns)]
     if calibration is not None:
         features = features - calibration
     if mean_of_folds:  # the belief of the monitor's own model, filtered alongside the fold models
@@ -122,7 +132,8 @@ class MonitorStream:
         else:
             stacked = None
         self._params = (models, references, scoring_model(monitor.model), monitor.rule_only(), monitor.calibration)
-        self._static = dict(feature_set=monitor.feature_set, mean_of_folds=monitor.predict_with == "folds",
+        self._static = dict(feature_set=monitor.scoring_set, columns=_columns(monitor, self.num_features),
+                            mean_of_folds=monitor.predict_with == "folds",
                             num_features=self.num_features, stacked=stacked is not None)
         self._fingerprint = monitor_fingerprint(monitor)
         self._start = {"scorers": starts, "main": monitor.model.log_initial}
