@@ -61,7 +61,7 @@ _NAMES = {
     "MoreStatesThanKeyframesWarning": "cflow_jax.data.validation",
 }
 # public submodules
-_MODULES = ("datasets", "metrics")
+_MODULES = ("datasets", "metrics", "plots")
 
 __all__ = sorted((*_NAMES, *_MODULES))
 

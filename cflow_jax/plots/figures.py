@@ -132,5 +132,6 @@ def density_2d(log_density_fn, extent=(-4.5, 4.5, -3.0, 3.0), resolution=200, po
 
 
 def save(fig, path) -> None:
+    """Write ``fig`` to ``path`` (the format from its suffix, 120 dpi) and close it."""
     fig.savefig(path, dpi=120)
     _pyplot().close(fig)
