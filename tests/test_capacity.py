@@ -117,20 +117,33 @@ def test_fold_fits_are_fits_of_the_chosen_level_on_the_other_folds(x64, rng):
     assert fits.lookup(model.config, demos[np.flatnonzero(folds != 0)[1:]], jax.random.PRNGKey(5)) is None
 
 
-def test_the_search_stops_at_the_first_level_that_does_not_improve(rng):
+def test_a_level_is_clearly_worse_only_beyond_the_noise_of_the_sequences():
+    best = np.array([-10.0, -12.0, -11.0, -9.0])
+    assert capacity.clearly_worse(best - 5.0, best)  # every sequence far below: overfitting
+    noisy = best + np.array([0.8, -1.0, 0.9, -0.9])  # below in sum (-0.2), within the noise
+    assert noisy.sum() < best.sum() and not capacity.clearly_worse(noisy, best)
+    assert capacity.clearly_worse(np.array([-10.0, -np.inf, -11.0, -9.0]), best)
+    assert not capacity.clearly_worse(best + 0.1, best)  # better is never worse
+
+
+def test_the_search_stops_at_the_first_clearly_worse_level(rng, monkeypatch):
     demos = cj.Demos.from_sequences(shapes_hmm(rng, 4))
     groups = [0, 0, 1, 1]
-    levels = ((0.0, 0.0, 1.0, 1e-2), (1.0, 0.2, 1.0, 1e-2), (1.0, 0.05, 3.0, 0.0))
+    levels = ((0.0, 0.0, 1.0, 1e-2), (1.0, 0.0, 5.0, 0.0), (1.0, 0.2, 1.0, 1e-2))  # the middle one overfits
     full = cj.fit(cj.CFlowHMMConfig(num_states=3, capacity_levels=levels, capacity_patience=3, **AUTO), demos, groups=groups)
     curve = np.asarray(full.info.capacity.held_out)
     assert np.all(np.isfinite(curve))
-    stop = 1 + next((i for i in range(1, 3) if curve[i] <= curve[:i].max()), 2)  # levels fitted with patience 1
+    verdicts = []
+    real = capacity.clearly_worse
+    monkeypatch.setattr(capacity, "clearly_worse", lambda level, best: verdicts.append(real(level, best)) or verdicts[-1])
     early = cj.fit(cj.CFlowHMMConfig(num_states=3, capacity_levels=levels, **AUTO), demos, groups=groups)
-    assert stop < 3, "the sharp level should not improve on these 4 sequences (else nothing stops)"
     got = np.asarray(early.info.capacity.held_out)
-    np.testing.assert_array_equal(got[:stop], curve[:stop])
-    assert np.all(np.isnan(got[stop:]))
-    assert int(early.info.capacity.chosen) == int(np.argmax(curve[:stop]))
+    fitted = int(np.sum(np.isfinite(got)))
+    np.testing.assert_array_equal(got[:fitted], curve[:fitted])  # the same fits, in order
+    assert np.all(np.isnan(got[fitted:]))
+    # It went on past every level within the noise and stopped at the first clearly worse one.
+    assert not any(verdicts[:-1]) and verdicts[-1] and fitted < 3, (verdicts, curve)
+    assert int(early.info.capacity.chosen) == int(np.argmax(curve[:fitted]))
 
 
 def test_vmap_and_loop_strategies_agree(rng):
@@ -298,3 +311,20 @@ def test_the_choice_says_what_it_chose_in_a_short_repr():
     assert not flow.gaussian and describe_level(DEFAULT_LEVELS[1]) in flow.describe() and "RealNVP" in flow.describe()
     info = cj.FitInfo(iterations=np.int32(7), trace=np.full(500, np.nan), converged=np.bool_(True), capacity=flow)
     assert repr(info).startswith("FitInfo(7 EM iterations, criterion met; CapacitySelection(") and len(repr(info)) < 400
+
+
+def test_progress_shows_the_levels_and_the_folds_and_changes_nothing(rng, capsys):
+    from test_checkpoint import assert_same_tree
+
+    seqs = cj.Demos.from_sequences(shapes_hmm(rng, 6), ids=np.repeat([0, 1, 2], 2))
+    cfg = cj.CFlowHMMConfig(num_states=3, capacity_levels=LEVELS, capacity_patience=2, **AUTO)
+    quiet = cj.fit(cfg, seqs, key=1)
+    assert capsys.readouterr().err == ""
+    shown = cj.fit(cfg, seqs, key=1, progress=True)
+    err = capsys.readouterr().err
+    assert "capacity search, 3 folds per level" in err and "2/2" in err and "held out" in err, err
+    assert "the flow is the identity: a Gaussian HMM" in err  # level 0 named in words
+    assert_same_tree(shown, quiet)  # the chosen level is the search's fit, not fitted again
+    gauss = cj.fit(cj.GaussianHMMConfig(num_states=3), seqs)
+    mon = cj.fit_monitor(gauss, seqs, seqs.reversed(), feature_set="thesis", progress=True)
+    assert "cross-fit folds" in capsys.readouterr().err and mon.info.num_refits == 3

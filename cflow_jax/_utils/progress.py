@@ -1,4 +1,4 @@
-"""Progress bars fed from inside jitted loops through jax.debug.callback."""
+"""Progress bars: fed from inside jitted loops through jax.debug.callback, or over host loops (``steps``)."""
 
 from __future__ import annotations
 
@@ -35,4 +35,20 @@ def progress_bar(total: int, enabled: bool = True, desc: str = ""):
         yield bar
     finally:
         _bars.remove(bar)
+        bar.close()
+
+
+@contextlib.contextmanager
+def steps(total: int, enabled: bool = True, desc: str = ""):
+    """A tqdm bar over ``total`` host-side steps (``bar.update(1)``, ``bar.set_postfix_str``), or
+    None when not enabled; it stays on screen when done, so the steps remain readable."""
+    if not enabled:
+        yield None
+        return
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=total, desc=desc, leave=True)
+    try:
+        yield bar
+    finally:
         bar.close()

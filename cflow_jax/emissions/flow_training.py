@@ -65,8 +65,9 @@ class FlowTrainingConfig(HMMConfig):
     capacity_folds: at most this many folds over the demonstrations (leave-one-demo-out
         when there are fewer demos).
     capacity_patience: the search fits the levels in order and stops once this many levels
-        in a row have not beaten the best held-out score before them (1: stop at the first
-        level that does not improve; len(capacity_levels) fits every level).
+        have been clearly worse than the best held-out score before them (more than two
+        standard errors of the per-sequence difference below it; a level within the noise
+        neither wins nor counts; len(capacity_levels) fits every level).
     EM (overrides HMMConfig): max_iters=100, tol=0.05 nats per demo per iteration,
         window=5, patience=3: the change is averaged over 5 iterations and must stay
         below tol 3 times in a row, which tolerates the noise of the M-step.

@@ -15,10 +15,12 @@ how much data there is, so it is chosen from the data:
    only on its own key, so a member IS ``cj.fit`` of the level on those sequences, to float
    rounding, for every start that draws nothing over the batch: ``fold_members_are_fits``);
 3. a level's score is the held-out log-likelihood per keyframe, summed over every held-out
-   sequence of every fold; the search stops once ``capacity_patience`` levels in a row have
-   not beaten the best score before them (levels run from the Gaussian end to the sharpest
-   flow, so one that overfits is followed by ones that overfit more); the best level wins
-   (ties: the earlier, lower-capacity level);
+   sequence of every fold; the search stops once ``capacity_patience`` levels have been
+   *clearly* worse than the best before them: below it by more than ``STOP_Z`` standard
+   errors of the paired per-sequence difference (levels run from the Gaussian end to the
+   sharpest flow, so one that overfits is followed by ones that overfit more, and is far
+   below; a level within the noise of the best is no evidence of that, and the search goes
+   on); the best level wins (ties: the earlier, lower-capacity level);
 4. the model returned is that level fitted on all demos. It equals
    ``cj.fit(config.replace(capacity="fixed", **chosen level), demos, key)`` and its config
    says so (so cross-fitting refits the same level); ``model.info.capacity`` holds the levels,
@@ -45,6 +47,7 @@ from flax import struct
 from cflow_jax import inference
 from cflow_jax._utils.fit_compile import fit_jit
 from cflow_jax._utils.host_arrays import take_tree
+from cflow_jax._utils.progress import steps
 from cflow_jax._utils.side_by_side import map_side_by_side
 from cflow_jax.data.demos import Demos, length_mask
 from cflow_jax.data.validation import key_data
@@ -52,6 +55,9 @@ from cflow_jax.em.loop import em_continue, em_init, em_result, fit_standardizer,
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.emissions.flow_capacity import LEVEL_FIELDS, capacity_from_level, describe_level, level_config
 from cflow_jax.model.hmm import HMM, emission_log_likes
+
+STOP_Z = 2.0
+"""A level stops the search when it is this many standard errors below the best (``clearly_worse``)."""
 
 Array = jax.Array
 
@@ -240,49 +246,79 @@ def fold_member(host: Demos, train: np.ndarray, level, dtype) -> tuple:
     return np.asarray(train, dtype), np.asarray(level, dtype), shift, scale
 
 
-def _held_out_curve(base: HMMConfig, key, state_mask, host: Demos, folds: np.ndarray, levels, shared: dict, strategy: str, patience: int):
-    """The levels fitted in order on every fold until ``patience`` levels in a row do not beat
-    the best score. Returns (scores (L,), NaN where not fitted; {level: [(fold model, (R,)
+def held_out_per_sequence(members: list, folds: np.ndarray) -> np.ndarray:
+    """(R,) float64: every sequence's log p(x) under the model of the fold that held it out
+    (members: [(fold model, (R,) log p(x))] in fold order)."""
+    out = np.empty(len(folds))
+    for f, (_, ll) in enumerate(members):
+        out[folds == f] = np.asarray(ll, np.float64)[folds == f]
+    return out
+
+
+def clearly_worse(level: np.ndarray, best: np.ndarray, z: float = STOP_Z) -> bool:
+    """Whether a level's held-out log-likelihoods (R,) are below the best level's (R,) by more
+    than ``z`` standard errors of their summed paired difference (a dip within the noise of
+    the sequences is not a reason to stop; a level that overfits is far below)."""
+    diff = best - level
+    if not np.all(np.isfinite(diff)):
+        return True
+    spread = np.std(diff, ddof=1) * np.sqrt(len(diff)) if len(diff) > 1 else 0.0
+    return float(diff.sum()) > z * spread
+
+
+def _held_out_curve(base: HMMConfig, key, state_mask, host: Demos, folds: np.ndarray, levels, shared: dict, strategy: str, patience: int,
+                    progress: bool = False):
+    """The levels fitted in order on every fold until ``patience`` levels have been clearly
+    worse than the best before them (``clearly_worse``; a level within the noise of the best
+    neither wins nor counts). Returns (scores (L,), NaN where not fitted; {level: [(fold model, (R,)
     log p(x))]}; {level: (all-demos model, (R,) log p(x))} of the levels already refitted).
 
     Beside a level's folds the best level so far is fitted on all demos: it is the model the
     search returns when this level does not beat it (the usual last level), so that fit runs
-    while a core would wait for the slowest fold instead of after them.
+    while a core would wait for the slowest fold instead of after them. progress: a bar over
+    the levels, each with its held-out score.
     """
     dtype = shared["x"].dtype
     num_folds = len(np.unique(folds))
     total_length = np.asarray(host.lengths).sum()
     scores = np.full(len(levels), np.nan)
-    fitted, refits = {}, {}
-    best, stale = -np.inf, 0
-    for i, level in enumerate(levels):
-        members = [fold_member(host, folds != f, level, dtype) for f in range(num_folds)]
-        leader = int(np.nanargmax(scores)) if np.isfinite(best) else None
-        spare = leader is not None and leader not in refits
-        if spare:
-            members.append(fold_member(host, np.ones(len(folds), bool), levels[leader], dtype))
-        out = fit_members(base, key, state_mask, members, shared, strategy, compiled=i > 0)
-        if spare:
-            refits[leader] = out.pop()
-        fitted[i] = out
-        held = sum(np.asarray(ll, np.float64)[folds == f].sum() for f, (_, ll) in enumerate(out))
-        scores[i] = held / total_length if np.isfinite(held) else -np.inf
-        stale = 0 if scores[i] > best else stale + 1
-        best = max(best, scores[i])
-        if stale >= patience and np.isfinite(best):
-            break
+    fitted, refits, held_out = {}, {}, {}
+    best, stale, best_level = -np.inf, 0, None
+    with steps(len(levels), progress, desc=f"capacity search, {num_folds} folds per level") as bar:
+        for i, level in enumerate(levels):
+            members = [fold_member(host, folds != f, level, dtype) for f in range(num_folds)]
+            leader = int(np.nanargmax(scores)) if np.isfinite(best) else None
+            spare = leader is not None and leader not in refits
+            if spare:
+                members.append(fold_member(host, np.ones(len(folds), bool), levels[leader], dtype))
+            out = fit_members(base, key, state_mask, members, shared, strategy, compiled=i > 0)
+            if spare:
+                refits[leader] = out.pop()
+            fitted[i] = out
+            held_out[i] = held_out_per_sequence(out, folds)
+            held = held_out[i].sum()
+            scores[i] = held / total_length if np.isfinite(held) else -np.inf
+            if scores[i] > best:
+                stale, best, best_level = 0, scores[i], i
+            elif clearly_worse(held_out[i], held_out[best_level]):
+                stale += 1
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(f"level {i} ({describe_level(level)}): held out {scores[i]:.3f} nats per keyframe")
+            if stale >= patience and np.isfinite(best):
+                break
     return scores, fitted, refits
 
 
 def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, strategy: str | None = None, shared: dict | None = None,
-           keep_fold_fits: bool = True):
+           keep_fold_fits: bool = True, progress: bool = False):
     """Held-out scores of the levels (in order, until ``capacity_patience`` levels in a row do
     not improve), then the all-demos fit of the best.
 
     config: a flow config (capacity="auto"); demos: the training Demos; state_mask: (K,) bool;
     folds: (R,) ``demo_folds``; shared: ``shared_data(demos)`` if already built; keep_fold_fits:
     keep the chosen level's fold models in info.capacity.fold_fits (False: a caller that drops
-    them anyway, e.g. a sweep member, skips their keys). Returns (model
+    them anyway, e.g. a sweep member, skips their keys); progress: a bar over the levels. Returns (model
     with capacity="fixed" at the chosen level and info.capacity set, its per-sequence training
     log-likelihoods (R,) in data units).
     """
@@ -307,7 +343,8 @@ def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, 
         scores, chosen = np.full(1, np.nan), 0
     else:
         levels = searched_levels(config)
-        scores, fitted, refits = _held_out_curve(base, key, state_mask, host, folds, levels, shared, strategy, config.capacity_patience)
+        scores, fitted, refits = _held_out_curve(base, key, state_mask, host, folds, levels, shared, strategy, config.capacity_patience,
+                                                 progress)
         chosen = int(np.argmax(np.where(np.isnan(scores), -np.inf, scores)))
         fold_models = [m for m, _ in fitted[chosen]]
     chosen_config = config.replace(capacity="fixed", **level_config(config, levels[chosen]))
@@ -332,12 +369,13 @@ def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, 
     return model.replace(config=chosen_config, info=model.info.replace(capacity=selection)), train_ll
 
 
-def fit_auto_capacity(config: HMMConfig, demos: Demos, key, groups=None, strategy: str | None = None) -> HMM:
-    """``cj.fit`` with capacity="auto" (see the module docstring). demos: validated Demos; key: PRNGKey.
+def fit_auto_capacity(config: HMMConfig, demos: Demos, key, groups=None, strategy: str | None = None, progress: bool = False) -> HMM:
+    """``cj.fit`` with capacity="auto" (see the module docstring). demos: validated Demos; key: PRNGKey;
+    progress: a bar over the levels.
 
     Returns the all-demos model of the chosen level, its config set to that level
     (capacity="fixed") and ``info.capacity`` a CapacitySelection.
     """
     folds = demo_folds(len(demos), groups, config.capacity_folds)
-    model, _ = search(config, demos, key, np.ones(config.num_states, bool), folds, strategy)
+    model, _ = search(config, demos, key, np.ones(config.num_states, bool), folds, strategy, progress=progress)
     return model

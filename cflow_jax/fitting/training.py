@@ -56,7 +56,8 @@ def fit(
     init_model: continue EM from this model (its standardisation is kept) instead of
         initialising from the data; its config must have the same number of states.
     freeze: names among "initial", "transition", "end", "emission" kept fixed.
-    progress: show a progress bar of EM iterations.
+    progress: show a progress bar of EM iterations (with ``capacity="auto"``: of the capacity
+        search's levels, each with its held-out score; the chosen level is not fitted again).
     checkpoint_path: a directory; with ``checkpoint_every=N`` EM runs in chunks of N
         iterations and the full EM state (iteration, model, optimizer state, trace,
         streak, key) is saved there (atomically, replacing the previous one) after each
@@ -100,8 +101,8 @@ def fit(
         if init_model is not None:
             config = config.replace(capacity="fixed")
         else:
-            chosen = fit_auto_capacity(config, demos, key, groups=groups)
-            if checkpoint_path is None and not freeze and not progress:
+            chosen = fit_auto_capacity(config, demos, key, groups=groups, progress=progress)
+            if checkpoint_path is None and not freeze:
                 return _with_key(check_fit_trace(chosen), key)
             config, selection = chosen.config, chosen.info.capacity
     fit_key = key_data(key)

@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from cflow_jax._utils.progress import steps
 from cflow_jax.data.validation import as_demos
 from cflow_jax.fitting import subset_fits, training
 from cflow_jax.monitor.dtw import pad_banks
@@ -156,7 +157,7 @@ _NO_NEGATIVES = ("the negative model needs training negatives: every negative is
 
 
 def cross_fit(positives, negatives, pos_fold: np.ndarray, neg_fold: np.ndarray, key, config, feature_set: str, fit_fold=None,
-              negative_models=None) -> CrossFit:
+              negative_models=None, progress: bool = False) -> CrossFit:
     """Refits one model per fold and scores the held-out sequences with it.
 
     pos_fold, neg_fold: (R_pos,), (R_neg,) every sequence's fold (``assign_folds``; with a set
@@ -166,35 +167,39 @@ def cross_fit(positives, negatives, pos_fold: np.ndarray, neg_fold: np.ndarray, 
     ``training.fit(config, train, key)`` (``cj.fit``) (e.g. one member of a sweep over the fold's positives).
     negative_models: a "contrast" set's per-fold negative models (``fit_negative_models``), or
     None to fit each fold's with its fold model's config.
+    progress: a bar over the folds.
     """
     contrast = needs_negative(feature_set)
     num_folds = int(pos_fold.max()) + 1
     pos_f = neg_f = None
     models, references, train_folds = [], [], []
-    for fold in range(num_folds):
-        held_pos = np.flatnonzero(pos_fold == fold)
-        held_neg = np.flatnonzero(neg_fold == fold)
-        in_train = pos_fold != fold
-        train = positives[np.flatnonzero(in_train)]
-        try:
-            refit = training.fit(config, train, key) if fit_fold is None else fit_fold(fold, train)
-            negative = None
-            if contrast:
-                negative = negative_models[fold] if negative_models is not None else _fold_negative(refit.config, negatives, neg_fold != fold, key)
-        except ValueError as e:
-            raise ValueError(f"cross-fitting: refitting without fold {fold} failed: {e}") from e
-        fold_negatives = negatives[np.flatnonzero(neg_fold != fold)] if uses_negatives(feature_set) and (neg_fold != fold).any() else None
-        reference = fit_reference(refit, train, feature_set, negative_model=negative, negatives=fold_negatives)
-        f_pos = numpy_features(refit, reference, positives[held_pos], feature_set)
-        if pos_f is None:
-            pos_f = np.full((len(positives), f_pos.shape[1]), np.nan)
-            neg_f = np.full((len(negatives), f_pos.shape[1]), np.nan)
-        pos_f[held_pos] = f_pos
-        if held_neg.size:
-            neg_f[held_neg] = numpy_features(refit, reference, negatives[held_neg], feature_set)
-        models.append(refit)
-        references.append(reference)
-        train_folds.append(in_train)
+    with steps(num_folds, progress, desc="cross-fit folds") as bar:
+        for fold in range(num_folds):
+            held_pos = np.flatnonzero(pos_fold == fold)
+            held_neg = np.flatnonzero(neg_fold == fold)
+            in_train = pos_fold != fold
+            train = positives[np.flatnonzero(in_train)]
+            try:
+                refit = training.fit(config, train, key) if fit_fold is None else fit_fold(fold, train)
+                negative = None
+                if contrast:
+                    negative = negative_models[fold] if negative_models is not None else _fold_negative(refit.config, negatives, neg_fold != fold, key)
+            except ValueError as e:
+                raise ValueError(f"cross-fitting: refitting without fold {fold} failed: {e}") from e
+            fold_negatives = negatives[np.flatnonzero(neg_fold != fold)] if uses_negatives(feature_set) and (neg_fold != fold).any() else None
+            reference = fit_reference(refit, train, feature_set, negative_model=negative, negatives=fold_negatives)
+            f_pos = numpy_features(refit, reference, positives[held_pos], feature_set)
+            if pos_f is None:
+                pos_f = np.full((len(positives), f_pos.shape[1]), np.nan)
+                neg_f = np.full((len(negatives), f_pos.shape[1]), np.nan)
+            pos_f[held_pos] = f_pos
+            if held_neg.size:
+                neg_f[held_neg] = numpy_features(refit, reference, negatives[held_neg], feature_set)
+            models.append(refit)
+            references.append(reference)
+            train_folds.append(in_train)
+            if bar is not None:
+                bar.update(1)
     return CrossFit(pos_f, neg_f, pos_fold, neg_fold, tuple(models), tuple(_padded(references)), tuple(train_folds))
 
 

@@ -77,6 +77,7 @@ def fit_monitor(
     alarm_margin: float = ALARM_MARGIN,
     fold_fitter=None,
     anchor_alpha: float | None = ANCHOR_ALPHA,
+    progress: bool = False,
     **kfree_kwargs,
 ) -> Monitor:
     """Fits a success / failure monitor on a goal model's features.
@@ -109,7 +110,7 @@ def fit_monitor(
         ``monitor_features``) or "auto": the set whose classifier scores best on cross-fitted
         folds it was not fitted on (``cflow_jax.monitor.feature_choice``; needs cross-fitting
         and features="2d"; ``monitor.feature_set`` is the chosen one, ``monitor.info.feature_scores``
-        the scores). Default None: ``monitor.one_model.DEFAULT_CROSS_FIT_SET`` ("contrast") for a
+        the scores). Default None: ``monitor.defaults.DEFAULT_CROSS_FIT_SET`` ("auto") for a
         cross-fitted "2d" monitor, else "thesis" (an in-sample goal Gaussian has seen every
         training end point).
     predict_with: with cross-fitting, "folds" (default), "full" or "calibrated" (module
@@ -123,6 +124,7 @@ def fit_monitor(
         out-of-fold training successes: at most this share of new successful demonstrations is
         rejected by that test (``cflow_jax.monitor.anchor``; ``monitor.p_value(demos)``); None
         turns it off (the classifier's boundary alone).
+    progress: show a bar over the cross-fit's folds (one refit each).
     Returns a Monitor bound to ``model``; ``monitor.info`` holds the training features,
     labels and folds.
     """
@@ -132,14 +134,14 @@ def fit_monitor(
                 raise ValueError("key, refit_config and fold_fitter are for one model: a sweep's fold models use each member's own config and seed")
             return kfree.fit_kfree_monitor(model, positives, negatives, features=features, groups=groups, num_folds=num_folds, cross_fit=cross_fit,
                                            l2=l2, feature_set=feature_set, predict_with=predict_with,
-                                           alarm_margin=alarm_margin, anchor_alpha=anchor_alpha, **kfree_kwargs)
+                                           alarm_margin=alarm_margin, anchor_alpha=anchor_alpha, progress=progress, **kfree_kwargs)
         raise ValueError(f"model must be a fitted HMM (cj.fit) or a cj.sweep result; got {type(model).__name__}")
     if kfree_kwargs:
         raise TypeError(f"unexpected arguments {sorted(kfree_kwargs)} (they are for a sweep result)")
     return fit_model_monitor(
         model, positives, negatives, features=features, cross_fit=cross_fit, groups=groups, num_folds=num_folds, key=key,
         refit_config=refit_config, l2=l2, feature_set=feature_set, predict_with=predict_with,
-        alarm_margin=alarm_margin, fold_fitter=fold_fitter, anchor_alpha=anchor_alpha,
+        alarm_margin=alarm_margin, fold_fitter=fold_fitter, anchor_alpha=anchor_alpha, progress=progress,
     )
 
 

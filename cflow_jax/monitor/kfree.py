@@ -162,6 +162,7 @@ def fit_kfree_monitor(
     alarm_margin: float = ALARM_MARGIN,
     cross_fit: bool | str = "auto",
     anchor_alpha: float | None = ANCHOR_ALPHA,
+    progress: bool = False,
 ) -> KFreeMonitor:
     """Fits one monitor per K and combines them (module docstring).
 
@@ -172,7 +173,7 @@ def fit_kfree_monitor(
         refitted with PRNGKey(seed of K), as the member itself was.
     combine: "ensemble", "select" or "auto" (``default_combine`` of the members' kind).
     The other arguments are those of ``fit_monitor``; with ``groups`` every member is
-    cross-fitted on the same folds.
+    cross-fitted on the same folds (progress: a bar over each member's folds).
     """
     from cflow_jax.fitting.sweep import SweepResult, sweep
 
@@ -208,6 +209,7 @@ def fit_kfree_monitor(
             by_k[k], positives, negatives, features=features, cross_fit=cross_fit, groups=groups,
             num_folds=num_folds, key=jax.random.PRNGKey(seed_of[k]), refit_config=None, l2=l2, feature_set=feature_set,
             predict_with=predict_with, alarm_margin=alarm_margin, fold_fitter=fitter, anchor_alpha=anchor_alpha,
+            progress=progress,
         )
         members.append(mon)
         f1.append(float(mon.info.train_macro_f1))

@@ -165,7 +165,7 @@ def _auto_cross_fit(groups) -> bool:
 
 def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, groups, num_folds, key, refit_config,
                       l2: float, feature_set: str, predict_with: str, alarm_margin: float, fold_fitter,
-                      anchor_alpha: float | None = ANCHOR_ALPHA) -> Monitor:
+                      anchor_alpha: float | None = ANCHOR_ALPHA, progress: bool = False) -> Monitor:
     """``cj.fit_monitor`` for one fitted HMM ``model`` (the arguments: ``cflow_jax.monitor.fit_monitor``)."""
     _check_kind(features, l2)
     if feature_set not in (None, AUTO):
@@ -220,7 +220,7 @@ def fit_model_monitor(model, positives, negatives, *, features: str, cross_fit, 
     else:
         if fold_fitter is None:  # a capacity search's fold models of the same folds, config and key
             fold_fitter = training.fold_fitter(model, config, key)
-        cf = crossfit.cross_fit(positives, negatives, pos_fold, neg_fold, key, config, computed, fold_fitter, fold_negatives)
+        cf = crossfit.cross_fit(positives, negatives, pos_fold, neg_fold, key, config, computed, fold_fitter, fold_negatives, progress)
         pos_f, neg_f = cf.pos_features, cf.neg_features
         extra = dict(predict_with=predict_with, fold_models=cf.models, fold_reference=cf.reference)
         shift = None
