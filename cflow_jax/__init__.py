@@ -26,6 +26,13 @@ _NAMES = {
     "load_npz": "cflow_jax.data.io",
     "save_csv": "cflow_jax.data.io",
     "save_npz": "cflow_jax.data.io",
+    "keyframes": "cflow_jax.data.keyframes",
+    "keyframe_demos": "cflow_jax.data.keyframes",
+    "OnlineKeyframes": "cflow_jax.data.keyframes",
+    "load_rosbag": "cflow_jax.data.rosbag",
+    "iter_rosbag": "cflow_jax.data.rosbag",
+    "load_lerobot": "cflow_jax.data.lerobot",
+    "load_robomimic": "cflow_jax.data.robomimic",
     "HMMConfig": "cflow_jax.emissions.base",
     "GaussianHMMConfig": "cflow_jax.emissions.gaussian",
     "CFlowHMMConfig": "cflow_jax.emissions.flow",
@@ -61,9 +68,11 @@ _NAMES = {
     "MoreStatesThanKeyframesWarning": "cflow_jax.data.validation",
 }
 # public submodules
-_MODULES = ("datasets", "metrics", "plots")
+_MODULES = ("datasets", "metrics", "plots", "sklearn")
+# cj.sklearn needs the sklearn extra: `from cflow_jax import *` does not import it
+_OPTIONAL_MODULES = ("sklearn",)
 
-__all__ = sorted((*_NAMES, *_MODULES))
+__all__ = sorted((*_NAMES, *(m for m in _MODULES if m not in _OPTIONAL_MODULES)))
 
 
 def __getattr__(name: str):
@@ -87,6 +96,10 @@ if TYPE_CHECKING:  # for static analysis and editors; at run time the names load
     from cflow_jax.storage.checkpoint import load, save
     from cflow_jax.data.demos import Demos
     from cflow_jax.data.io import load_csv, load_labelled, load_npz, save_csv, save_npz
+    from cflow_jax.data.keyframes import OnlineKeyframes, keyframe_demos, keyframes
+    from cflow_jax.data.lerobot import load_lerobot
+    from cflow_jax.data.robomimic import load_robomimic
+    from cflow_jax.data.rosbag import iter_rosbag, load_rosbag
     from cflow_jax.data.pca import PCA
     from cflow_jax.fitting.training import fit
     from cflow_jax.emissions.base import HMMConfig

@@ -32,13 +32,13 @@ def demo_files(tmp_path, rng):
     cj.save_npz(pos, tmp_path / "pos.npz")
     cj.save_npz(neg, tmp_path / "neg.npz")
     test = pos.concatenate(neg)
-    cj.save_csv(test, tmp_path / "test.csv", labels=np.r_[np.ones(10, int), np.zeros(10, int)], demo_ids=np.arange(100, 120))
+    cj.save_csv(test, tmp_path / "test.csv", labels=np.r_[np.ones(10, int), np.zeros(10, int)], demo_ids=np.arange(100, 120), feature_names=["x", "y"])
     # one labelled training file: 8 successes and 8 failures (near-misses: stopped short), mixed order
     train_pos, train_neg = seqs(8), [s[: max(2, len(s) - 3)] for s in seqs(8)]
     order = rng.permutation(16)
     train = cj.Demos.from_sequences([(train_pos + train_neg)[i] for i in order])
     labels = np.r_[np.ones(8, int), np.zeros(8, int)][order]
-    cj.save_csv(train, tmp_path / "train.csv", labels=labels, demo_ids=[f"d{i}" for i in range(16)])
+    cj.save_csv(train, tmp_path / "train.csv", labels=labels, demo_ids=[f"d{i}" for i in range(16)], feature_names=["x", "y"])
     return tmp_path
 
 
@@ -79,7 +79,7 @@ def test_a_saved_monitor_scores_new_files(demo_files, capsys):
             "--feature-set", "goal_dims"]  # a set whose width depends on the data, through save, load and score
     assert main(args) == 0
     rows, _, head = _monitor_rows(capsys.readouterr().out)
-    assert head[-1].startswith(f"monitor saved to {d / 'mon'}") and any("'goal_dims' features" in line for line in head)
+    assert any(line.startswith(f"monitor saved to {d / 'mon'}") for line in head) and any("'goal_dims' features" in line for line in head)
     back = cj.load(d / "mon")
     assert back.feature_set == "goal_dims" and back.weights.shape == (2 + back.model.num_features,)
     with pytest.raises(SystemExit, match="already exists"):
@@ -291,16 +291,33 @@ def test_fit_defaults_to_the_gaussian_hmm_and_monitor_prints_what_it_decides_on_
     assert isinstance(model.config, cj.GaussianHMMConfig) and model.info.key.tolist() == [0, 3]
     capsys.readouterr()
     assert main(["monitor", "--model", str(d / "m"), "--train", str(d / "train.csv"), "--test", str(d / "test.csv"),
-                 "--save", str(d / "mon")]) == 0
+                 "--save", str(d / "mon"), "--verbose", "--csv", str(d / "table.csv")]) == 0
     out = capsys.readouterr().out
     mon = cj.load(d / "mon")
     assert all(m.info.key.tolist() == [0, 3] for m in mon.fold_models)  # refitted with the fit's seed, no --seed
     header = next(line.split() for line in out.splitlines() if line.startswith("demo_id"))
-    names = list(feature_names(mon.feature_set, model.num_features))
-    assert header == ["demo_id", "label", "verdict", "p_success", "margin", *names] and "log_terminal_probability" in names
-    rows, _, _ = _monitor_rows(out)
     test = cj.load_csv(d / "test.csv")[0]
-    np.testing.assert_allclose(np.array([r[5:] for r in rows], float), np.asarray(mon.scoring_features(test)), atol=2e-3)
+    names = [n.replace("goal_log_likelihood_0", "goal_log_likelihood_x").replace("goal_log_likelihood_1", "goal_log_likelihood_y")
+             for n in feature_names(mon.feature_set, model.num_features)]
+    assert header == ["demo_id", "label", "verdict", "p_success", "margin", "p_value", *names] and "log_terminal_probability" in names
+    dims = [n for n in header if n.startswith("goal_log_likelihood_")]
+    assert dims in ([], ["goal_log_likelihood_x", "goal_log_likelihood_y"])  # by-dimension columns carry the header's names
+    rows, _, _ = _monitor_rows(out)
+    np.testing.assert_allclose(np.array([r[6:] for r in rows], float), np.asarray(mon.scoring_features(test)), atol=2e-3)
+    np.testing.assert_allclose([float(r[5]) for r in rows], mon.p_value(test), atol=2e-3)
+    with open(d / "table.csv") as f:
+        written = [line.strip().split(",") for line in f]
+    assert written[0] == header and [r[:2] for r in written[1:]] == [r[:2] for r in rows]
+
+
+def test_monitor_table_fits_100_characters_without_verbose(demo_files, capsys):
+    d = demo_files
+    assert main(["fit", "--data", str(d / "train.csv"), "--num-states", "3", "--out", str(d / "m")]) == 0
+    capsys.readouterr()
+    assert main(["monitor", "--model", str(d / "m"), "--train", str(d / "train.csv"), "--test", str(d / "test.csv")]) == 0
+    rows, _, head = _monitor_rows(capsys.readouterr().out)
+    table = [" ".join(r) for r in rows]
+    assert len(rows[0]) == 6 and all(len(line) <= 100 for line in head + table)
 
 
 
@@ -315,22 +332,23 @@ def test_monitor_group_column_and_in_sample_option(demo_files, capsys):
     args = ["monitor", "--model", str(d / "m"), "--train", str(d / "grouped.csv"), "--test", str(d / "test.csv")]
     assert main(args) == 0
     out = capsys.readouterr().out
-    assert "over 4 demonstration groups" in out
+    prose = " ".join(out.split())  # the prose lines are wrapped at 100 characters
+    assert "over 4 demonstration groups" in prose
     # cross-fitted, the CLI takes the API's default set and decides as the API does
     model = cj.load(d / "m")
     pos, neg = np.flatnonzero(labels == 1), np.flatnonzero(labels == 0)
     api = cj.fit_monitor(model, demos[pos], demos[neg], groups=(groups[pos], groups[neg]), key=0)
-    assert DEFAULT_CROSS_FIT_SET == "auto" and api.info.feature_scores is not None and f"'{api.feature_set}' features fitted" in out
-    assert f"evidence: {api.feature_choice}" in out  # the set chosen, with the candidates' nested scores
+    assert DEFAULT_CROSS_FIT_SET == "auto" and api.info.feature_scores is not None and f"'{api.feature_set}' features:" in prose
+    assert f"evidence: {api.feature_choice}" in prose  # the set chosen, with the candidates' nested scores
     rows, _, _ = _monitor_rows(out)
     expected = np.asarray(api.decision_function(cj.load_csv(d / "test.csv")[0]))
     np.testing.assert_allclose([float(r[4]) for r in rows], expected, atol=1e-3)
     assert main(args + ["--feature-set", "auto"]) == 0
     auto = cj.fit_monitor(model, demos[pos], demos[neg], groups=(groups[pos], groups[neg]), key=0, feature_set="auto")
-    assert f"evidence: {auto.feature_choice}" in capsys.readouterr().out
+    assert f"evidence: {auto.feature_choice}" in " ".join(capsys.readouterr().out.split())
     assert main(args + ["--no-cross-fit"]) == 0
     rows, _, head = _monitor_rows(capsys.readouterr().out)
-    assert head[-1].endswith("in-sample") and "'thesis' features fitted" in head[-1]
+    assert any(line.endswith("'thesis' features: in-sample") for line in head)
     mon = cj.fit_monitor(model, demos[pos], demos[neg], cross_fit=False)
     expected = np.asarray(mon.decide(cj.monitor_features(model, cj.load_csv(d / "test.csv")[0])))
     np.testing.assert_allclose([float(r[4]) for r in rows], expected, atol=1e-3)

@@ -22,17 +22,18 @@ def _same(a: Demos, b: Demos):
 def test_npz_round_trip_with_labels(tmp_path, demos):
     path = tmp_path / "demos.npz"
     save_npz(demos, path, labels=np.array([1, 0, 1, 1]))
-    back, labels = load_npz(path)
+    back, ids, labels = load_npz(path)
+    assert ids.tolist() == [0, 1, 2, 3]
     _same(demos, back)
     np.testing.assert_array_equal(labels, [1, 0, 1, 1])
 
 
 def test_npz_round_trip_string_labels_and_none(tmp_path, demos):
     save_npz(demos, tmp_path / "a.npz", labels=["ok", "nm", "ok", "rev"])
-    _, labels = load_npz(tmp_path / "a.npz")
+    _, _, labels = load_npz(tmp_path / "a.npz")
     assert labels.tolist() == ["ok", "nm", "ok", "rev"]
     save_npz(demos, tmp_path / "b.npz")
-    back, labels = load_npz(tmp_path / "b.npz")
+    back, _, labels = load_npz(tmp_path / "b.npz")
     assert labels is None
     _same(demos, back)
 

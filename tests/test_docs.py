@@ -95,7 +95,13 @@ def test_the_docs_checks_import_without_sphinx():
     # `make test` after `make venv` alone has no Sphinx (only `make docs` installs it).
     import subprocess
 
-    code = ("import sys; sys.modules['sphinx'] = None; sys.path.insert(0, 'docs/_ext'); "
+    code = ("import sys\n"
+            "class NoSphinx:  # Sphinx not installed: its import fails (a None in sys.modules would trip scipy, which cj.sklearn imports)\n"
+            "    @staticmethod\n"
+            "    def find_spec(name, path=None, target=None):\n"
+            "        if name.partition('.')[0] == 'sphinx':\n"
+            "            raise ModuleNotFoundError(f'No module named {name!r}', name=name)\n"
+            "sys.meta_path.insert(0, NoSphinx); sys.path.insert(0, 'docs/_ext')\n"
             "import public_api, docstring_style; print(public_api.missing_docstrings())")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]

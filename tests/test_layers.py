@@ -4,7 +4,7 @@ Layers, from the bottom up (docs/architecture.md), each one or more packages:
   0 data/ (with validation), _utils/, metrics; 1 inference/, emissions/; 2 model/ (hmm,
   parameters); 3 em/ (steps, start, loop); 4 what builds on EM: fitting/ (cj.fit, capacity,
   sweeps, the flow's Gaussian start), storage/, monitor/, transfer/; 5 experiments/, plots/,
-  cli/, datasets.
+  cli/, sklearn, datasets.
 A module imports only its own layer and the layers below it, at module level and inside
 functions alike, and the imports of the whole package (lazy ones included) form no
 cycle, so within a layer too every import points downward. Exempt: the top-level
@@ -22,7 +22,7 @@ LAYERS = (
     ("cflow_jax.model",),
     ("cflow_jax.em",),
     ("cflow_jax.fitting", "cflow_jax.storage", "cflow_jax.monitor", "cflow_jax.transfer"),
-    ("cflow_jax.experiments", "cflow_jax.plots", "cflow_jax.cli", "cflow_jax.datasets", "cflow_jax"),
+    ("cflow_jax.experiments", "cflow_jax.plots", "cflow_jax.cli", "cflow_jax.sklearn", "cflow_jax.datasets", "cflow_jax"),
 )
 EXEMPT = ("cflow_jax", "cflow_jax.cli")
 

@@ -189,9 +189,15 @@ def _monitor(args) -> int:
         if args.monitor is None:
             raise SystemExit("error: --stream needs --monitor DIR, a monitor saved by cflow-jax monitor --save")
         check_checkpoint(args.monitor)
-        from cflow_jax.cli.stream import run_stream
+        from cflow_jax.cli.stream import online_selector, run_bag_replay, run_stream
 
-        return run_stream(_load_monitor(args.monitor))
+        if args.bag is None:
+            return run_stream(_load_monitor(args.monitor))
+        if args.topic is None:
+            raise SystemExit("error: --bag needs --topic, the topic to replay")
+        online_selector(args.keyframes)  # checked before the monitor loads
+        fields = None if args.fields is None else [f.strip() for f in args.fields.split(",") if f.strip()]
+        return run_bag_replay(_load_monitor(args.monitor), args.bag, args.topic, fields, args.keyframes)
     if args.model is None or args.test is None:
         raise SystemExit("error: monitor needs --model MODEL_DIR and --test FILE (or --monitor DIR --stream)")
     from cflow_jax.cli.monitor import run_monitor

@@ -22,11 +22,12 @@ CHECKPOINT_META_FILE = "cflow_jax.json"  # storage.codec.META_FILE (a test check
 
 class FileTable:
     """A demonstration file read and checked: demo_ids, labels, groups (numpy; ``cflow_jax.data.io.DemoTable``'s
-    fields) and ``demos``, built (with their ids) on first use."""
+    fields), feature_names (a CSV's header, else None) and ``demos``, built (with their ids) on first use."""
 
     def __init__(self, arrays: DemoArrays):
         self.arrays = arrays
         self.demo_ids, self.labels, self.groups = arrays.demo_ids, arrays.labels, arrays.groups
+        self.feature_names = arrays.feature_names
 
     @functools.cached_property
     def demos(self):

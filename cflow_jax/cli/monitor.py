@@ -6,27 +6,48 @@ monitor is cross-fitted: sequences are grouped by the file's ``group`` column or
 one, by their ``demo_id``, and each group's features come from a model refitted without
 it (``cj.fit_monitor(..., cross_fit=True)``), with the key the model was fitted with. The
 test demos are printed with their demo_id, true label, verdict, margin (the monitor's
-decision value, >= 0 = success) and every feature the decision is made on (``test_columns``).
+decision value, >= 0 = success) and, anchored, its p_value; ``--verbose`` adds every feature the
+decision is made on, ``--csv`` writes them all (``test_columns``).
 Every input file is read and checked before jax is imported.
 """
 
 from __future__ import annotations
+
+import textwrap
 
 import numpy as np
 
 from cflow_jax.cli.files import read_table, success_labels
 
 
-def test_columns(ids, label, verdict, proba, margin, names, features) -> list[tuple[str, list[str]]]:
-    """The printed table of the test demos: [(header, cells)], one row per demo."""
-    return [
+def test_columns(ids, label, verdict, proba, margin, p_value=None, names=(), features=None) -> list[tuple[str, list[str]]]:
+    """The table of the test demos: [(header, cells)], one row per demo; p_value (an anchored
+    monitor's) and the named feature columns where given."""
+    columns = [
         ("demo_id", ids),
         ("label", label),
         ("verdict", ["success" if v else "failure" for v in verdict]),
         ("p_success", [f"{p:.3f}" for p in proba]),
         ("margin", [f"{m:.3f}" for m in margin]),
-        *((name, [f"{v:.3f}" for v in features[:, j]]) for j, name in enumerate(names)),
     ]
+    if p_value is not None:
+        columns.append(("p_value", [f"{p:.3f}" for p in p_value]))
+    return columns + [(name, [f"{v:.3f}" for v in features[:, j]]) for j, name in enumerate(names)]
+
+
+def named_features(names, file_names) -> list[str]:
+    """The monitor's feature names with a by-dimension column named after the file's feature column
+    (``goal_log_likelihood_2`` -> ``goal_log_likelihood_z`` for a CSV whose third feature is ``z``)."""
+    if file_names is None:
+        return list(names)
+    prefix = "goal_log_likelihood_"
+    return [f"{prefix}{file_names[int(n[len(prefix):])]}" if n.startswith(prefix) and n[len(prefix):].isdigit() else n
+            for n in names]
+
+
+def say(text: str, width: int = 100) -> None:
+    """Prints a line of prose wrapped to ``width`` characters (continuations indented)."""
+    print(textwrap.fill(text, width, subsequent_indent="  ", break_long_words=False, break_on_hyphens=False))
 
 
 def print_table(columns) -> None:
@@ -35,6 +56,16 @@ def print_table(columns) -> None:
     print(" ".join(f"{head:>{w}}" for (head, _), w in zip(columns, widths)))
     for r in range(len(columns[0][1])):
         print(" ".join(f"{cells[r]:>{w}}" for (_, cells), w in zip(columns, widths)))
+
+
+def write_table(columns, path) -> None:
+    """The table as a CSV file, one row per demo."""
+    import csv
+
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow([head for head, _ in columns])
+        writer.writerows(zip(*(cells for _, cells in columns)))
 
 
 def _groups(table) -> np.ndarray:
@@ -115,6 +146,7 @@ def run_monitor(args, load_model) -> int:
             groups=(pos_groups, neg_groups) if cross_fit else None,
             num_folds=args.num_folds if cross_fit else None,
             key=args.seed,  # None: the key the model was fitted with
+            progress=args.progress,
         )
         # What the monitor decides on (a cross-fitted one: its fold models' mean features).
         features = np.asarray(mon.scoring_features(test.demos), np.float64)
@@ -125,20 +157,28 @@ def run_monitor(args, load_model) -> int:
     verdict = proba >= 0.5
     num_neg = len(positives) if isinstance(negatives, str) else len(negatives)
     mode = f"cross-fitted, {int(mon.info.num_refits)} refits over {num_groups} demonstration groups" if cross_fit else "in-sample"
-    print(f"{args.features} monitor on the {mon.feature_set!r} features fitted on {len(positives)} successes and {num_neg} failures of {source}: {mode}")
+    say(f"{args.features} monitor on the {mon.feature_set!r} features: {mode}")
+    say(f"trained on {len(positives)} successes and {num_neg} failures of {source}")
     if mon.info.feature_scores is not None:
-        print(f"evidence: {mon.feature_choice}")
+        say(f"evidence: {mon.feature_choice}")
     if mon.anchor is not None and float(mon.anchor.shift) > 0:
-        print(f"verdict anchored on the successes: boundary moved up {float(mon.anchor.shift):.2f} to where at most "
-              f"{mon.anchor.alpha:.0%} of new successful demonstrations fall (p_value below {mon.anchor.alpha:g})")
+        say(f"verdict anchored on the successes: boundary moved up {float(mon.anchor.shift):.2f} to where at most "
+            f"{mon.anchor.alpha:.0%} of new successful demonstrations fall (p_value below {mon.anchor.alpha:g})")
     if args.save:
         cj.save(mon, args.save, overwrite=args.overwrite)
-        print(f"monitor saved to {args.save} (cflow-jax score --monitor {args.save} --data FILE)")
+        say(f"monitor saved to {args.save} (cflow-jax score --monitor {args.save} --data FILE)")
 
     ids = [str(i) for i in test.demo_ids.tolist()]
     label = ["-"] * len(ids) if truth is None else ["success" if t else "failure" for t in truth]
-    columns = test_columns(ids, label, verdict, proba, margin, feature_names(mon.feature_set, model.num_features), features)
-    print_table(columns)
+    from cflow_jax.monitor.anchor import anchor_p_values
+
+    p_value = None if mon.anchor is None else np.asarray(anchor_p_values(mon.anchor, margin), np.float64)
+    names = named_features(feature_names(mon.feature_set, model.num_features), test.feature_names)
+    columns = test_columns(ids, label, verdict, proba, margin, p_value, names, features)
+    if args.csv:
+        write_table(columns, args.csv)
+        print(f"the table with every feature written to {args.csv}")
+    print_table(columns if args.verbose else columns[: len(columns) - len(names)])
     if truth is not None:
         wrong = int(np.sum(truth != verdict))
         print(f"{wrong} of {len(ids)} misclassified; macro-F1 against the file's labels: {cj.metrics.macro_f1(truth, verdict):.3f}")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 
+from cflow_jax.data.keyframes import DEFAULT_KEYFRAME_METHOD
 from cflow_jax.monitor.defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
 from cflow_jax.monitor.feature_sets import FEATURE_SETS as _FEATURE_SETS
 
@@ -158,6 +159,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stream", action="store_true",
                    help="judge keyframes piped to stdin one by one (CSV values per line, a blank line ends an execution); "
                    "one JSON line per keyframe: p_success, alarm, belief")
+    p.add_argument("--bag", help="with --stream: replay this ROS 1 / ROS 2 bag instead of reading stdin (needs the ros extra)")
+    p.add_argument("--topic", help="with --bag: the topic to replay (e.g. /ee_pose)")
+    p.add_argument("--fields", help="with --bag: comma-separated dotted fields of the message (default: the type's own, "
+                   "e.g. pose.position.x,y,z of a PoseStamped)")
+    p.add_argument("--keyframes", default=DEFAULT_KEYFRAME_METHOD,
+                   help="with --bag: which messages become keyframes, 'pauses' (where the motion pauses) or 'every:N'")
     p.add_argument("--train", help="one labelled file: label 1 = successes (positives), 0 = failures (negatives)")
     p.add_argument("--positives", help="successful training demos (instead of --train)")
     p.add_argument("--negatives", help="failed training demos, or 'reversed' for the reversed positives")
@@ -176,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int,
                    help="key of the cross-fit refits (default: the seed the model was fitted with, kept in its checkpoint)")
     p.add_argument("--test", help="demos to classify (labels in the file, if any, give the F1)")
+    p.add_argument("--verbose", action="store_true", help="print every feature the verdict is made on beside it")
+    p.add_argument("--progress", action="store_true", help="show a progress bar over the cross-fit's folds (one refit each)")
+    p.add_argument("--csv", help="also write the whole table (every feature) to this CSV file")
     p.add_argument("--save", help="save the fitted monitor (with its model and fold models) here, for score --monitor")
     p.add_argument("--overwrite", action="store_true", help="replace an existing monitor checkpoint at --save")
     p.set_defaults(command_name="monitor")

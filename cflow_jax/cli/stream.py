@@ -9,6 +9,10 @@ keyframe, written as soon as it is read::
 A line that is not a keyframe of the monitor's dimension gets {"execution", "keyframe", "error"}
 instead, and the execution goes on as if it had not been sent. The process pays start-up and
 compilation once and then answers each keyframe in about a millisecond.
+
+``--bag PATH --topic T`` replays a recorded bag instead (``cj.iter_rosbag``): its messages are
+keyframed as they come (``cj.OnlineKeyframes``: at pauses, or every N messages) and each
+keyframe is judged, its record with the message's ``time`` in seconds; the bag is one execution.
 """
 
 from __future__ import annotations
@@ -50,4 +54,48 @@ def run_stream(monitor, lines=None, out=None) -> int:
             record["error"] = str(e)
         out.write(json.dumps(record) + "\n")
         out.flush()
+    return 0
+
+
+def online_selector(spec: str):
+    """``cj.OnlineKeyframes`` from the command line's ``--keyframes``: "pauses" or "every:N"."""
+    from cflow_jax.data.keyframes import OnlineKeyframes
+
+    method, _, every = spec.partition(":")
+    if method == "pauses" and not every:
+        return OnlineKeyframes("pauses")
+    if method == "every" and every.isdigit() and int(every) >= 1:
+        return OnlineKeyframes("every", every=int(every))
+    raise SystemExit(f"error: --keyframes takes 'pauses' or 'every:N' (N >= 1); got {spec!r}")
+
+
+def run_bag_replay(monitor, path: str, topic: str, fields=None, keyframes: str = "pauses", out=None) -> int:
+    """Replays one bag's messages on ``topic`` through an online keyframe selector and
+    ``monitor.stream()``, one JSON line per keyframe to ``out`` (default stdout)."""
+    from cflow_jax.data.rosbag import iter_rosbag
+
+    out = sys.stdout if out is None else out
+    selector = online_selector(keyframes)
+    stream = monitor.stream()
+
+    def judge(keyframe, time):
+        step = stream.step(keyframe)
+        record = {"execution": 0, "keyframe": step.keyframe, "time": round(time, 6), "p_success": round(step.p_success, 6),
+                  "alarm": step.alarm, "belief": [round(float(b), 6) for b in step.belief]}
+        out.write(json.dumps(record) + "\n")
+        out.flush()
+
+    time = None
+    try:
+        for time, sample in iter_rosbag(path, topic, fields):
+            keyframe = selector.push(sample, time)
+            if keyframe is not None:
+                judge(keyframe, time)
+        last = selector.finish()
+        if last is not None:
+            judge(last, time)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    if time is None:
+        raise SystemExit(f"error: {path} holds no message on {topic}")
     return 0

@@ -45,7 +45,8 @@ class DemoArrays(NamedTuple):
     """A demonstration file's contents as numpy arrays.
 
     x: (R, T_max, D) float64, zero padded; lengths: (R,) int32; demo_ids: (R,) distinct
-    sequence ids; labels, groups: (R,) or None.
+    sequence ids; labels, groups: (R,) or None; feature_names: the D feature columns' names
+    (a CSV's header; None for an .npz).
     """
 
     x: np.ndarray
@@ -53,6 +54,7 @@ class DemoArrays(NamedTuple):
     demo_ids: np.ndarray
     labels: np.ndarray | None
     groups: np.ndarray | None
+    feature_names: tuple[str, ...] | None = None
 
     @property
     def ids(self) -> np.ndarray:
@@ -289,4 +291,5 @@ def _read_csv(path) -> DemoArrays:
     x = np.zeros((len(sequences), int(lengths.max()), len(feature_columns)), dtype=np.float64)
     for r, s in enumerate(sequences):
         x[r, : len(s)] = s
-    return DemoArrays(x, lengths, unique_ids, per_demo.get(_LABEL_COLUMN), per_demo.get(_GROUP_COLUMN))
+    names = tuple(header[c] for c in feature_columns)
+    return DemoArrays(x, lengths, unique_ids, per_demo.get(_LABEL_COLUMN), per_demo.get(_GROUP_COLUMN), names)

@@ -65,10 +65,11 @@ def save_npz(demos: Demos, path, labels=None, demo_ids=None, groups=None) -> Non
     write_npz(path, x, lengths, labels=labels, demo_ids=demo_ids, groups=groups)
 
 
-def load_npz(path) -> tuple[Demos, np.ndarray | None]:
-    """Reads a file written by :func:`save_npz`: returns (Demos with ids, labels (R,) or None)."""
+def load_npz(path) -> tuple[Demos, np.ndarray, np.ndarray | None]:
+    """Reads a file written by :func:`save_npz`: returns (Demos with ids, demo_ids (R,), labels (R,) or None),
+    the tuple :func:`load_csv` returns (demo_ids default 0..R-1 where the file has none)."""
     table = read_demos(path, "npz")
-    return table.demos, table.labels
+    return table.demos, table.demo_ids, table.labels
 
 
 def save_csv(demos: Demos, path, labels=None, demo_ids=None, feature_names: Sequence[str] | None = None, groups=None) -> None:
