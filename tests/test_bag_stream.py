@@ -55,6 +55,15 @@ def test_a_bag_replayed_through_the_cli_stream_gives_the_callbacks_verdicts(save
     np.testing.assert_allclose(records[-1]["p_success"], mon.predict_proba(keyframes)[0], atol=1e-5)
 
 
+def test_the_replays_stated_default_is_the_codes():
+    from cflow_jax.cli import build_parser
+    from cflow_jax.data.keyframes import DEFAULT_KEYFRAME_METHOD
+
+    monitor = build_parser()._subparsers._group_actions[0].choices["monitor"]
+    (option,) = [a for a in monitor._actions if "--keyframes" in a.option_strings]
+    assert f"'{DEFAULT_KEYFRAME_METHOD}' (the default" in option.help
+
+
 def test_bag_replay_errors_name_the_option(saved_monitor, tmp_path, capsys):
     root, _ = saved_monitor
     bag = robot_bag(tmp_path / "run", "ros1")

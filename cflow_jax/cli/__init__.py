@@ -195,9 +195,12 @@ def _monitor(args) -> int:
             return run_stream(_load_monitor(args.monitor))
         if args.topic is None:
             raise SystemExit("error: --bag needs --topic, the topic to replay")
-        online_selector(args.keyframes)  # checked before the monitor loads
+        from cflow_jax.data.keyframes import DEFAULT_KEYFRAME_METHOD
+
+        keyframes = args.keyframes or DEFAULT_KEYFRAME_METHOD
+        online_selector(keyframes)  # checked before the monitor loads
         fields = None if args.fields is None else [f.strip() for f in args.fields.split(",") if f.strip()]
-        return run_bag_replay(_load_monitor(args.monitor), args.bag, args.topic, fields, args.keyframes)
+        return run_bag_replay(_load_monitor(args.monitor), args.bag, args.topic, fields, keyframes)
     if args.model is None or args.test is None:
         raise SystemExit("error: monitor needs --model MODEL_DIR and --test FILE (or --monitor DIR --stream)")
     from cflow_jax.cli.monitor import run_monitor

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 
-from cflow_jax.data.keyframes import DEFAULT_KEYFRAME_METHOD
 from cflow_jax.monitor.defaults import DEFAULT_CROSS_FIT_SET, IN_SAMPLE_SET
 from cflow_jax.monitor.feature_sets import FEATURE_SETS as _FEATURE_SETS
 
@@ -163,8 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--topic", help="with --bag: the topic to replay (e.g. /ee_pose)")
     p.add_argument("--fields", help="with --bag: comma-separated dotted fields of the message (default: the type's own, "
                    "e.g. pose.position.x,y,z of a PoseStamped)")
-    p.add_argument("--keyframes", default=DEFAULT_KEYFRAME_METHOD,
-                   help="with --bag: which messages become keyframes, 'pauses' (where the motion pauses) or 'every:N'")
+    p.add_argument("--keyframes",  # default: cflow_jax.data.keyframes.DEFAULT_KEYFRAME_METHOD (numpy-free parsing)
+                   help="with --bag: which messages become keyframes, 'pauses' (the default: where the motion pauses) or 'every:N'")
     p.add_argument("--train", help="one labelled file: label 1 = successes (positives), 0 = failures (negatives)")
     p.add_argument("--positives", help="successful training demos (instead of --train)")
     p.add_argument("--negatives", help="failed training demos, or 'reversed' for the reversed positives")
