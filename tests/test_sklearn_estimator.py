@@ -8,15 +8,13 @@ import jax
 import numpy as np
 import pytest
 
-pytest.importorskip("sklearn")
+from sklearn.base import clone
+from sklearn.exceptions import NotFittedError
+from sklearn.model_selection import GridSearchCV, GroupKFold, cross_val_score
+from sklearn.utils import _safe_indexing
 
-from sklearn.base import clone  # noqa: E402
-from sklearn.exceptions import NotFittedError  # noqa: E402
-from sklearn.model_selection import GridSearchCV, GroupKFold, cross_val_score  # noqa: E402
-from sklearn.utils import _safe_indexing  # noqa: E402
-
-import cflow_jax as cj  # noqa: E402
-from cflow_jax.sklearn import SkillMonitor, as_demos_with_ids  # noqa: E402
+import cflow_jax as cj
+from cflow_jax.sklearn import SkillMonitor, as_demos_with_ids
 
 
 @pytest.fixture(scope="module")
@@ -96,8 +94,6 @@ def test_groups_reach_fit_when_routed(data):
             seen.append(None if groups is None else np.asarray(groups))
             return super().fit(X, y, groups=groups)
 
-    if tuple(int(v) for v in sklearn.__version__.split(".")[:2]) < (1, 4):
-        pytest.skip("cross_val_score(params=...) is scikit-learn 1.4's")
     with sklearn.config_context(enable_metadata_routing=True):
         est = Recording(num_states=2).set_fit_request(groups=True)
         scores = cross_val_score(est, X, y, cv=GroupKFold(2), params={"groups": ids}, error_score="raise")

@@ -150,8 +150,9 @@ def build_parser() -> argparse.ArgumentParser:
         description=_wrapped(
             "Fits a success / failure monitor on the model's features of training successes and failures, "
             "cross-fitted by default: each training demonstration (its group column, else its demo_id) is scored by a "
-            "model refitted without it, with the key the model was fitted with. Then classifies the test demos, "
-            "printing every feature the verdict is made on, and, if they are labelled, the macro-F1."),
+            "model refitted without it, with the key the model was fitted with. Then classifies the test demos "
+            "(p_success, margin, p_value; --verbose adds every feature the verdict is made on) and, if they are labelled, "
+            "prints the macro-F1."),
     )
     p.add_argument("--model", help="checkpoint of the goal model (cflow-jax fit)")
     p.add_argument("--monitor", help="with --stream: a saved monitor (cflow-jax monitor --save)")
