@@ -16,7 +16,7 @@ how much data there is, so it is chosen from the data:
    rounding, for every start that draws nothing over the batch: ``fold_members_are_fits``);
 3. a level's score is the held-out log-likelihood per keyframe, summed over every held-out
    sequence of every fold; the search stops once ``capacity_patience`` levels have been
-   *clearly* worse than the best before them: below it by more than ``STOP_Z`` standard
+   *clearly* worse than the best before them: below it by more than ``capacity_stop.STOP_Z`` standard
    errors of the paired per-sequence difference (levels run from the Gaussian end to the
    sharpest flow, so one that overfits is followed by ones that overfit more, and is far
    below; a level within the noise of the best is no evidence of that, and the search goes
@@ -54,10 +54,9 @@ from cflow_jax.data.validation import key_data
 from cflow_jax.em.loop import em_continue, em_init, em_result, fit_standardizer, initial_model, standardized
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.emissions.flow_capacity import LEVEL_FIELDS, capacity_from_level, describe_level, level_config
+from cflow_jax.fitting.capacity_stop import clearly_worse, held_out_per_sequence
 from cflow_jax.model.hmm import HMM, emission_log_likes
 
-STOP_Z = 2.0
-"""A level stops the search when it is this many standard errors below the best (``clearly_worse``)."""
 
 Array = jax.Array
 
@@ -244,26 +243,6 @@ def fold_member(host: Demos, train: np.ndarray, level, dtype) -> tuple:
     host: the demos as numpy arrays (no device op per fold)."""
     shift, scale = fit_standardizer(host[np.flatnonzero(train)])
     return np.asarray(train, dtype), np.asarray(level, dtype), shift, scale
-
-
-def held_out_per_sequence(members: list, folds: np.ndarray) -> np.ndarray:
-    """(R,) float64: every sequence's log p(x) under the model of the fold that held it out
-    (members: [(fold model, (R,) log p(x))] in fold order)."""
-    out = np.empty(len(folds))
-    for f, (_, ll) in enumerate(members):
-        out[folds == f] = np.asarray(ll, np.float64)[folds == f]
-    return out
-
-
-def clearly_worse(level: np.ndarray, best: np.ndarray, z: float = STOP_Z) -> bool:
-    """Whether a level's held-out log-likelihoods (R,) are below the best level's (R,) by more
-    than ``z`` standard errors of their summed paired difference (a dip within the noise of
-    the sequences is not a reason to stop; a level that overfits is far below)."""
-    diff = best - level
-    if not np.all(np.isfinite(diff)):
-        return True
-    spread = np.std(diff, ddof=1) * np.sqrt(len(diff)) if len(diff) > 1 else 0.0
-    return float(diff.sum()) > z * spread
 
 
 def _held_out_curve(base: HMMConfig, key, state_mask, host: Demos, folds: np.ndarray, levels, shared: dict, strategy: str, patience: int,
