@@ -33,6 +33,11 @@ def parse_keyframe(line: str, dim: int) -> list[float]:
     return values
 
 
+def verdict_record(step) -> dict:
+    """The JSON fields of one keyframe's verdict (``MonitorStream.step``'s output), rounded."""
+    return {"p_success": round(step.p_success, 6), "alarm": step.alarm, "belief": [round(float(b), 6) for b in step.belief]}
+
+
 def run_stream(monitor, lines=None, out=None) -> int:
     """Streams ``lines`` (default stdin) through ``monitor.stream()``, writing JSON lines to ``out``."""
     lines = sys.stdin if lines is None else lines
@@ -49,7 +54,7 @@ def run_stream(monitor, lines=None, out=None) -> int:
         record = {"execution": execution, "keyframe": stream.keyframe}
         try:
             step = stream.step(parse_keyframe(line, dim))
-            record.update(p_success=round(step.p_success, 6), alarm=step.alarm, belief=[round(float(b), 6) for b in step.belief])
+            record.update(verdict_record(step))
         except ValueError as e:
             record["error"] = str(e)
         out.write(json.dumps(record) + "\n")
@@ -80,8 +85,7 @@ def run_bag_replay(monitor, path: str, topic: str, fields=None, keyframes: str =
 
     def judge(keyframe, time):
         step = stream.step(keyframe)
-        record = {"execution": 0, "keyframe": step.keyframe, "time": round(time, 6), "p_success": round(step.p_success, 6),
-                  "alarm": step.alarm, "belief": [round(float(b), 6) for b in step.belief]}
+        record = {"execution": 0, "keyframe": step.keyframe, "time": round(time, 6), **verdict_record(step)}
         out.write(json.dumps(record) + "\n")
         out.flush()
 
