@@ -38,10 +38,10 @@ _NAMES = {
     "CFlowHMMConfig": "cflow_jax.emissions.flow",
     "GenHMMConfig": "cflow_jax.emissions.genhmm",
     "fit": "cflow_jax.fitting.training",
-    "SweepResult": "cflow_jax.fitting.sweep_result",
+    "SweepResult": "cflow_jax.results.sweep_result",
     "sweep": "cflow_jax.fitting.sweep",
-    "load": "cflow_jax.storage.checkpoint",
-    "save": "cflow_jax.storage.checkpoint",
+    "load": "cflow_jax.save_load",
+    "save": "cflow_jax.save_load",
     "HMM": "cflow_jax.model.hmm",
     "FitInfo": "cflow_jax.model.hmm",
     "filtered_posteriors": "cflow_jax.model.hmm",
@@ -59,7 +59,7 @@ _NAMES = {
     "monitor_online": "cflow_jax.monitor.online",
     "KFreeMonitor": "cflow_jax.monitor.kfree",
     "fit_kfree_monitor": "cflow_jax.monitor.kfree",
-    "CapacitySelection": "cflow_jax.fitting.capacity",
+    "CapacitySelection": "cflow_jax.results.capacity_selection",
     "fine_tune": "cflow_jax.transfer.target_model",
     "state_traversal_transfer": "cflow_jax.transfer.target_model",
     "emission_parameters": "cflow_jax.model.parameters",
@@ -93,7 +93,7 @@ def __dir__():
 if TYPE_CHECKING:  # for static analysis and editors; at run time the names load lazily
     from cflow_jax import datasets, metrics
     from cflow_jax.data.validation import FewDemonstrationsWarning, FitError, MoreStatesThanKeyframesWarning
-    from cflow_jax.storage.checkpoint import load, save
+    from cflow_jax.save_load import load, save
     from cflow_jax.data.demos import Demos
     from cflow_jax.data.io import load_csv, load_labelled, load_npz, save_csv, save_npz
     from cflow_jax.data.keyframes import OnlineKeyframes, keyframe_demos, keyframes
@@ -119,11 +119,11 @@ if TYPE_CHECKING:  # for static analysis and editors; at run time the names load
         terminal_probability,
         viterbi,
     )
-    from cflow_jax.fitting.capacity import CapacitySelection
+    from cflow_jax.results.capacity_selection import CapacitySelection
     from cflow_jax.monitor.kfree import KFreeMonitor, fit_kfree_monitor
     from cflow_jax.monitor.fit import Monitor, fit_monitor, monitor_features
     from cflow_jax.monitor.online import monitor_online
     from cflow_jax.model.parameters import emission_parameters
     from cflow_jax.fitting.sweep import sweep
-    from cflow_jax.fitting.sweep_result import SweepResult
+    from cflow_jax.results.sweep_result import SweepResult
     from cflow_jax.transfer.target_model import fine_tune, state_traversal_transfer

@@ -13,7 +13,6 @@ import pytest
 
 import cflow_jax as cj
 from cflow_jax import emissions
-from cflow_jax.storage import checkpoint
 from cflow_jax.storage import io as checkpoint_io
 
 SMALL = {"num_layers": 2, "hidden_width": 8, "hidden_layers": 1, "m_step_steps": 2, "num_components": 2}
@@ -70,8 +69,8 @@ def test_round_trip_for_every_registered_kind(config_cls, seqs, tmp_path):
     cj.save(model.replace(info=None), tmp_path / "bare")
     assert cj.load(tmp_path / "bare").info is None
     state = em_init(model, z, jax.random.PRNGKey(2))
-    checkpoint.save_fit_state(state, tmp_path / "state", "fingerprint")
-    assert_same_tree(checkpoint.load_fit_state(tmp_path / "state", cfg, "fingerprint"), state)
+    checkpoint_io.save_fit_state(state, tmp_path / "state", "fingerprint")
+    assert_same_tree(checkpoint_io.load_fit_state(tmp_path / "state", cfg, "fingerprint"), state)
 
 
 def test_fitted_model_round_trip(gaussian_model, seqs, tmp_path):
@@ -245,29 +244,29 @@ def test_clear_errors_for_missing_foreign_and_corrupt_directories(gaussian_model
         return path
 
     path = fresh("bad_json")
-    (path / checkpoint.META_FILE).write_text("{not json")
+    (path / checkpoint_io.META_FILE).write_text("{not json")
     with pytest.raises(ValueError, match="corrupt"):
         cj.load(path)
     path = fresh("other_format")
-    (path / checkpoint.META_FILE).write_text(json.dumps({"format": "something-else"}))
+    (path / checkpoint_io.META_FILE).write_text(json.dumps({"format": "something-else"}))
     with pytest.raises(ValueError, match="not a cflow_jax checkpoint"):
         cj.load(path)
     path = fresh("future")
-    meta = json.loads((path / checkpoint.META_FILE).read_text())
-    (path / checkpoint.META_FILE).write_text(json.dumps({**meta, "version": checkpoint.VERSION + 1}))
+    meta = json.loads((path / checkpoint_io.META_FILE).read_text())
+    (path / checkpoint_io.META_FILE).write_text(json.dumps({**meta, "version": checkpoint_io.VERSION + 1}))
     with pytest.raises(ValueError, match="upgrade"):
         cj.load(path)
     path = fresh("unknown_kind")
     meta["config"]["class"] = "NoSuchHMMConfig"
-    (path / checkpoint.META_FILE).write_text(json.dumps(meta))
+    (path / checkpoint_io.META_FILE).write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="not a registered emission family"):
         cj.load(path)
     path = fresh("no_arrays")
-    shutil.rmtree(path / checkpoint.ARRAYS_DIR)
+    shutil.rmtree(path / checkpoint_io.ARRAYS_DIR)
     with pytest.raises(ValueError, match="truncated"):
         cj.load(path)
     path = fresh("truncated_arrays")
-    for root, _, files in os.walk(path / checkpoint.ARRAYS_DIR):
+    for root, _, files in os.walk(path / checkpoint_io.ARRAYS_DIR):
         for name in files:
             with open(os.path.join(root, name), "r+b") as f:
                 f.truncate(max(0, os.path.getsize(os.path.join(root, name)) // 3))
@@ -291,7 +290,7 @@ def test_a_truncated_checkpoint_fails_with_one_clear_error_and_no_stray_tracebac
     model = initial_model(cj.CFlowHMMConfig(num_states=5), jax.random.PRNGKey(0), z, demos.lengths, shift, scale)
     cj.save(model, tmp_path / "sound")
     shutil.copytree(tmp_path / "sound", tmp_path / "cut")
-    data = [os.path.join(root, n) for root, _, names in os.walk(tmp_path / "cut" / checkpoint.ARRAYS_DIR) for n in names
+    data = [os.path.join(root, n) for root, _, names in os.walk(tmp_path / "cut" / checkpoint_io.ARRAYS_DIR) for n in names
             if os.path.basename(root) == "d" and "process" in root]
     assert data
     for name in data:  # the arrays' data files lose their last tenth

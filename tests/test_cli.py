@@ -163,7 +163,7 @@ def test_model_choices_are_checked_by_argparse_and_match_the_experiments(demo_fi
     assert cli.NEAR_MISS_FAMILIES == cj.datasets.NEAR_MISS_FAMILIES
     assert cli.FEATURE_SETS == tuple(cj.monitor.FEATURE_SETS)
     from cflow_jax.cli import files as _cli_files
-    from cflow_jax.storage import checkpoint
+    from cflow_jax.storage import io as checkpoint
 
     assert _cli_files.CHECKPOINT_META_FILE == checkpoint.META_FILE
     with pytest.raises(SystemExit) as err:

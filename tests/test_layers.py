@@ -2,13 +2,15 @@
 
 Layers, from the bottom up (docs/architecture.md), each one or more packages:
   0 data/ (with validation), _utils/, metrics; 1 inference/, emissions/; 2 model/ (hmm,
-  parameters); 3 em/ (steps, start, loop); 4 what builds on EM: fitting/ (cj.fit, capacity,
-  sweeps, the flow's Gaussian start), storage/, monitor/, transfer/; 5 experiments/, plots/,
-  cli/, sklearn, datasets.
+  parameters); 3 em/ (steps, start, loop); 4 what builds on EM, itself in folders stacked
+  bottom up: results/ (what fits return and checkpoints store), storage/ (checkpoints),
+  fitting/ (cj.fit, capacity, sweeps, the flow's Gaussian start), then monitor/ and
+  transfer/; 5 experiments/, plots/, cli/, sklearn, datasets, save_load (cj.save / cj.load).
 A module imports only its own layer and the layers below it, at module level and inside
 functions alike, and the imports of the whole package (lazy ones included) form no
-cycle, so within a layer too every import points downward. Exempt: the top-level
-package's lazy public-name loader (``cflow_jax/__init__.py``) and the CLI (``cli/__init__.py``).
+cycle, so within a layer too every import points downward. Within layer 4 a folder
+imports only the folders below it in ``LAYER_4_FOLDERS``. Exempt: the top-level package's
+lazy public-name loader (``cflow_jax/__init__.py``) and the CLI (``cli/__init__.py``).
 """
 
 import ast
@@ -21,9 +23,12 @@ LAYERS = (
     ("cflow_jax.inference", "cflow_jax.emissions"),
     ("cflow_jax.model",),
     ("cflow_jax.em",),
-    ("cflow_jax.fitting", "cflow_jax.storage", "cflow_jax.monitor", "cflow_jax.transfer"),
-    ("cflow_jax.experiments", "cflow_jax.plots", "cflow_jax.cli", "cflow_jax.sklearn", "cflow_jax.datasets", "cflow_jax"),
+    ("cflow_jax.results", "cflow_jax.storage", "cflow_jax.fitting", "cflow_jax.monitor", "cflow_jax.transfer"),
+    ("cflow_jax.experiments", "cflow_jax.plots", "cflow_jax.cli", "cflow_jax.sklearn", "cflow_jax.datasets",
+     "cflow_jax.save_load", "cflow_jax"),
 )
+# layer 4's folders from the bottom up (one tuple: folders that may not import each other)
+LAYER_4_FOLDERS = (("cflow_jax.results",), ("cflow_jax.storage",), ("cflow_jax.fitting",), ("cflow_jax.monitor", "cflow_jax.transfer"))
 EXEMPT = ("cflow_jax", "cflow_jax.cli")
 
 
@@ -106,6 +111,30 @@ def test_no_import_points_up_a_layer_even_inside_functions():
             target = _real(name, imports)
             if target and target != module and _layer(target) > _layer(module):
                 bad.append(f"{module} imports {target} ({'module level' if top else 'inside a function'})")
+    assert not bad, bad
+
+
+def _folder_rank(module: str):
+    for rank, folders in enumerate(LAYER_4_FOLDERS):
+        if any(module == f or module.startswith(f + ".") for f in folders):
+            return rank, next(f for f in folders if module == f or module.startswith(f + "."))
+    return None
+
+
+def test_layer_4_folders_import_only_folders_below_them():
+    """results/ < storage/ < fitting/ < monitor/, transfer/: no folder of layer 4 imports a folder
+    beside or above it (the cj.save / cj.load dispatcher is in save_load, layer 5)."""
+    imports = _imports()
+    bad = []
+    for module, found in imports.items():
+        mine = _folder_rank(module)
+        if mine is None:
+            continue
+        for name, _ in found:
+            target = _real(name, imports)
+            theirs = _folder_rank(target) if target else None
+            if theirs is not None and theirs[1] != mine[1] and theirs[0] >= mine[0]:
+                bad.append(f"{module} imports {target}")
     assert not bad, bad
 
 

@@ -14,7 +14,7 @@ import pytest
 import cflow_jax as cj
 from cflow_jax import emissions
 from cflow_jax.em import em_continue
-from cflow_jax.fitting.sweep_result import pad_states, select_states
+from cflow_jax.results.sweep_result import pad_states, select_states
 
 
 def ramp_sequences(rng, count=12, dim=3):

@@ -43,7 +43,7 @@ from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.emissions.gaussian import GaussianHMMConfig
 from cflow_jax.fitting import capacity
 from cflow_jax.fitting.sweep_program import compiled, mean_log_likelihood_jit, put, to_host
-from cflow_jax.fitting.sweep_result import SweepResult, pad_states, select_states  # noqa: F401 (re-exported)
+from cflow_jax.results.sweep_result import SweepResult, pad_states, select_states  # noqa: F401 (re-exported)
 
 __all__ = ["SweepResult", "sweep", "select_states"]
 

@@ -29,7 +29,8 @@ from cflow_jax.data.validation import (
     warn_states_beyond_keyframes,
 )
 from cflow_jax.emissions.base import HMMConfig
-from cflow_jax.fitting.capacity import data_fingerprint, fit_auto_capacity
+from cflow_jax.fitting.capacity import fit_auto_capacity
+from cflow_jax.results.capacity_selection import data_fingerprint
 from cflow_jax.model.hmm import HMM
 from cflow_jax.storage import io as checkpoint_io
 

@@ -34,7 +34,7 @@ class FitInfo:
     trace: (max_iters,) mean per-demo forward log-likelihood of the training demos at each
         iteration (in the data's units), NaN after the last iteration.
     converged: () bool, True if the fit stopped on the convergence criterion, False if on the cap.
-    capacity: how ``capacity="auto"`` chose the flow's capacity (``fitting.capacity.CapacitySelection``), or None.
+    capacity: how ``capacity="auto"`` chose the flow's capacity (``results.capacity_selection.CapacitySelection``), or None.
     key: the key ``cj.fit`` was given, as PRNGKey data ((2,) uint32 for an int seed), or None;
         a monitor's cross-fitting refits with it (``cj.fit_monitor``'s default key).
     """

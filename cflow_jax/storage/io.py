@@ -13,7 +13,7 @@ intact (a crash between the two renames of an overwrite leaves it as ``.NAME.old
 ``path``). A killed save leaves its temporary ``.NAME.tmp-PID-*`` directory behind; the next
 save of ``path`` removes those whose process is gone.
 
-A model's capacity-search fold models (``fitting.capacity.FoldFits``) are not stored: they only spare
+A model's capacity-search fold models (``results.capacity_selection.FoldFits``) are not stored: they only spare
 a cross-fitted monitor its refits, and a loaded model's monitor refits them. A checkpoint keeps
 the float dtype it was saved in; loading a float64 checkpoint while
 ``jax_enable_x64`` is off warns that its arrays are rounded to float32.
@@ -36,7 +36,7 @@ import numpy as np
 from cflow_jax._utils.atomic_dir import atomic_directory
 from cflow_jax._utils.host_arrays import to_device
 from cflow_jax.emissions.base import HMMConfig
-from cflow_jax.fitting.capacity import without_fold_fits
+from cflow_jax.results.capacity_selection import without_fold_fits
 from cflow_jax.model.hmm import HMM
 from cflow_jax.storage.codec import ARRAYS_DIR, FORMAT, META_FILE, VERSION, flatten
 from cflow_jax.storage.templates import describe, template

@@ -13,8 +13,8 @@ import numpy as np
 
 from cflow_jax.em.loop import EMState, em_init, initial_model
 from cflow_jax.emissions.base import HMMConfig
-from cflow_jax.fitting.capacity import CapacitySelection
-from cflow_jax.fitting.sweep_result import SweepResult
+from cflow_jax.results.capacity_selection import CapacitySelection
+from cflow_jax.results.sweep_result import SweepResult
 from cflow_jax.model.hmm import HMM, FitInfo
 from cflow_jax.storage.codec import config_from_json, config_to_json
 

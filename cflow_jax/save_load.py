@@ -5,7 +5,8 @@ configs and leaves; ``storage.templates``: the pytree a config rebuilds). ``load
 nothing from the caller: it looks the config class up among the registered emission
 families, rebuilds the config and an abstract model of it, and puts the stored leaves into
 that structure. A monitor is a directory of model checkpoints and its rule
-(``monitor.checkpoint``).
+(``monitor.checkpoint``). This dispatcher sits above both (layer 5), so ``storage/`` imports
+nothing of ``monitor/`` or ``fitting/``.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ from pathlib import Path
 
 from cflow_jax.monitor import checkpoint as monitor_checkpoint
 from cflow_jax.storage import io as checkpoint_io
-from cflow_jax.storage.codec import ARRAYS_DIR, FORMAT, META_FILE, VERSION  # noqa: F401 (re-exported)
-from cflow_jax.storage.io import exists, load_fit_state, save_fit_state  # noqa: F401 (re-exported)
+from cflow_jax.storage.codec import FORMAT, VERSION
+from cflow_jax.storage.io import exists
 
 __all__ = ["save", "load", "exists", "FORMAT", "VERSION"]
 
