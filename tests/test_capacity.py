@@ -328,3 +328,50 @@ def test_progress_shows_the_levels_and_the_folds_and_changes_nothing(rng, capsys
     gauss = cj.fit(cj.GaussianHMMConfig(num_states=3), seqs)
     mon = cj.fit_monitor(gauss, seqs, seqs.reversed(), feature_set="thesis", progress=True)
     assert "cross-fit folds" in capsys.readouterr().err and mon.info.num_refits == 3
+
+
+def test_a_level_clearly_worse_on_its_first_folds_is_raced_out_alike_by_both_strategies(rng, monkeypatch, tmp_path):
+    demos = cj.Demos.from_sequences(shapes_hmm(rng, 15))  # 15 demonstrations: 5 folds, the first 2 hold out 6
+    levels = ((0.0, 0.0, 1.0, 1e-2), (1.0, 0.2, 1.0, 1e-2))
+    cfg = cj.CFlowHMMConfig(num_states=3, capacity_levels=levels, **AUTO)
+    members = []
+    real = capacity.fit_members
+
+    def overfitting_level_1(base, key, mask, ms, *args, **kwargs):
+        # every fit is real; level 1's held-out log-likelihoods are then lowered by 50 nats, so
+        # that it is clearly worse than the Gaussian end on any demonstrations
+        members.append(len(ms))
+        out = real(base, key, mask, ms, *args, **kwargs)
+        return [(m, ll - 50.0 * float(np.asarray(member[1])[0])) for (m, ll), member in zip(out, ms)]
+
+    monkeypatch.setattr(capacity, "fit_members", overfitting_level_1)
+    loop = capacity.fit_auto_capacity(cfg, demos, jax.random.PRNGKey(0), strategy="loop")
+    sel = loop.info.capacity
+    # level 1 fitted on folds 0 and 1 (beside level 0's all-demos refit), then stopped
+    assert capacity.RACE_MIN_DEMOS <= 6 and members == [5, capacity.RACE_FOLDS + 1], members
+    assert int(sel.chosen) == 0 and np.isnan(np.asarray(sel.held_out)[1])
+    (level, folds_fitted, partial), = sel.raced
+    assert (level, folds_fitted) == (1, capacity.RACE_FOLDS) and partial < float(np.asarray(sel.held_out)[0])
+    assert "level 1 clearly worse on its first 2 folds" in sel.describe()
+    # the same test on every fold fitted at once (vmap) decides alike
+    full = capacity.fit_auto_capacity(cfg, demos, jax.random.PRNGKey(0), strategy="vmap").info.capacity
+    assert full.raced[0][:2] == sel.raced[0][:2] and int(full.chosen) == 0
+    np.testing.assert_allclose(full.raced[0][2], partial, rtol=1e-3)
+    cj.save(loop, tmp_path / "m")  # a checkpoint keeps which level was raced out
+    assert cj.load(tmp_path / "m").info.capacity.raced == sel.raced
+    # with the demos grouped in threes the first two folds hold out 2 demonstrations: no race
+    members.clear()
+    grouped = capacity.fit_auto_capacity(cfg, demos, jax.random.PRNGKey(0), groups=np.arange(15) // 3, strategy="loop").info.capacity
+    assert grouped.raced == () and np.all(np.isfinite(np.asarray(grouped.held_out))) and members == [5, 6]
+
+
+def test_a_race_compares_whole_demonstrations_and_needs_enough_of_them():
+    folds = np.repeat(np.arange(5), 4)  # 20 sequences, 4 per fold
+    best = np.zeros(20)
+    worse = best - 1.0
+    worse[folds >= 2] = np.nan  # fitted on folds 0 and 1 only
+    assert capacity.raced_out(worse, best, folds, np.arange(20), 2)  # 8 demonstrations, each far below
+    assert not capacity.raced_out(worse, best, folds, np.arange(20) // 4, 2)  # 2 demonstrations: too few to tell
+    noisy = best + np.where(np.arange(20) % 2 == 0, 1.0, -1.2)  # below in sum, within the noise
+    noisy[folds >= 2] = np.nan
+    assert not capacity.raced_out(noisy, best, folds, np.arange(20), 2)

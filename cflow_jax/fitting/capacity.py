@@ -51,7 +51,7 @@ from cflow_jax.data.demos import Demos, length_mask
 from cflow_jax.em.loop import em_continue, em_init, em_result, fit_standardizer, initial_model, standardized
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.emissions.flow_capacity import LEVEL_FIELDS, capacity_from_level, describe_level, level_config
-from cflow_jax.fitting.capacity_stop import clearly_worse, held_out_per_sequence
+from cflow_jax.fitting.capacity_stop import RACE_FOLDS, RACE_MIN_DEMOS, clearly_worse, held_out_per_sequence, raced_out
 from cflow_jax.model.hmm import HMM, emission_log_likes
 from cflow_jax.results.capacity_selection import (  # noqa: F401 (re-exported: the search's record)
     CapacitySelection, FoldFits, data_fingerprint, fold_fit_key, without_fold_fits,
@@ -61,7 +61,7 @@ from cflow_jax.results.capacity_selection import (  # noqa: F401 (re-exported: t
 Array = jax.Array
 
 __all__ = [
-    "CapacitySelection", "FoldFits", "data_fingerprint", "demo_folds", "fit_auto_capacity", "fit_members", "fold_fit_key",
+    "CapacitySelection", "FoldFits", "data_fingerprint", "demo_folds", "demo_index", "fit_auto_capacity", "fit_members", "fold_fit_key",
     "fold_member", "fold_members_are_fits", "member_config", "search", "without_fold_fits",
 ]
 
@@ -84,19 +84,22 @@ def searched_levels(config: HMMConfig) -> tuple:
     return levels
 
 
+def demo_index(num_sequences: int, groups) -> np.ndarray:
+    """(R,) int index of every sequence's demonstration (0..#demos-1, by sorted id); groups None:
+    every sequence is its own demonstration."""
+    if groups is None:
+        return np.arange(num_sequences, dtype=np.int64)
+    ids = np.asarray(groups)
+    if ids.shape != (num_sequences,):
+        raise ValueError(f"groups must give one demonstration id per sequence, shape ({num_sequences},); got shape {ids.shape}")
+    return np.unique(ids, return_inverse=True)[1].astype(np.int64).reshape(num_sequences)
+
+
 def demo_folds(num_sequences: int, groups, max_folds: int) -> np.ndarray:
     """(R,) fold index of every sequence: distinct demo ids dealt round robin (sorted) into
     min(#ids, max_folds) folds. groups None: every sequence is its own demonstration."""
-    if groups is None:
-        ids = np.arange(num_sequences)
-    else:
-        ids = np.asarray(groups)
-        if ids.shape != (num_sequences,):
-            raise ValueError(
-                f"groups must give one demonstration id per sequence, shape ({num_sequences},); got shape {ids.shape}"
-            )
-    unique, inverse = np.unique(ids, return_inverse=True)
-    return (inverse % min(len(unique), max_folds)).astype(np.int64)
+    index = demo_index(num_sequences, groups)
+    return (index % min(int(index.max()) + 1, max_folds)).astype(np.int64)
 
 
 def _member(config: HMMConfig, key, state_mask, weights, level, shift, scale, shared):
@@ -168,58 +171,85 @@ def fold_member(host: Demos, train: np.ndarray, level, dtype) -> tuple:
 
 
 def _held_out_curve(base: HMMConfig, key, state_mask, host: Demos, folds: np.ndarray, levels, shared: dict, strategy: str, patience: int,
-                    progress: bool = False):
+                    progress: bool = False, race: bool = True, demo_of: np.ndarray | None = None):
     """The levels fitted in order on every fold until ``patience`` levels have been clearly
     worse than the best before them (``clearly_worse``; a level within the noise of the best
-    neither wins nor counts). Returns (scores (L,), NaN where not fitted; {level: [(fold model, (R,)
-    log p(x))]}; {level: (all-demos model, (R,) log p(x))} of the levels already refitted).
+    neither wins nor counts). Returns (scores (L,), NaN where not fitted on every fold; {level:
+    [(fold model, (R,) log p(x))]}; {level: (all-demos model, (R,) log p(x))} of the levels
+    already refitted; {level: (folds fitted, held out per keyframe on them)} of the levels
+    raced out).
 
-    Beside a level's folds the best level so far is fitted on all demos: it is the model the
-    search returns when this level does not beat it (the usual last level), so that fit runs
+    After the first level, a level's first ``RACE_FOLDS`` folds are fitted first; when it is
+    already clearly worse than the best on the demonstrations they hold out (``raced_out``;
+    demo_of: (R,) demonstration index of each sequence, default each its own) its other folds
+    are not fitted and it counts as clearly worse. With strategy "vmap" every fold is
+    fitted at once and the same test decides, so both strategies choose alike.
+    Beside a level's first folds the best level so far is fitted on all demos: it is the model
+    the search returns when this level does not beat it (the usual last level), so that fit runs
     while a core would wait for the slowest fold instead of after them. progress: a bar over
-    the levels, each with its held-out score.
+    the levels, each with its held-out score; race=False: every level on every fold (a study of
+    the full curve).
     """
     dtype = shared["x"].dtype
     num_folds = len(np.unique(folds))
     total_length = np.asarray(host.lengths).sum()
+    lengths = np.asarray(host.lengths)
+    demo_of = np.arange(len(folds)) if demo_of is None else np.asarray(demo_of)
     scores = np.full(len(levels), np.nan)
-    fitted, refits, held_out = {}, {}, {}
+    fitted, refits, held_out, raced = {}, {}, {}, {}
     best, stale, best_level = -np.inf, 0, None
     with steps(len(levels), progress, desc=f"capacity search, {num_folds} folds per level") as bar:
         for i, level in enumerate(levels):
-            members = [fold_member(host, folds != f, level, dtype) for f in range(num_folds)]
+            racing = (race and best_level is not None and num_folds > RACE_FOLDS
+                      and len(np.unique(demo_of[folds < RACE_FOLDS])) >= RACE_MIN_DEMOS)
+            rounds = [range(RACE_FOLDS), range(RACE_FOLDS, num_folds)] if racing and strategy == "loop" else [range(num_folds)]
             leader = int(np.nanargmax(scores)) if np.isfinite(best) else None
             spare = leader is not None and leader not in refits
-            if spare:
-                members.append(fold_member(host, np.ones(len(folds), bool), levels[leader], dtype))
-            out = fit_members(base, key, state_mask, members, shared, strategy, compiled=i > 0)
-            if spare:
-                refits[leader] = out.pop()
+            out = []
+            for r, fold_ids in enumerate(rounds):
+                members = [fold_member(host, folds != f, level, dtype) for f in fold_ids]
+                if spare and r == 0:
+                    members.append(fold_member(host, np.ones(len(folds), bool), levels[leader], dtype))
+                done = fit_members(base, key, state_mask, members, shared, strategy, compiled=i > 0)
+                if spare and r == 0:
+                    refits[leader] = done.pop()
+                out += done
+                first = held_out_per_sequence(out[:RACE_FOLDS], folds) if racing and r == 0 else None
+                if first is not None and raced_out(first, held_out[best_level], folds, demo_of, RACE_FOLDS):
+                    seen = folds < RACE_FOLDS
+                    raced[i] = (RACE_FOLDS, float(first[seen].sum() / lengths[seen].sum()))
+                    break
             fitted[i] = out
-            held_out[i] = held_out_per_sequence(out, folds)
-            held = held_out[i].sum()
-            scores[i] = held / total_length if np.isfinite(held) else -np.inf
-            if scores[i] > best:
-                stale, best, best_level = 0, scores[i], i
-            elif clearly_worse(held_out[i], held_out[best_level]):
+            if i in raced:
                 stale += 1
+                described = f"clearly worse on its first {RACE_FOLDS} folds ({raced[i][1]:.3f} nats per keyframe); not fitted on the others"
+            else:
+                held_out[i] = held_out_per_sequence(out, folds)
+                held = held_out[i].sum()
+                scores[i] = held / total_length if np.isfinite(held) else -np.inf
+                if scores[i] > best:
+                    stale, best, best_level = 0, scores[i], i
+                elif clearly_worse(held_out[i], held_out[best_level]):
+                    stale += 1
+                described = f"held out {scores[i]:.3f} nats per keyframe"
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix_str(f"level {i} ({describe_level(level)}): held out {scores[i]:.3f} nats per keyframe")
+                bar.set_postfix_str(f"level {i} ({describe_level(level)}): {described}")
             if stale >= patience and np.isfinite(best):
                 break
-    return scores, fitted, refits
+    return scores, fitted, refits, raced
 
 
 def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, strategy: str | None = None, shared: dict | None = None,
-           keep_fold_fits: bool = True, progress: bool = False):
+           keep_fold_fits: bool = True, progress: bool = False, demo_of: np.ndarray | None = None):
     """Held-out scores of the levels (in order, until ``capacity_patience`` levels in a row do
     not improve), then the all-demos fit of the best.
 
     config: a flow config (capacity="auto"); demos: the training Demos; state_mask: (K,) bool;
     folds: (R,) ``demo_folds``; shared: ``shared_data(demos)`` if already built; keep_fold_fits:
     keep the chosen level's fold models in info.capacity.fold_fits (False: a caller that drops
-    them anyway, e.g. a sweep member, skips their keys); progress: a bar over the levels. Returns (model
+    them anyway, e.g. a sweep member, skips their keys); progress: a bar over the levels; demo_of:
+    (R,) ``demo_index`` of each sequence (default: each its own demonstration). Returns (model
     with capacity="fixed" at the chosen level and info.capacity set, its per-sequence training
     log-likelihoods (R,) in data units).
     """
@@ -232,7 +262,7 @@ def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, 
     dtype = shared["x"].dtype
     num_folds = int(folds.max()) + 1
     state_mask = jnp.asarray(state_mask)
-    fold_models, refits = None, {}
+    fold_models, refits, raced = None, {}, {}
     if num_folds < 2:
         warnings.warn(
             "capacity='auto' needs at least 2 demonstrations to hold one out; fitting the config's own "
@@ -244,8 +274,8 @@ def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, 
         scores, chosen = np.full(1, np.nan), 0
     else:
         levels = searched_levels(config)
-        scores, fitted, refits = _held_out_curve(base, key, state_mask, host, folds, levels, shared, strategy, config.capacity_patience,
-                                                 progress)
+        scores, fitted, refits, raced = _held_out_curve(base, key, state_mask, host, folds, levels, shared, strategy,
+                                                        config.capacity_patience, progress, demo_of=demo_of)
         chosen = int(np.argmax(np.where(np.isnan(scores), -np.inf, scores)))
         fold_models = [m for m, _ in fitted[chosen]]
     chosen_config = config.replace(capacity="fixed", **level_config(config, levels[chosen]))
@@ -266,6 +296,7 @@ def search(config: HMMConfig, demos: Demos, key, state_mask, folds: np.ndarray, 
         chosen=jnp.asarray(chosen, jnp.int32),
         num_folds=max(num_folds, 1),
         fold_fits=fold_fits,
+        raced=tuple((i, *raced[i]) for i in sorted(raced)),
     )
     return model.replace(config=chosen_config, info=model.info.replace(capacity=selection)), train_ll
 
@@ -278,5 +309,6 @@ def fit_auto_capacity(config: HMMConfig, demos: Demos, key, groups=None, strateg
     (capacity="fixed") and ``info.capacity`` a CapacitySelection.
     """
     folds = demo_folds(len(demos), groups, config.capacity_folds)
-    model, _ = search(config, demos, key, np.ones(config.num_states, bool), folds, strategy, progress=progress)
+    model, _ = search(config, demos, key, np.ones(config.num_states, bool), folds, strategy, progress=progress,
+                      demo_of=demo_index(len(demos), groups))
     return model

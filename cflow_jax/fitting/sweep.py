@@ -225,6 +225,7 @@ def _auto_capacity_sweep(config: HMMConfig, demos: Demos, num_states, seeds, hel
     program is compiled once)."""
     shared = capacity.shared_data(demos)
     folds = capacity.demo_folds(len(demos), groups, config.capacity_folds)
+    demo_of = capacity.demo_index(len(demos), groups)
     if held_out is not None:
         held_out = as_demos(held_out)
         check_feature_dim(demos.num_features, held_out)
@@ -234,7 +235,9 @@ def _auto_capacity_sweep(config: HMMConfig, demos: Demos, num_states, seeds, hel
         out = []
         for seed in seeds:
             model, train_ll = capacity.search(config.replace(num_states=k), demos, jax.random.PRNGKey(int(seed)), np.ones(k, bool), folds,
-                                              shared=shared, keep_fold_fits=False)  # members keep no fold fits
+                                              shared=shared, keep_fold_fits=False, demo_of=demo_of)  # members keep no fold fits
+            # nor which levels were raced out (a static field: members stack only if theirs are alike)
+            model = model.replace(info=model.info.replace(capacity=model.info.capacity.replace(raced=())))
             held = None if held_out is None else mean_log_likelihood_jit(model, held_x, held_out.lengths)
             out.append(jax.device_get((pad_states(model, config.num_states).replace(config=config), jnp.mean(train_ll), held)))
             if bar is not None:

@@ -48,12 +48,16 @@ class CapacitySelection:
 
     levels: (L, 4) the candidate (gate, input_noise, scale_bound, weight_decay).
     held_out: (L,) held-out log-likelihood per keyframe of each level (data units); NaN for
-        the levels the search stopped before.
+        the levels the search stopped before and for those raced out.
     chosen: () int32 index of the chosen level.
     num_folds: the number of folds (demonstration groups) used.
     fold_fits: the chosen level's fold models (``FoldFits``), or None (one demonstration, a
         start that draws over the batch (``fold_members_are_fits``), a sweep member, a loaded
         checkpoint: checkpoints do not store them).
+    raced: ((level, folds fitted, held-out log-likelihood per keyframe on them), ...) of the
+        levels whose first folds already showed them clearly worse than the best, so their other
+        folds were not fitted (``fitting.capacity_stop.raced_out``; checkpoints keep it, sweep
+        members drop it).
     """
 
     levels: Array
@@ -61,6 +65,7 @@ class CapacitySelection:
     chosen: Array
     num_folds: int = struct.field(pytree_node=False, default=0)
     fold_fits: FoldFits | None = None
+    raced: tuple = struct.field(pytree_node=False, default=())
 
     @property
     def gaussian(self) -> bool:
@@ -72,8 +77,9 @@ class CapacitySelection:
         levels, held = np.asarray(self.levels), np.asarray(self.held_out, np.float64)
         chosen = int(self.chosen)
         scores = ", ".join(f"{i}: {v:.2f}" for i, v in enumerate(held) if np.isfinite(v))
+        raced = "".join(f"; level {i} clearly worse on its first {n} folds ({v:.2f}), its others not fitted" for i, n, v in self.raced)
         return (f"capacity level {chosen} of {len(levels)}, {describe_level(levels[chosen])}; chosen on {self.num_folds} folds "
-                f"of held-out demonstrations (log-likelihood per keyframe by level {scores})")
+                f"of held-out demonstrations (log-likelihood per keyframe by level {scores}{raced})")
 
     def __repr__(self) -> str:
         return f"CapacitySelection({self.describe()})"

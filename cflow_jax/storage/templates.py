@@ -20,15 +20,17 @@ from cflow_jax.storage.codec import config_from_json, config_to_json
 
 
 def _capacity_template(capacity_info, dtype):
-    """The CapacitySelection shapes of a model fitted with capacity="auto" ([levels, folds] in the metadata)."""
+    """The CapacitySelection shapes of a model fitted with capacity="auto" ([levels, folds] in the
+    metadata, then the raced levels as [level, folds fitted, held out] where there were any)."""
     if not capacity_info:
         return None
-    num_levels, num_folds = (int(v) for v in capacity_info)
+    num_levels, num_folds, *raced = capacity_info
     return CapacitySelection(
-        levels=jax.ShapeDtypeStruct((num_levels, 4), dtype),
-        held_out=jax.ShapeDtypeStruct((num_levels,), dtype),
+        levels=jax.ShapeDtypeStruct((int(num_levels), 4), dtype),
+        held_out=jax.ShapeDtypeStruct((int(num_levels),), dtype),
         chosen=jax.ShapeDtypeStruct((), jnp.int32),
-        num_folds=num_folds,
+        num_folds=int(num_folds),
+        raced=tuple((int(i), int(n), float(v)) for i, n, v in (raced[0] if raced else ())),
     )
 
 
@@ -102,6 +104,8 @@ def describe(obj) -> dict:
     selection = getattr(model.info, "capacity", None)
     if selection is not None:
         meta["capacity_info"] = [int(np.shape(selection.held_out)[-1]), int(selection.num_folds)]
+        if selection.raced:
+            meta["capacity_info"].append([[int(i), int(n), float(v)] for i, n, v in selection.raced])
     key = getattr(model.info, "key", None)
     if key is not None and meta["kind"] == "model":
         meta["fit_key"] = list(np.shape(key))
