@@ -147,14 +147,14 @@ def test_the_docs_speak_of_the_library_alone():
         assert not hits, f"{page.relative_to(ROOT)} speaks of issues on lines {hits}"
 
 
-USER_PAGES = ("your_data", "models", "monitoring", "transfer", "sweeps", "cli", "tour", "robot_data")
+HOW_TO_PAGES = ("your_data", "models", "monitoring", "transfer", "sweeps", "cli", "tour", "robot_data")
 USER_PAGE_WORDS = 1200
 
 
 def test_user_pages_say_how_in_at_most_about_1200_words():
     """User pages say what to do and the defaults; measurements live on the evidence pages."""
     long = {}
-    for name in USER_PAGES:
+    for name in HOW_TO_PAGES:
         text = re.sub(r"```.*?```", "", (ROOT / "docs" / f"{name}.md").read_text(), flags=re.S)  # code is not prose
         words = len(text.split())
         if words > USER_PAGE_WORDS:
