@@ -371,7 +371,8 @@ def test_a_race_compares_whole_demonstrations_and_needs_enough_of_them():
     worse = best - 1.0
     worse[folds >= 2] = np.nan  # fitted on folds 0 and 1 only
     assert capacity.raced_out(worse, best, folds, np.arange(20), 2)  # 8 demonstrations, each far below
-    assert not capacity.raced_out(worse, best, folds, np.arange(20) // 4, 2)  # 2 demonstrations: too few to tell
+    assert capacity.can_race(folds, np.arange(20))
+    assert not capacity.can_race(folds, np.arange(20) // 4)  # 2 demonstrations in the first folds: too few to tell
     noisy = best + np.where(np.arange(20) % 2 == 0, 1.0, -1.2)  # below in sum, within the noise
     noisy[folds >= 2] = np.nan
     assert not capacity.raced_out(noisy, best, folds, np.arange(20), 2)

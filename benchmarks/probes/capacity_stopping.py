@@ -44,7 +44,7 @@ def replay(scores, per_sequence, folds, demo_of, worse, race: bool = False) -> t
     first RACE_FOLDS folds (capacity_stop.raced_out), its other folds fitted only if it passes."""
     num_folds = int(folds.max()) + 1
     best, best_level, fold_fits = -np.inf, None, 0
-    racing = num_folds > cap.RACE_FOLDS and len(np.unique(demo_of[folds < cap.RACE_FOLDS])) >= cap.RACE_MIN_DEMOS
+    racing = cap.can_race(folds, demo_of)
     for i, score in enumerate(scores):
         if race and best_level is not None and racing:
             fold_fits += cap.RACE_FOLDS

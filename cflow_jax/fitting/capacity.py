@@ -51,7 +51,7 @@ from cflow_jax.data.demos import Demos, length_mask
 from cflow_jax.em.loop import em_continue, em_init, em_result, fit_standardizer, initial_model, standardized
 from cflow_jax.emissions.base import HMMConfig
 from cflow_jax.emissions.flow_capacity import LEVEL_FIELDS, capacity_from_level, describe_level, level_config
-from cflow_jax.fitting.capacity_stop import RACE_FOLDS, RACE_MIN_DEMOS, clearly_worse, held_out_per_sequence, raced_out
+from cflow_jax.fitting.capacity_stop import RACE_FOLDS, RACE_MIN_DEMOS, can_race, clearly_worse, held_out_per_sequence, raced_out  # noqa: F401 (RACE_MIN_DEMOS re-exported)
 from cflow_jax.model.hmm import HMM, emission_log_likes
 from cflow_jax.results.capacity_selection import (  # noqa: F401 (re-exported: the search's record)
     CapacitySelection, FoldFits, data_fingerprint, fold_fit_key, without_fold_fits,
@@ -195,13 +195,13 @@ def _held_out_curve(base: HMMConfig, key, state_mask, host: Demos, folds: np.nda
     total_length = np.asarray(host.lengths).sum()
     lengths = np.asarray(host.lengths)
     demo_of = np.arange(len(folds)) if demo_of is None else np.asarray(demo_of)
+    race = race and can_race(folds, demo_of)
     scores = np.full(len(levels), np.nan)
     fitted, refits, held_out, raced = {}, {}, {}, {}
     best, stale, best_level = -np.inf, 0, None
     with steps(len(levels), progress, desc=f"capacity search, {num_folds} folds per level") as bar:
         for i, level in enumerate(levels):
-            racing = (race and best_level is not None and num_folds > RACE_FOLDS
-                      and len(np.unique(demo_of[folds < RACE_FOLDS])) >= RACE_MIN_DEMOS)
+            racing = race and best_level is not None
             rounds = [range(RACE_FOLDS), range(RACE_FOLDS, num_folds)] if racing and strategy == "loop" else [range(num_folds)]
             leader = int(np.nanargmax(scores)) if np.isfinite(best) else None
             spare = leader is not None and leader not in refits

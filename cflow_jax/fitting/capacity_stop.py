@@ -42,20 +42,22 @@ def held_out_per_sequence(members: list, folds: np.ndarray) -> np.ndarray:
     return out
 
 
+def can_race(folds: np.ndarray, demos: np.ndarray) -> bool:
+    """Whether a level may be raced: more than ``RACE_FOLDS`` folds, the first of which hold out at
+    least ``RACE_MIN_DEMOS`` demonstrations. folds, demos: (R,) fold and demonstration index of
+    each sequence."""
+    return int(folds.max()) + 1 > RACE_FOLDS and len(np.unique(demos[folds < RACE_FOLDS])) >= RACE_MIN_DEMOS
+
+
 def raced_out(level: np.ndarray, best: np.ndarray, folds: np.ndarray, demos: np.ndarray, num_fitted: int) -> bool:
     """Whether a level fitted on its first ``num_fitted`` folds only is already clearly worse than
     the best level on the demonstrations those folds hold out (each demonstration's sequences
-    summed; False with fewer than ``RACE_MIN_DEMOS`` of them). level, best: (R,) held-out
-    log-likelihoods (level's NaN outside the fitted folds); folds: (R,) fold of each sequence;
-    demos: (R,) int demonstration index of each sequence."""
+    summed; a race needs ``can_race``). level, best: (R,) held-out log-likelihoods (level's NaN
+    outside the fitted folds); folds: (R,) fold of each sequence; demos: (R,) int demonstration
+    index of each sequence."""
     seen = folds < num_fitted
-    ids, inverse = np.unique(demos[seen], return_inverse=True)
-    if len(ids) < RACE_MIN_DEMOS:
-        return False
-    per_demo = lambda v: np.bincount(inverse, weights=v[seen], minlength=len(ids))
-    if not np.all(np.isfinite(level[seen])):
-        return True
-    return clearly_worse(per_demo(level), per_demo(best))
+    inverse = np.unique(demos[seen], return_inverse=True)[1]
+    return clearly_worse(np.bincount(inverse, weights=level[seen]), np.bincount(inverse, weights=best[seen]))
 
 
 def clearly_worse(level: np.ndarray, best: np.ndarray, z: float = STOP_Z) -> bool:
